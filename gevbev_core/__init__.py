@@ -1,0 +1,1 @@
+"""GevBEV core: pure numpy/torch, never imports ROS or bag packages."""

@@ -1,0 +1,1 @@
+"""Data: typed frames, dataset readers and writers, the synthetic OPV2V-format world."""

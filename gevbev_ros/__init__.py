@@ -1,0 +1,1 @@
+"""GevBEV ROS 2 layer: bridge, nodes, bag conversion and the demo."""

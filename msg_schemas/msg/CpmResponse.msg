@@ -1,0 +1,24 @@
+# Collective perception response of a cooperative CAV to one CpmRequest.
+# Evidence is given for the request's cells (request grid, ego frame) where the sender has
+# evidence (u_coop < threshold). Proposals and keypoints are in the SENDER's frame
+# (header.frame_id, e.g. cav_650/lidar); the ego transforms them with sender_pose.
+
+std_msgs/Header header              # stamp: the sender's LiDAR frame time
+string sender_id
+string ego_id                       # recipient (the requesting ego)
+uint32 request_seq                  # CpmRequest.seq answered
+geometry_msgs/Pose sender_pose      # pose of header.frame_id in the world frame "map"
+float32 u_coop                      # sender's uncertainty threshold used for the answer
+CellEvidence road
+CellEvidence object
+
+# Stage-one proposals (boxes, sender frame)
+float32[] proposal_centers          # [P * 3] m
+float32[] proposal_sizes            # [P * 3] m, length (x), width (y), height (z)
+float32[] proposal_yaws             # [P] rad, about +z
+float32[] proposal_scores           # [P] IoU-rectified scores, 0..1
+
+# Keypoints inside the proposals, for stage-two refinement at the ego
+uint16 keypoint_feature_dim         # C
+float32[] keypoint_xyz              # [Q * 3] m, sender frame
+float32[] keypoint_features         # [Q * C] learned features
