@@ -159,7 +159,9 @@ class CavFrame:
     lidar_pose: float64[4, 4], sensor frame `points.frame_id` -> world "map".
     true_ego_pose / noisy_ego_pose: float64[4, 4], vehicle frame -> "map" (GNSS-noisy for the
     latter, as OPV2V's predicted_ego_pos). objects: boxes in "map" seen by this CAV's LiDAR.
-    road / vehicles: optional BEV ground truth in the sensor frame (None when the dataset has none).
+    road / vehicles: optional BEV ground truth in the sensor frame (None when the dataset has
+    none).
+    object_speeds: optional float64[N] speed (m/s) of each row of `objects` (None: unknown).
     """
 
     cav_id: str
@@ -173,10 +175,16 @@ class CavFrame:
     ego_speed: float  # m/s
     road: BevRaster | None = None
     vehicles: BevRaster | None = None
+    object_speeds: F64 | None = None
 
     def __post_init__(self) -> None:
         for name in ("lidar_pose", "true_ego_pose", "noisy_ego_pose"):
             _check(getattr(self, name).shape == (4, 4), f"CavFrame.{name} must be 4x4")
+        if self.object_speeds is not None:
+            _check(
+                self.object_speeds.shape == (len(self.objects),),
+                "CavFrame.object_speeds must be [N] like objects",
+            )
 
 
 @dataclass(frozen=True)
@@ -194,6 +202,11 @@ class ScenarioFrame:
 
 
 FRAME_PERIOD_NS = 100_000_000  # 10 Hz
+
+
+def lidar_frame_id(cav_id: str) -> str:
+    """Frame id of a CAV's LiDAR sensor frame, e.g. "cav_641/lidar" (dataset readers use it)."""
+    return f"cav_{cav_id}/lidar"
 
 
 def stamp_from_frame_index(frame_index: int, first_index: int = 0) -> int:
