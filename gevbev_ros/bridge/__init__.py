@@ -1,0 +1,1 @@
+"""Bridge: ROS messages <-> gevbev_core arrays and dataclasses (no Node here)."""

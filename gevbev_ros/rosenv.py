@@ -1,0 +1,64 @@
+"""The process environment every gevbev ROS process runs with (DDS profile, discovery, index)."""
+
+from __future__ import annotations
+
+import os
+import sys
+from collections.abc import Mapping
+from pathlib import Path
+
+PACKAGE = "gevbev_ros"
+REPO_ROOT = Path(__file__).resolve().parent.parent
+PROFILE_NAME = "fastdds_shm.xml"
+
+
+def ensure_ament_prefix() -> None:
+    """The pip ROS wheels don't set AMENT_PREFIX_PATH; ament_index needs it: use this prefix."""
+    if not os.environ.get("AMENT_PREFIX_PATH"):
+        os.environ["AMENT_PREFIX_PATH"] = sys.prefix
+
+
+def package_share(package: str) -> Path | None:
+    """share/<package> found through the ament index, or None."""
+    from ament_index_python.packages import PackageNotFoundError, get_package_share_directory
+
+    ensure_ament_prefix()
+    try:
+        return Path(get_package_share_directory(package))
+    except (PackageNotFoundError, ValueError):
+        return None
+
+
+def share_dir() -> Path:
+    """share/gevbev_ros of the install prefix, or the source tree when not installed there."""
+    share = package_share(PACKAGE)
+    return share if share is not None and (share / "config").is_dir() else REPO_ROOT
+
+
+def config_path(name: str) -> Path:
+    """A file shipped in config/ (DDS profile, node parameter YAML)."""
+    return share_dir() / "config" / name
+
+
+def ros_environment(
+    base: Mapping[str, str] | None = None, *, domain_id: int | None = None
+) -> dict[str, str]:
+    """Environment for a ROS process: the shipped shared-memory profile, loopback discovery.
+
+    Values already set in `base` win, except `domain_id` when given. AMENT_PREFIX_PATH must name
+    the prefix holding the ROS wheels for ament_index to find packages (the wheels don't set it).
+    """
+    env = dict(os.environ if base is None else base)
+    env.setdefault("AMENT_PREFIX_PATH", sys.prefix)
+    env.setdefault("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp")
+    env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    env.setdefault("FASTRTPS_DEFAULT_PROFILES_FILE", str(REPO_ROOT / "config" / PROFILE_NAME))
+    if domain_id is not None:
+        env["ROS_DOMAIN_ID"] = str(domain_id)
+    return env
+
+
+def apply_ros_environment() -> None:
+    """Fill this process's environment (before rclpy.init) with ros_environment()'s defaults."""
+    for key, value in ros_environment().items():
+        os.environ.setdefault(key, value)

@@ -1,0 +1,49 @@
+"""Fixtures for ROS tests: each test gets its own DDS domain on loopback."""
+
+from __future__ import annotations
+
+import os
+import random
+import subprocess
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from gevbev_ros.rosenv import ros_environment
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture
+def ros_env() -> dict[str, str]:
+    """Environment for child processes: shipped DDS profile, loopback, a fresh domain id."""
+    env = ros_environment(domain_id=random.Random(os.getpid() ^ id(object())).randint(1, 100))
+    env["PYTHONUNBUFFERED"] = "1"
+    return env
+
+
+@pytest.fixture
+def spawn(ros_env: dict[str, str]) -> Iterator[object]:
+    """Start Python child processes with ros_env; all are killed at teardown if still alive."""
+    procs: list[subprocess.Popen[str]] = []
+
+    def start(*args: str, **kw: object) -> subprocess.Popen[str]:
+        proc = subprocess.Popen(
+            [sys.executable, *args],
+            env=ros_env,
+            cwd=REPO,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+            **kw,  # type: ignore[call-overload]
+        )
+        procs.append(proc)
+        return proc
+
+    yield start
+    for proc in procs:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(5)
