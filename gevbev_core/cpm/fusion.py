@@ -1,0 +1,186 @@
+"""Evidence fusion at the ego: own evidence plus the CPM responses' evidence, summed per cell."""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from gevbev_core.cpm.select import CpmRequestData, CpmResponseData, EvidenceSource, LayerEvidence
+from gevbev_core.data.types import F32, GridSpec
+
+__all__ = [
+    "FusedLayer",
+    "FusionResult",
+    "FusionStats",
+    "GridEvidence",
+    "fuse",
+    "fuse_layer",
+    "probs_uncertainty",
+    "share_all_request",
+]
+
+BoolA = NDArray[np.bool_]
+LAYERS = ("road", "object")
+
+
+def probs_uncertainty(evidence: F32) -> tuple[F32, F32]:
+    """Dirichlet (K = 2) of evidence float32[N, 2]: p float32[N, 2] = alpha / S, u float32[N]
+    = 2 / S, with alpha = evidence + 1 and S = sum alpha."""
+    alpha = np.asarray(evidence, np.float64) + 1.0
+    s = alpha.sum(axis=1)
+    return (alpha / s[:, None]).astype(np.float32), (2.0 / s).astype(np.float32)
+
+
+@dataclass(frozen=True)
+class GridEvidence:
+    """One layer's evidence on a grid: evidence float32[H*W, 2] (0 where unobserved), observed
+    bool[H*W] (a centre point within nu of the cell centre)."""
+
+    evidence: F32
+    observed: BoolA
+
+    def __post_init__(self) -> None:
+        e, o = self.evidence, self.observed
+        if e.dtype != np.float32 or e.ndim != 2 or e.shape[1] != 2:
+            raise ValueError(f"GridEvidence.evidence must be float32[H*W, 2], got {e.shape}")
+        if o.dtype != np.bool_ or o.shape != (e.shape[0],):
+            raise ValueError(f"GridEvidence.observed must be bool[{e.shape[0]}], got {o.shape}")
+        if not np.all(np.isfinite(e)) or np.any(e < 0):
+            raise ValueError("GridEvidence.evidence must be finite and >= 0")
+
+    @staticmethod
+    def from_source(source: EvidenceSource, grid: GridSpec) -> GridEvidence:
+        """Draw a field at every cell centre of `grid` (same frame as the field)."""
+        xy = grid.cell_centers().astype(np.float32)
+        obs = np.asarray(source.observed(xy), bool)
+        ev = np.asarray(source.draw(xy), np.float32).reshape(-1, 2)
+        return GridEvidence(np.where(obs[:, None], ev, np.float32(0)), obs)
+
+
+@dataclass(frozen=True)
+class FusedLayer:
+    """Fused layer on the request grid: evidence float32[H*W, 2], p float32[H*W, 2] (p_fg,
+    p_bg), u float32[H*W], observed bool[H*W] (by the ego or answered by a used response)."""
+
+    evidence: F32
+    p: F32
+    u: F32
+    observed: BoolA
+
+
+@dataclass(frozen=True)
+class FusionStats:
+    """What happened to the responses: used once, late (after the deadline), duplicate (same
+    sender and seq again), stale (for another ego or request seq), invalid (cells outside the
+    request or bad evidence); cells_by_sender: sender -> (road cells, object cells) used;
+    problems: one line per dropped response, for the log."""
+
+    used: int = 0
+    late: int = 0
+    duplicate: int = 0
+    stale: int = 0
+    invalid: int = 0
+    cells_by_sender: dict[str, tuple[int, int]] = field(default_factory=dict)
+    problems: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
+class FusionResult:
+    road: FusedLayer
+    object: FusedLayer
+    stats: FusionStats
+
+
+def fuse_layer(ego: GridEvidence, answers: Sequence[LayerEvidence]) -> FusedLayer:
+    """Evidence summation e = e_ego + sum of the answers' e at their cells (alpha = e + 1).
+
+    The answers must already be valid for this grid (see fuse); the sum runs in float64.
+    """
+    acc = ego.evidence.astype(np.float64)
+    observed = ego.observed.copy()
+    for a in answers:
+        acc[a.cells] += a.evidence  # cells of one answer are unique: no lost updates
+        observed[a.cells] = True
+    evidence = acc.astype(np.float32)
+    p, u = probs_uncertainty(evidence)
+    return FusedLayer(evidence, p, u, observed)
+
+
+def _problem(layer: LayerEvidence, mask: BoolA) -> str | None:
+    if len(layer) == 0:
+        return None
+    if int(layer.cells[-1]) >= mask.size:
+        return f"cell {int(layer.cells[-1])} outside the grid of {mask.size}"
+    if not np.all(mask[layer.cells]):
+        return f"{int(np.sum(~mask[layer.cells]))} cells were not requested"
+    if not np.all(np.isfinite(layer.evidence)) or np.any(layer.evidence < 0):
+        return "evidence is NaN, infinite or negative"
+    return None
+
+
+def fuse(
+    request: CpmRequestData,
+    ego_road: GridEvidence,
+    ego_object: GridEvidence,
+    responses: Sequence[CpmResponseData],
+    *,
+    arrival_ns: Sequence[int] | None = None,
+) -> FusionResult:
+    """Fuse the ego's layers with the responses to `request`, in arrival order.
+
+    A response is late when its arrival time (arrival_ns[i], or its stamp_ns when arrival_ns
+    is None) exceeds request.deadline_ns; late, stale, invalid and repeated (same sender and
+    seq: the first valid copy counts) responses are not fused, only counted. A missing
+    response is simply absent. For the share-all reference, answer share_all_request(request).
+    """
+    n = request.grid.num_cells
+    for name, ego in (("road", ego_road), ("object", ego_object)):
+        if ego.evidence.shape[0] != n:
+            raise ValueError(f"fuse: ego_{name} has {ego.evidence.shape[0]} cells, grid {n}")
+    if arrival_ns is not None and len(arrival_ns) != len(responses):
+        raise ValueError(f"fuse: {len(arrival_ns)} arrival times for {len(responses)} responses")
+    used: list[CpmResponseData] = []
+    seen: set[str] = set()
+    counts = {"late": 0, "duplicate": 0, "stale": 0, "invalid": 0}
+    problems: list[str] = []
+    for i, r in enumerate(responses):
+        t = r.stamp_ns if arrival_ns is None else arrival_ns[i]
+        why: str | None = None
+        if r.ego_id != request.ego_id or r.request_seq != request.seq:
+            kind, why = "stale", f"answers {r.ego_id!r} seq {r.request_seq}"
+        elif request.deadline_ns is not None and t > request.deadline_ns:
+            kind, why = "late", f"arrived {t - request.deadline_ns} ns after the deadline"
+        elif r.sender_id in seen:
+            kind, why = "duplicate", f"second response for seq {r.request_seq}"
+        else:
+            kind = "invalid"
+            for name in LAYERS:
+                p = _problem(r.layer(name), request.mask(name))
+                if p is not None:
+                    why = f"{name} layer: {p}"
+                    break
+        if why is not None:
+            counts[kind] += 1
+            problems.append(f"response {i} from {r.sender_id!r} dropped ({kind}): {why}")
+            continue
+        seen.add(r.sender_id)
+        used.append(r)
+    stats = FusionStats(
+        used=len(used),
+        cells_by_sender={r.sender_id: (len(r.road), len(r.object)) for r in used},
+        problems=tuple(problems),
+        **counts,
+    )
+    road = fuse_layer(ego_road, [r.road for r in used])
+    obj = fuse_layer(ego_object, [r.object for r in used])
+    return FusionResult(road, obj, stats)
+
+
+def share_all_request(request: CpmRequestData) -> CpmRequestData:
+    """The same request asking for every cell of the grid in both layers (share-all baseline)."""
+    full = np.ones(request.grid.num_cells, bool)
+    return dataclasses.replace(request, road_mask=full, object_mask=full.copy())

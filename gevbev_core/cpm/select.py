@@ -1,0 +1,233 @@
+"""Uncertainty-based CPM selection: the ego's request masks and a cooperative CAV's answer."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from enum import IntEnum
+from typing import Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+from gevbev_core.data.types import F32, F64, BevRaster, GridSpec
+
+__all__ = [
+    "CpmRequestData",
+    "CpmResponseData",
+    "EvidenceSource",
+    "LayerEvidence",
+    "Strategy",
+    "answer_layer",
+    "make_request",
+    "make_response",
+    "road_cells_in_frame",
+]
+
+BoolA = NDArray[np.bool_]
+U32 = NDArray[np.uint32]
+
+
+class Strategy(IntEnum):
+    """Cared area of a request; values equal CpmRequest.STRATEGY_*."""
+
+    ALL = 0  # CPM_all: the whole grid
+    ROAD = 1  # CPM_road: road cells of the HD map
+
+
+class EvidenceSource(Protocol):
+    """What a CAV's evidence field offers (gevbev_core.evidential.EvidenceField fits)."""
+
+    def draw(self, query_xy: F32) -> F32:
+        """Evidence float32[M, 2] (e_fg, e_bg) at continuous points query_xy [M, 2]."""
+        ...
+
+    def observed(self, query_xy: F32) -> BoolA:
+        """bool[M]: a centre point lies within nu of the query point."""
+        ...
+
+
+def _check(cond: bool, what: str) -> None:
+    if not cond:
+        raise ValueError(what)
+
+
+def _is_rigid(t: F64) -> bool:
+    t = np.asarray(t)
+    if t.shape != (4, 4) or not np.all(np.isfinite(t)):
+        return False
+    r = t[:3, :3]
+    return bool(
+        np.allclose(r @ r.T, np.eye(3), atol=1e-6)
+        and np.allclose(t[3], [0, 0, 0, 1])
+        and np.linalg.det(r) > 0
+    )
+
+
+def make_request(u_ego: F32, cared: BoolA | None, u_threshold: float) -> BoolA:
+    """Request mask bool[H*W] of one layer: u_ego >= u_threshold within the cared area.
+
+    u_ego: float32[H*W] ego uncertainty per grid cell, 1.0 where unobserved (so unobserved
+    cells are always requested when u_threshold <= 1). cared: bool[H*W] (CPM_road: the road
+    cells of the HD map, see road_cells_in_frame) or None for the whole grid (CPM_all).
+    """
+    u = np.asarray(u_ego)
+    _check(u.ndim == 1, f"make_request: u_ego must be [H*W], got shape {u.shape}")
+    _check(0.0 <= u_threshold <= 1.0, f"make_request: u_threshold {u_threshold} not in [0, 1]")
+    mask = u >= u_threshold
+    if cared is not None:
+        c = np.asarray(cared, bool)
+        _check(c.shape == u.shape, f"make_request: cared {c.shape} must match u_ego {u.shape}")
+        mask &= c
+    return mask
+
+
+def road_cells_in_frame(hd_map: BevRaster, grid: GridSpec, t_map_from_ego: F64) -> BoolA:
+    """bool[H*W]: cells of the ego `grid` whose centre falls on a road cell of `hd_map`.
+
+    hd_map is a raster in the world frame "map"; each ego cell centre (z = 0 in the ego frame)
+    is moved into "map" with t_map_from_ego (float64[4, 4]) and looked up there (nearest cell).
+    Centres outside the map raster are not road.
+    """
+    _check(hd_map.frame_id == "map", f"road_cells_in_frame: hd_map is in {hd_map.frame_id!r}")
+    _check(_is_rigid(t_map_from_ego), "road_cells_in_frame: t_map_from_ego must be rigid 4x4")
+    xy = grid.cell_centers()
+    xy_map = xy @ t_map_from_ego[:2, :2].T + t_map_from_ego[:2, 3]
+    idx, inside = hd_map.grid.cell_of(xy_map)
+    road = np.zeros(grid.num_cells, bool)
+    road[inside] = hd_map.mask.ravel()[idx[inside]]
+    return road
+
+
+@dataclass(frozen=True)
+class CpmRequestData:
+    """A CPM request of the ego: per layer the requested cells of `grid` (ego frame).
+
+    t_map_from_ego: float64[4, 4], ego sensor frame -> "map". road_mask / object_mask:
+    bool[H*W] row-major over grid. deadline_ns: responses arriving later are not fused
+    (None: no deadline). Times in ns.
+    """
+
+    ego_id: str
+    seq: int
+    stamp_ns: int
+    t_map_from_ego: F64
+    grid: GridSpec
+    u_threshold: float
+    strategy: Strategy
+    road_mask: BoolA
+    object_mask: BoolA
+    deadline_ns: int | None = None
+
+    def __post_init__(self) -> None:
+        _check(_is_rigid(self.t_map_from_ego), "CpmRequestData.t_map_from_ego must be rigid 4x4")
+        _check(0 <= self.seq < 2**32, f"CpmRequestData.seq {self.seq} must fit uint32")
+        for name in ("road_mask", "object_mask"):
+            m = getattr(self, name)
+            _check(
+                m.dtype == np.bool_ and m.shape == (self.grid.num_cells,),
+                f"CpmRequestData.{name} must be bool[{self.grid.num_cells}], "
+                f"got {m.dtype}{list(m.shape)}",
+            )
+
+    def mask(self, layer: str) -> BoolA:
+        """Request mask of layer "road" or "object"."""
+        _check(layer in ("road", "object"), f"unknown layer {layer!r}: use 'road' or 'object'")
+        return self.road_mask if layer == "road" else self.object_mask
+
+
+@dataclass(frozen=True)
+class LayerEvidence:
+    """Answered cells of one layer: cells uint32[K] (request-grid indices, strictly
+    increasing), evidence float32[K, 2] (e_fg, e_bg), finite and >= 0."""
+
+    cells: U32 = field(default_factory=lambda: np.zeros(0, np.uint32))
+    evidence: F32 = field(default_factory=lambda: np.zeros((0, 2), np.float32))
+
+    def __post_init__(self) -> None:
+        c, e = self.cells, self.evidence
+        _check(c.dtype == np.uint32 and c.ndim == 1, f"cells must be uint32[K], got {c.dtype}")
+        _check(
+            e.dtype == np.float32 and e.shape == (c.shape[0], 2),
+            f"evidence must be float32[{c.shape[0]}, 2], got {e.dtype}{list(e.shape)}",
+        )
+        _check(bool(np.all(np.diff(c.astype(np.int64)) > 0)), "cells must strictly increase")
+
+    def __len__(self) -> int:
+        return int(self.cells.shape[0])
+
+
+@dataclass(frozen=True)
+class CpmResponseData:
+    """A cooperative CAV's answer to the request `request_seq` of `ego_id` (request grid)."""
+
+    sender_id: str
+    ego_id: str
+    request_seq: int
+    stamp_ns: int
+    t_map_from_sender: F64
+    u_coop: float
+    road: LayerEvidence
+    object: LayerEvidence
+
+    def layer(self, name: str) -> LayerEvidence:
+        _check(name in ("road", "object"), f"unknown layer {name!r}: use 'road' or 'object'")
+        return self.road if name == "road" else self.object
+
+
+def answer_layer(
+    request_mask: BoolA,
+    grid: GridSpec,
+    t_coop_from_ego: F64,
+    source: EvidenceSource,
+    u_coop: float = 1.0,
+) -> LayerEvidence:
+    """The coop's answer for one layer: requested cells where it has evidence.
+
+    The requested cells' centres (z = 0 in the ego frame) are moved into the coop's frame with
+    t_coop_from_ego (float64[4, 4]) and its field is drawn exactly there (no resampling).
+    A cell is answered when the coop observes it and u = 2 / (2 + e_fg + e_bg) < u_coop,
+    tested as e_fg + e_bg > 2 / u_coop - 2 (for u_coop = 1: any evidence > 0 at all).
+    """
+    _check(0.0 < u_coop <= 1.0, f"answer_layer: u_coop {u_coop} not in (0, 1]")
+    _check(request_mask.shape == (grid.num_cells,), "answer_layer: mask must be bool[H*W]")
+    req = np.flatnonzero(request_mask)
+    if req.size == 0:
+        return LayerEvidence()
+    xy = grid.cell_centers()[req]
+    q = (xy @ t_coop_from_ego[:2, :2].T + t_coop_from_ego[:2, 3]).astype(np.float32)
+    ev = np.asarray(source.draw(q), np.float32).reshape(req.size, 2)
+    keep = np.asarray(source.observed(q), bool) & (
+        ev.astype(np.float64).sum(axis=1) > 2.0 / u_coop - 2.0
+    )
+    return LayerEvidence(req[keep].astype(np.uint32), np.ascontiguousarray(ev[keep]))
+
+
+def make_response(
+    request: CpmRequestData,
+    field_road: EvidenceSource,
+    field_object: EvidenceSource,
+    t_map_from_coop: F64,
+    u_coop: float = 1.0,
+    *,
+    sender_id: str,
+    stamp_ns: int,
+) -> CpmResponseData:
+    """Answer both layers of `request` from the coop's own fields (coop frame).
+
+    t_map_from_coop: float64[4, 4], the coop's sensor frame -> "map"; the requested cell
+    centres go ego -> map -> coop, t_coop_from_ego = inv(t_map_from_coop) @ t_map_from_ego.
+    """
+    _check(_is_rigid(t_map_from_coop), "make_response: t_map_from_coop must be rigid 4x4")
+    t_coop_from_ego = np.linalg.inv(t_map_from_coop) @ request.t_map_from_ego
+    road = answer_layer(request.road_mask, request.grid, t_coop_from_ego, field_road, u_coop)
+    obj = answer_layer(request.object_mask, request.grid, t_coop_from_ego, field_object, u_coop)
+    return CpmResponseData(
+        sender_id=sender_id,
+        ego_id=request.ego_id,
+        request_seq=request.seq,
+        stamp_ns=stamp_ns,
+        t_map_from_sender=np.asarray(t_map_from_coop, np.float64),
+        u_coop=u_coop,
+        road=road,
+        object=obj,
+    )
