@@ -13,8 +13,9 @@ from typing import Any
 from rclpy.serialization import serialize_message
 
 
-def pad_cdr(data: bytes) -> bytes:
+def pad_cdr(cdr: bytes | bytearray | memoryview) -> bytes:
     """CDR bytes padded to a multiple of 4, pad count set in the encapsulation options."""
+    data = bytes(cdr)
     pad = -len(data) % 4
     if pad == 0:
         return data

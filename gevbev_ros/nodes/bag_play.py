@@ -1,0 +1,197 @@
+"""bag_play: replay a rosbag2 directory over DDS (the recorded CDR bytes), like `ros2 bag play`.
+
+Recorded CDR is published as is, padded to the 4-byte multiple that DDS carries between
+processes anyway (gevbev_ros.bridge.wire), so subscribers receive exactly the published bytes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from collections import Counter
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from gevbev_ros.bridge.wire import pad_cdr
+from gevbev_ros.rosenv import apply_ros_environment
+
+PROGRESS_PERIOD_S = 2.0
+CLOCK_PERIOD_S = 0.05
+
+
+def parse_args(argv: Sequence[str]) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="bag_play", description=__doc__)
+    p.add_argument("bag", type=Path, help="rosbag2 directory (metadata.yaml + .mcap/.db3)")
+    p.add_argument("--rate", type=float, default=1.0, help="playback speed factor (default 1)")
+    p.add_argument("--loop", action="store_true", help="restart at the end, until interrupted")
+    p.add_argument("--clock", action="store_true", help="publish /clock (for use_sim_time)")
+    p.add_argument("--topics", nargs="+", default=None, help="only these topics")
+    p.add_argument("--start-offset", type=float, default=0.0, help="skip the first S seconds")
+    p.add_argument(
+        "--qos",
+        action="append",
+        default=[],
+        metavar="TOPIC=sensor|reliable|latched",
+        help="override the QoS of a topic (default: sensor data for clouds, reliable otherwise)",
+    )
+    p.add_argument(
+        "--wait-subscribers",
+        type=float,
+        default=0.0,
+        metavar="S",
+        help="before playing, wait up to S seconds until every topic has a subscriber",
+    )
+    p.add_argument("--wait-topics", nargs="+", default=None, help="topics --wait-subscribers checks")
+    p.add_argument("--quiet", action="store_true", help="no progress lines")
+    args = p.parse_args(argv)
+    if args.rate <= 0:
+        p.error("--rate must be > 0")
+    if not (args.bag / "metadata.yaml").is_file():
+        p.error(f"{args.bag}: not a rosbag2 directory (no metadata.yaml)")
+    return args
+
+
+class BagPlayer:
+    """Publishes a bag's messages with their recorded timing, scaled by `rate`."""
+
+    def __init__(self, node: Any, args: argparse.Namespace) -> None:
+        from rosbags.rosbag2 import Reader
+
+        from gevbev_ros.bridge.msgtypes import default_qos, message_class, qos_from_name
+
+        self.node = node
+        self.args = args
+        self.reader = Reader(args.bag)
+        self.reader.open()
+        overrides = dict(item.split("=", 1) for item in args.qos)
+        self.publishers: dict[str, Any] = {}
+        self.skipped: dict[str, str] = {}
+        self.connections = []
+        for conn in self.reader.connections:
+            if args.topics is not None and conn.topic not in args.topics:
+                continue
+            if conn.topic in self.publishers:
+                self.connections.append(conn)
+                continue
+            try:
+                cls = message_class(conn.msgtype)
+            except (ImportError, AttributeError):
+                self.skipped[conn.topic] = conn.msgtype
+                continue
+            qos = (
+                qos_from_name(overrides[conn.topic])
+                if conn.topic in overrides
+                else default_qos(conn.msgtype, conn.topic)
+            )
+            self.publishers[conn.topic] = node.create_publisher(cls, conn.topic, qos)
+            self.connections.append(conn)
+        for topic, msgtype in self.skipped.items():
+            node.get_logger().warning(f"skipping {topic}: type {msgtype} is not installed")
+        self.clock_pub = None
+        if args.clock:
+            from rosgraph_msgs.msg import Clock
+
+            self.clock_pub = node.create_publisher(Clock, "/clock", 10)
+        self.counts: Counter[str] = Counter()
+
+    def wait_for_subscribers(self) -> bool:
+        import rclpy
+
+        topics = self.args.wait_topics or list(self.publishers)
+        deadline = time.monotonic() + self.args.wait_subscribers
+        while time.monotonic() < deadline:
+            if all(self.publishers[t].get_subscription_count() > 0 for t in topics):
+                return True
+            rclpy.spin_once(self.node, timeout_sec=0.05)
+        missing = [t for t in topics if self.publishers[t].get_subscription_count() == 0]
+        self.node.get_logger().warning(f"no subscriber after wait on: {', '.join(missing)}")
+        return False
+
+    def _publish_clock(self, stamp_ns: int) -> None:
+        if self.clock_pub is None:
+            return
+        from builtin_interfaces.msg import Time
+        from rosgraph_msgs.msg import Clock
+
+        sec, nsec = divmod(stamp_ns, 1_000_000_000)
+        self.clock_pub.publish(Clock(clock=Time(sec=sec, nanosec=nsec)))
+
+    def _sleep_until(self, wall: float, bag_start_ns: int, wall_start: float) -> None:
+        while True:
+            now = time.monotonic()
+            if now >= wall:
+                return
+            if self.clock_pub is not None:
+                self._publish_clock(bag_start_ns + int((now - wall_start) * self.args.rate * 1e9))
+            time.sleep(min(wall - now, CLOCK_PERIOD_S))
+
+    def play_once(self) -> int:
+        start = self.reader.start_time + int(self.args.start_offset * 1e9)
+        end = self.reader.end_time
+        total = sum(
+            c.msgcount for c in self.connections
+        )  # upper bound when --start-offset skips some
+        wall_start = time.monotonic()
+        last_report = wall_start
+        published = 0
+        for conn, stamp, raw in self.reader.messages(connections=self.connections, start=start):
+            self._sleep_until(wall_start + (stamp - start) / 1e9 / self.args.rate, start, wall_start)
+            self._publish_clock(stamp)
+            self.publishers[conn.topic].publish(pad_cdr(raw))
+            self.counts[conn.topic] += 1
+            published += 1
+            now = time.monotonic()
+            if not self.args.quiet and now - last_report >= PROGRESS_PERIOD_S:
+                last_report = now
+                rate = published / (now - wall_start)
+                eta = (end - stamp) / 1e9 / self.args.rate
+                print(
+                    f"bag_play: {published}/{total} msgs, bag t={(stamp - start) / 1e9:.1f}/"
+                    f"{(end - start) / 1e9:.1f} s, {rate:.1f} msg/s, ETA {eta:.0f} s",
+                    flush=True,
+                )
+        return published
+
+    def drain(self, timeout_s: float = 5.0) -> None:
+        """Wait until reliable subscribers acknowledged everything (before the process exits)."""
+        from rclpy.duration import Duration
+
+        for pub in self.publishers.values():
+            pub.wait_for_all_acked(Duration(seconds=timeout_s))
+
+    def close(self) -> None:
+        self.reader.close()
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = parse_args(sys.argv[1:] if argv is None else argv)
+    apply_ros_environment()
+    import rclpy
+    from rclpy.executors import ExternalShutdownException
+
+    rclpy.init()
+    node = rclpy.create_node("bag_play")
+    player = BagPlayer(node, args)
+    try:
+        if args.wait_subscribers > 0:
+            player.wait_for_subscribers()
+        while True:
+            player.play_once()
+            if not args.loop:
+                break
+        player.drain()
+        summary = ", ".join(f"{t}: {n}" for t, n in sorted(player.counts.items()))
+        print(f"bag_play: done, {sum(player.counts.values())} messages ({summary})", flush=True)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        player.close()
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

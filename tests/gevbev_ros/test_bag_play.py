@@ -1,0 +1,97 @@
+"""bag_play replays a rosbag2 MCAP directory over DDS: every message, in order, byte-exact."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from rosbags.rosbag2 import Reader, StoragePlugin, Writer
+
+from gevbev_ros.bridge.typestore import typestore
+from gevbev_ros.bridge.wire import pad_cdr
+
+LISTENER = str(Path(__file__).with_name("bag_listener.py"))
+CLOUD = "sensor_msgs/msg/PointCloud2"
+BOXES = "gevbev_msgs/msg/BoxArray"
+
+
+def _write_bag(path: Path, frames: int = 8, points: int = 60_000) -> None:
+    store = typestore()
+    pc2 = store.types[CLOUD]
+    field = store.types["sensor_msgs/msg/PointField"]
+    header = store.types["std_msgs/msg/Header"]
+    stamp = store.types["builtin_interfaces/msg/Time"]
+    boxes = store.types[BOXES]
+    rng = np.random.default_rng(0)
+    with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
+        c_cloud = writer.add_connection("/cav_1/lidar/points", CLOUD, typestore=store)
+        c_boxes = writer.add_connection("/gt/objects", BOXES, typestore=store)
+        for i in range(frames):
+            t_ns = 1_000_000_000 + i * 100_000_000
+            hdr = header(stamp=stamp(sec=t_ns // 10**9, nanosec=t_ns % 10**9), frame_id="cav_1")
+            data = rng.normal(0, 20, (points, 4)).astype(np.float32)
+            cloud = pc2(
+                header=hdr,
+                height=1,
+                width=points,
+                fields=[
+                    field(name=n, offset=4 * k, datatype=7, count=1)
+                    for k, n in enumerate("xyz") 
+                ]
+                + [field(name="intensity", offset=12, datatype=7, count=1)],
+                is_bigendian=False,
+                point_step=16,
+                row_step=16 * points,
+                data=data.view(np.uint8).ravel(),
+                is_dense=True,
+            )
+            writer.write(c_cloud, t_ns, store.serialize_cdr(cloud, CLOUD))
+            box = boxes(
+                header=hdr,
+                centers=rng.normal(0, 9, 6).astype(np.float32),
+                sizes=np.ones(6, np.float32),
+                yaws=np.zeros(2, np.float32),
+                scores=np.ones(2, np.float32),
+                ids=np.array([i, i + 1], np.int32),
+                labels=np.zeros(2, np.uint8),
+            )
+            writer.write(c_boxes, t_ns + 1, store.serialize_cdr(box, BOXES))
+
+
+def _recorded(path: Path) -> dict[str, list[str]]:
+    out: dict[str, list[str]] = {}
+    with Reader(path) as reader:
+        for conn, _, raw in reader.messages():
+            out.setdefault(conn.topic, []).append(hashlib.sha256(pad_cdr(raw)).hexdigest())
+    return out
+
+
+@pytest.mark.ros
+def test_bag_play_delivers_every_message_in_order(spawn, tmp_path: Path) -> None:
+    bag = tmp_path / "bag"
+    _write_bag(bag)
+    recorded = _recorded(bag)
+    specs = [f"/cav_1/lidar/points={CLOUD}=8", f"/gt/objects={BOXES}=8"]
+    listener = spawn(LISTENER, str(tmp_path / "got.json"), "60", *specs)
+    assert listener.stdout.readline().strip() == "listening"
+    player = spawn(
+        "-m", "gevbev_ros.nodes.bag_play", str(bag), "--rate", "4", "--wait-subscribers", "20"
+    )
+    out, _ = player.communicate(timeout=90)
+    assert player.returncode == 0, out
+    assert "bag_play: done, 16 messages" in out
+    listener.communicate(timeout=60)
+    got: dict[str, list[str]] = {}
+    for topic, digest in json.loads((tmp_path / "got.json").read_text())["received"]:
+        got.setdefault(topic, []).append(digest)
+    assert got == recorded
+
+
+def test_bag_play_rejects_a_directory_without_metadata(spawn, tmp_path: Path) -> None:
+    player = spawn("-m", "gevbev_ros.nodes.bag_play", str(tmp_path))
+    out, _ = player.communicate(timeout=30)
+    assert player.returncode == 2
+    assert "not a rosbag2 directory (no metadata.yaml)" in out
