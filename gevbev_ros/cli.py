@@ -20,7 +20,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     return 0  # not reached: exec replaces this process
 
 
-def _add_run(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def _add_run(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "run",
         help="run a package executable like `ros2 run` (found through the ament index)",
@@ -52,7 +52,7 @@ def _ament_packages() -> set[str]:
     return set(get_packages_with_prefixes())
 
 
-SUBCOMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [_add_run]  # type: ignore[type-arg]
+SUBCOMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [_add_run]
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,0 +1,60 @@
+"""BEV rasters <-> nav_msgs/OccupancyGrid (viewer layers and the HD-map road raster)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from geometry_msgs.msg import Point, Pose, Quaternion
+from nav_msgs.msg import MapMetaData, OccupancyGrid
+
+from gevbev_core.data.types import BevRaster, GridSpec
+from gevbev_ros.bridge.arrays import from_seq, to_seq
+from gevbev_ros.bridge.geometry import header, time_from_ns
+
+
+def to_occupancy_grid(
+    values: np.ndarray, grid: GridSpec, frame_id: str, stamp_ns: int
+) -> OccupancyGrid:
+    """OccupancyGrid of values int8[H, W] (0..100, -1 unknown) on grid (rows along +y)."""
+    if values.shape != (grid.height, grid.width):
+        raise ValueError(f"values {values.shape} do not match grid {grid.height}x{grid.width}")
+    info = MapMetaData(
+        map_load_time=time_from_ns(stamp_ns),
+        resolution=float(grid.resolution),
+        width=grid.width,
+        height=grid.height,
+        origin=Pose(
+            position=Point(x=float(grid.origin_x), y=float(grid.origin_y), z=0.0),
+            orientation=Quaternion(w=1.0),
+        ),
+    )
+    return OccupancyGrid(
+        header=header(stamp_ns, frame_id), info=info, data=to_seq(values.ravel(), np.int8)
+    )
+
+
+def raster_to_occupancy_grid(raster: BevRaster, stamp_ns: int) -> OccupancyGrid:
+    """Mask cells 100, others 0."""
+    return to_occupancy_grid(
+        np.where(raster.mask, 100, 0).astype(np.int8), raster.grid, raster.frame_id, stamp_ns
+    )
+
+
+def occupancy_grid_to_raster(msg: Any, threshold: int = 50) -> BevRaster:
+    """BevRaster of cells >= threshold; the grid origin must not be rotated."""
+    info = msg.info
+    q = info.origin.orientation
+    if abs(q.x) + abs(q.y) + abs(q.z) > 1e-9:
+        raise ValueError("OccupancyGrid with a rotated origin is not supported")
+    grid = GridSpec(
+        float(info.resolution),
+        int(info.width),
+        int(info.height),
+        float(info.origin.position.x),
+        float(info.origin.position.y),
+    )
+    data = from_seq(msg.data, np.int8)
+    if data.size != grid.num_cells:
+        raise ValueError(f"OccupancyGrid data has {data.size} cells, info says {grid.num_cells}")
+    return BevRaster(data.reshape(grid.height, grid.width) >= threshold, grid, msg.header.frame_id)

@@ -1,0 +1,93 @@
+"""gevbev_core PointCloud <-> sensor_msgs/PointCloud2 (x, y, z, intensity as float32)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from sensor_msgs.msg import PointCloud2, PointField
+
+from gevbev_core.data.types import PointCloud
+from gevbev_ros.bridge.arrays import from_seq, to_seq
+from gevbev_ros.bridge.geometry import header
+
+FIELDS = ("x", "y", "z", "intensity")
+_DTYPES = {
+    PointField.INT8: "i1",
+    PointField.UINT8: "u1",
+    PointField.INT16: "i2",
+    PointField.UINT16: "u2",
+    PointField.INT32: "i4",
+    PointField.UINT32: "u4",
+    PointField.FLOAT32: "f4",
+    PointField.FLOAT64: "f8",
+}
+
+
+class CloudFormatError(ValueError):
+    """A PointCloud2 lacks a field, has inconsistent sizes or an unsupported layout."""
+
+
+def to_pointcloud2(cloud: PointCloud, stamp_ns: int) -> PointCloud2:
+    """PointCloud2 with fields x, y, z, intensity (float32, 16-byte points), frame of the cloud."""
+    n = len(cloud)
+    data = np.empty((n, 4), np.float32)
+    data[:, :3] = cloud.xyz
+    data[:, 3] = cloud.intensity
+    return PointCloud2(
+        header=header(stamp_ns, cloud.frame_id),
+        height=1,
+        width=n,
+        fields=[
+            PointField(name=name, offset=4 * k, datatype=PointField.FLOAT32, count=1)
+            for k, name in enumerate(FIELDS)
+        ],
+        is_bigendian=False,
+        point_step=16,
+        row_step=16 * n,
+        data=to_seq(data.view(np.uint8).ravel(), np.uint8),
+        is_dense=True,
+    )
+
+
+def from_pointcloud2(msg: Any) -> PointCloud:
+    """PointCloud of a PointCloud2 with x, y, z and (optionally) intensity of any numeric type.
+
+    Any point layout (extra fields, padding) is accepted; a missing intensity reads as 0.
+    Raises CloudFormatError for missing x/y/z, big-endian data or a data size that does not
+    match width * height * point_step.
+    """
+    fields = {f.name: f for f in msg.fields}
+    missing = [name for name in FIELDS[:3] if name not in fields]
+    if missing:
+        raise CloudFormatError(
+            f"PointCloud2 on frame '{msg.header.frame_id}' lacks fields {missing}"
+        )
+    if msg.is_bigendian:
+        raise CloudFormatError("big-endian PointCloud2 is not supported")
+    n = int(msg.width) * int(msg.height)
+    step = int(msg.point_step)
+    raw = from_seq(msg.data, np.uint8)
+    if n and (step <= 0 or raw.size < n * step):
+        raise CloudFormatError(
+            f"PointCloud2 data has {raw.size} bytes, expected width*height*point_step = {n * step}"
+        )
+    names = [name for name in FIELDS if name in fields]
+    for name in names:
+        f = fields[name]
+        if f.datatype not in _DTYPES or f.offset + np.dtype(_DTYPES[f.datatype]).itemsize > step:
+            raise CloudFormatError(f"PointCloud2 field '{name}' has an unsupported layout")
+    dtype = np.dtype(
+        {
+            "names": names,
+            "formats": ["<" + _DTYPES[fields[name].datatype] for name in names],
+            "offsets": [fields[name].offset for name in names],
+            "itemsize": step if n else 1,
+        }
+    )
+    rec = np.frombuffer(raw[: n * step].tobytes() if n else b"", dtype, count=n)
+    xyz = np.stack([rec["x"], rec["y"], rec["z"]], axis=1).astype(np.float32)
+    intensity = (
+        rec["intensity"].astype(np.float32) if "intensity" in names else np.zeros(n, np.float32)
+    )
+    return PointCloud(xyz.reshape(n, 3), intensity, msg.header.frame_id)
