@@ -59,11 +59,13 @@ from gevbev_core.data.types import (
 from gevbev_core.errors import DataFormatError
 
 __all__ = [
+    "KMH_PER_MS",
     "LidarSetup",
     "Opv2vScenario",
     "YamlDoc",
     "label_of_obj_type",
     "list_scenarios",
+    "parse_vehicles",
     "read_data_protocol",
     "read_hd_map",
     "write_cav_frame",
