@@ -208,8 +208,8 @@ def _unlayout(raw: bytes, k: int, bits: int, delta: bool) -> NDArray[np.uint16]:
     if bits == 8:
         planes = np.frombuffer(raw, np.uint8).reshape(2, k).astype(np.uint16)
     else:
-        b = np.frombuffer(raw, np.uint8).reshape(2, 2 * k).astype(np.uint16)
-        planes = (b[:, :k] * 256 + b[:, k:]).astype(np.uint16)
+        b = np.frombuffer(raw, np.uint8).reshape(2, 2, k).astype(np.uint16)  # [hi/lo, class, K]
+        planes = (b[0] * 256 + b[1]).astype(np.uint16)
     if delta:
         planes = np.cumsum(planes, axis=1, dtype=np.uint16)
         if bits == 8:
