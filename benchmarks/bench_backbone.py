@@ -1,0 +1,108 @@
+"""Latency of the GevBEV backbone (voxelize + encoder + decoder + compression) on CPU."""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import numpy as np
+import torch
+from numpy.typing import NDArray
+
+from gevbev_core.model import Backbone, BackboneConfig, PointBatch
+
+
+def ring_cloud(
+    beams: int = 64, azimuths: int = 1800, seed: int = 0
+) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+    """A 64-beam-like sweep: ground plane, walls at +-45 m and a few car boxes (sensor frame).
+
+    Returns xyz float32[N, 3] and intensity float32[N]; N ~ 110k for 64 x 1800 rays.
+    """
+    rng = np.random.default_rng(seed)
+    height = 1.9  # ground at z = -1.9 m, mid-voxel (a border would split it in two layers)
+    elev = np.deg2rad(np.linspace(-24.9, 2.0, beams))
+    azim = np.linspace(-np.pi, np.pi, azimuths, endpoint=False)
+    el, az = np.meshgrid(elev, azim, indexing="ij")
+    dirs = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], -1)
+    dirs = dirs.reshape(-1, 3)
+    t = np.full(len(dirs), np.inf)
+    down = dirs[:, 2] < 0
+    t[down] = -height / dirs[down, 2]
+    # walls: the planes |x| = 45 and |y| = 45
+    for axis in (0, 1):
+        with np.errstate(divide="ignore"):
+            tw = 45.0 / np.abs(dirs[:, axis])
+        t = np.minimum(t, tw)
+    boxes = rng.uniform([-35, -35], [35, 35], size=(12, 2))
+    for cx, cy in boxes:
+        lo = np.array([cx - 2.2, cy - 1.0, -height])
+        hi = np.array([cx + 2.2, cy + 1.0, -height + 1.6])
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t1 = (lo - 0.0) / dirs
+            t2 = (hi - 0.0) / dirs
+        tmin = np.nanmax(np.minimum(t1, t2), axis=1)
+        tmax = np.nanmin(np.maximum(t1, t2), axis=1)
+        hit = (tmax >= tmin) & (tmin > 0)
+        t = np.where(hit, np.minimum(t, tmin), t)
+    ok = np.isfinite(t)
+    xyz = dirs[ok] * t[ok, None] + rng.normal(0.0, 0.02, size=(int(ok.sum()), 3))
+    inten = rng.uniform(0.0, 1.0, size=len(xyz))
+    keep = (np.abs(xyz[:, 0]) < 50) & (np.abs(xyz[:, 1]) < 50)
+    return xyz[keep].astype(np.float32), inten[keep].astype(np.float32)
+
+
+def time_config(name: str, config: BackboneConfig, points: PointBatch, runs: int) -> None:
+    model = Backbone(config).eval()
+    stages: dict[str, list[float]] = {
+        "voxelize": [],
+        "encoder": [],
+        "decoder": [],
+        "compress": [],
+        "total": [],
+    }
+    with torch.inference_mode():
+        for i in range(runs + 2):
+            t0 = time.perf_counter()
+            voxels, x0, embed = model.voxelize(points)
+            t1 = time.perf_counter()
+            enc = model.unet.encode(x0)
+            t2 = time.perf_counter()
+            unet = model.unet.decode(enc)
+            torch.cat([model.point_voxel_features(unet, voxels), embed], dim=1)
+            t3 = time.perf_counter()
+            p2, p4 = model.compress(unet)
+            t4 = time.perf_counter()
+            if i < 2:  # warm-up
+                continue
+            for key, dt in zip(stages, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t4 - t0), strict=True):
+                stages[key].append(dt * 1e3)
+    sizes = [e.num_sites for e in enc]
+    print(
+        f"{name}: {points.xyz.shape[0]} points, voxels per stride 1/2/4/8 = {sizes}, "
+        f"BEV cells p2 {p2.num_cells} p4 {p4.num_cells}"
+    )
+    for key, values in stages.items():
+        arr = np.asarray(values)
+        print(f"  {key:9s} median {np.median(arr):7.1f} ms  p90 {np.percentile(arr, 90):7.1f} ms")
+    print(f"  total mean {statistics.fmean(stages['total']):.1f} ms over {runs} runs")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--runs", type=int, default=15)
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--beams", type=int, default=64)
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    xyz, inten = ring_cloud(beams=args.beams)
+    points = PointBatch.from_clouds([(xyz, inten)])
+    print(f"torch {torch.__version__}, {args.threads} threads (timings under shared-CPU load)")
+    for name, cfg in (("paper", BackboneConfig.paper()), ("fast", BackboneConfig.fast())):
+        time_config(name, cfg, points, args.runs)
+
+
+if __name__ == "__main__":
+    main()

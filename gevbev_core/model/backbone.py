@@ -1,0 +1,145 @@
+"""The GevBEV backbone: points -> voxels -> sparse U-Net -> P0 per point, P2 / P4 BEV maps."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor, nn
+
+from gevbev_core.model.compress import HeightCompression, Sparse2D, bev_grid
+from gevbev_core.model.config import BackboneConfig
+from gevbev_core.model.spconv_cpu import SparseTensor
+from gevbev_core.model.unet import SparseUNet, UNetFeatures, lookup_sites
+from gevbev_core.model.voxelize import (
+    POINT_FEATURE_DIM,
+    PointBatch,
+    VoxelEncoder,
+    Voxels,
+    point_features,
+    voxelize,
+)
+
+__all__ = ["Backbone", "BackboneOutput"]
+
+
+@dataclass(frozen=True, eq=False)
+class BackboneOutput:
+    """What the backbone hands to the heads. M = points inside the voxel grid.
+
+    - p0_points: float32[M, config.p0_channels (64)] per-point features P0 = [stride-1 voxel
+      feature of the point's voxel (32), the point's embedding from paper Eq. 1 (32)]; in the
+      fast configuration the first part is a Linear-BN-ReLU of P2 at the point's stride-2 voxel.
+    - point_index: int64[M] row in the input PointBatch of each P0 row (increasing): points
+      outside the grid (x, y, z range) have no features.
+    - point_batch: int64[M] batch index; point_xyz: float32[M, 3] their coordinates.
+    - p2: Sparse2D at stride 2 (0.4 m cells, config.p2_channels = 64) after height compression:
+      input of the distribution head (coordinate expansion, evidence, Gaussians).
+    - p4: Sparse2D at stride 4 (0.8 m cells, config.p4_channels = 64): input of the detection
+      head (anchors at the cell centres).
+    - p2_voxels / p4_voxels: the uncompressed 3D decoder tensors at strides 2 / 4, coords
+      (b, z, y, x), for keypoint or voxel-level consumers.
+    - voxels: the stride-1 voxel assignment (coords, point -> voxel map).
+    All Sparse2D rows are sorted by (b, y, x); cell centres via Sparse2D.cell_centers().
+    """
+
+    p0_points: Tensor
+    point_index: Tensor
+    point_batch: Tensor
+    point_xyz: Tensor
+    p2: Sparse2D
+    p4: Sparse2D
+    p2_voxels: SparseTensor
+    p4_voxels: SparseTensor
+    voxels: Voxels
+
+
+class Backbone(nn.Module):
+    """Voxelization (paper Eq. 1-2), sparse U-Net, height compression; CPU or CUDA.
+
+    forward(points: PointBatch) -> BackboneOutput. Samples of a batch never mix: the batch
+    index is part of every sparse coordinate. Zero points give empty outputs of the right
+    widths. The stages are exposed (`voxelize`, `unet.encode`, `unet.decode`, `compress`)
+    for timing.
+    """
+
+    def __init__(self, config: BackboneConfig | None = None) -> None:
+        super().__init__()
+        self.config = config = config if config is not None else BackboneConfig()
+        mom = config.bn_momentum
+        self.voxel_encoder = VoxelEncoder(POINT_FEATURE_DIM, config.point_mlp, bn_momentum=mom)
+        emb = self.voxel_encoder.out_channels
+        self.unet = SparseUNet(config, emb)
+        d4, d2, _ = config.decoder
+        self.p2_compression = HeightCompression(
+            d2,
+            config.p2_compress_steps,
+            config.p2_compress_channels,
+            slope=config.leaky_slope,
+            momentum=mom,
+        )
+        self.p4_compression = HeightCompression(
+            d4,
+            config.p4_compress_steps,
+            config.p4_compress_channels,
+            slope=config.leaky_slope,
+            momentum=mom,
+        )
+        self.p0_from_p2: nn.Module | None = None
+        if not config.decoder_stride1:
+            self.p0_from_p2 = nn.Sequential(
+                nn.Linear(d2, config.p1_channels, bias=False),
+                nn.BatchNorm1d(config.p1_channels, momentum=mom),
+                nn.ReLU(inplace=True),
+            )
+
+    def voxelize(self, points: PointBatch) -> tuple[Voxels, SparseTensor, Tensor]:
+        """Voxel assignment, stride-1 voxel features and point embeddings float32[M, C]."""
+        voxels = voxelize(points, self.config.grid)
+        idx = voxels.point_index
+        feats = point_features(points.xyz[idx], points.intensity[idx])
+        x0, embed = self.voxel_encoder(feats, voxels)
+        return voxels, x0, embed
+
+    def point_voxel_features(self, unet: UNetFeatures, voxels: Voxels) -> Tensor:
+        """Voxel part of P0: float32[M, p1_channels] for each point inside the grid."""
+        if unet.p1 is not None:
+            # p1 lives on the stride-1 voxel sites, in voxel order.
+            return unet.p1.features.index_select(0, voxels.point_voxel)
+        assert self.p0_from_p2 is not None
+        c = voxels.coords.index_select(0, voxels.point_voxel)
+        q = torch.cat([c[:, :1], torch.div(c[:, 1:], 2, rounding_mode="floor")], dim=1)
+        rows = lookup_sites(unet.p2.coords, q, unet.p2.spatial_shape)
+        # A stride-2 conv (kernel 2 or 3) always activates the site floor(voxel / 2).
+        if bool((rows < 0).any()):
+            raise RuntimeError("a point's stride-2 voxel is not active: sparse conv bug")
+        out: Tensor = self.p0_from_p2(unet.p2.features.index_select(0, rows))
+        return out
+
+    def compress(self, unet: UNetFeatures) -> tuple[Sparse2D, Sparse2D]:
+        """Height compression of the stride-2 and stride-4 decoder outputs into BEV maps."""
+        grid = self.config.grid
+        p2 = self.p2_compression(unet.p2)
+        p4 = self.p4_compression(unet.p4)
+        return (
+            Sparse2D(p2, bev_grid(grid, 2, p2.spatial_shape), 2),
+            Sparse2D(p4, bev_grid(grid, 4, p4.spatial_shape), 4),
+        )
+
+    def forward(self, points: PointBatch) -> BackboneOutput:
+        voxels, x0, embed = self.voxelize(points)
+        unet = self.unet.decode(self.unet.encode(x0))
+        p0 = torch.cat([self.point_voxel_features(unet, voxels), embed], dim=1)
+        p2, p4 = self.compress(unet)
+        idx = voxels.point_index
+        return BackboneOutput(
+            p0_points=p0,
+            point_index=idx,
+            point_batch=points.batch_index[idx],
+            point_xyz=points.xyz[idx],
+            p2=p2,
+            p4=p4,
+            p2_voxels=unet.p2,
+            p4_voxels=unet.p4,
+            voxels=voxels,
+        )
