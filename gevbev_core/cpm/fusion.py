@@ -9,7 +9,13 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from gevbev_core.cpm.select import CpmRequestData, CpmResponseData, EvidenceSource, LayerEvidence
+from gevbev_core.cpm.select import (
+    CpmRequestData,
+    CpmResponseData,
+    EvidenceSource,
+    LayerEvidence,
+    draw_observed,
+)
 from gevbev_core.data.types import F32, GridSpec
 
 __all__ = [
@@ -55,9 +61,7 @@ class GridEvidence:
     @staticmethod
     def from_source(source: EvidenceSource, grid: GridSpec) -> GridEvidence:
         """Draw a field at every cell centre of `grid` (same frame as the field)."""
-        xy = grid.cell_centers().astype(np.float32)
-        obs = np.asarray(source.observed(xy), bool)
-        ev = np.asarray(source.draw(xy), np.float32).reshape(-1, 2)
+        ev, obs = draw_observed(source, grid.cell_centers().astype(np.float32))
         return GridEvidence(np.where(obs[:, None], ev, np.float32(0)), obs)
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from enum import IntEnum
 from typing import Protocol
@@ -18,8 +19,10 @@ __all__ = [
     "LayerEvidence",
     "Strategy",
     "answer_layer",
+    "draw_observed",
     "make_request",
     "make_response",
+    "planar",
     "road_cells_in_frame",
 ]
 
@@ -63,6 +66,24 @@ def _is_rigid(t: F64) -> bool:
     )
 
 
+def planar(t: F64) -> tuple[F64, F64]:
+    """(rotation float64[2, 2], translation float64[2]) of a 4x4 pose seen in BEV: its yaw and
+    xy shift only, as gevbev_core.evidential.draw_in_frame and BEV boxes use it."""
+    yaw = math.atan2(t[1, 0], t[0, 0])
+    c, s = math.cos(yaw), math.sin(yaw)
+    return np.array([[c, -s], [s, c]]), np.asarray(t[:2, 3], np.float64)
+
+
+def draw_observed(source: EvidenceSource, query_xy: F32) -> tuple[F32, BoolA]:
+    """Evidence float32[M, 2] and observed bool[M]; one sweep when the source offers it."""
+    both = getattr(source, "draw_observed", None)
+    if both is not None:
+        ev, obs = both(query_xy)
+    else:
+        ev, obs = source.draw(query_xy), source.observed(query_xy)
+    return np.asarray(ev, np.float32).reshape(-1, 2), np.asarray(obs, bool)
+
+
 def make_request(u_ego: F32, cared: BoolA | None, u_threshold: float) -> BoolA:
     """Request mask bool[H*W] of one layer: u_ego >= u_threshold within the cared area.
 
@@ -84,14 +105,14 @@ def make_request(u_ego: F32, cared: BoolA | None, u_threshold: float) -> BoolA:
 def road_cells_in_frame(hd_map: BevRaster, grid: GridSpec, t_map_from_ego: F64) -> BoolA:
     """bool[H*W]: cells of the ego `grid` whose centre falls on a road cell of `hd_map`.
 
-    hd_map is a raster in the world frame "map"; each ego cell centre (z = 0 in the ego frame)
-    is moved into "map" with t_map_from_ego (float64[4, 4]) and looked up there (nearest cell).
+    hd_map is a raster in the world frame "map"; each ego cell centre is moved into "map" with
+    t_map_from_ego (float64[4, 4], see planar) and looked up in the map cell it falls in.
     Centres outside the map raster are not road.
     """
     _check(hd_map.frame_id == "map", f"road_cells_in_frame: hd_map is in {hd_map.frame_id!r}")
     _check(_is_rigid(t_map_from_ego), "road_cells_in_frame: t_map_from_ego must be rigid 4x4")
-    xy = grid.cell_centers()
-    xy_map = xy @ t_map_from_ego[:2, :2].T + t_map_from_ego[:2, 3]
+    rot, shift = planar(t_map_from_ego)
+    xy_map = grid.cell_centers() @ rot.T + shift
     idx, inside = hd_map.grid.cell_of(xy_map)
     road = np.zeros(grid.num_cells, bool)
     road[inside] = hd_map.mask.ravel()[idx[inside]]
@@ -183,8 +204,8 @@ def answer_layer(
 ) -> LayerEvidence:
     """The coop's answer for one layer: requested cells where it has evidence.
 
-    The requested cells' centres (z = 0 in the ego frame) are moved into the coop's frame with
-    t_coop_from_ego (float64[4, 4]) and its field is drawn exactly there (no resampling).
+    The requested cells' centres are moved into the coop's frame with t_coop_from_ego
+    (float64[4, 4], see planar) and its field is drawn exactly there (no resampling).
     A cell is answered when the coop observes it and u = 2 / (2 + e_fg + e_bg) < u_coop,
     tested as e_fg + e_bg > 2 / u_coop - 2 (for u_coop = 1: any evidence > 0 at all).
     """
@@ -193,12 +214,10 @@ def answer_layer(
     req = np.flatnonzero(request_mask)
     if req.size == 0:
         return LayerEvidence()
-    xy = grid.cell_centers()[req]
-    q = (xy @ t_coop_from_ego[:2, :2].T + t_coop_from_ego[:2, 3]).astype(np.float32)
-    ev = np.asarray(source.draw(q), np.float32).reshape(req.size, 2)
-    keep = np.asarray(source.observed(q), bool) & (
-        ev.astype(np.float64).sum(axis=1) > 2.0 / u_coop - 2.0
-    )
+    rot, shift = planar(t_coop_from_ego)
+    q = (grid.cell_centers()[req] @ rot.T + shift).astype(np.float32)
+    ev, obs = draw_observed(source, q)
+    keep = obs & (ev.astype(np.float64).sum(axis=1) > 2.0 / u_coop - 2.0)
     return LayerEvidence(req[keep].astype(np.uint32), np.ascontiguousarray(ev[keep]))
 
 

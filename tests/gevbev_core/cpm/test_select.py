@@ -14,6 +14,7 @@ from gevbev_core.cpm.select import (
     answer_layer,
     make_request,
     make_response,
+    planar,
     road_cells_in_frame,
 )
 from gevbev_core.data.types import BevRaster, GridSpec
@@ -209,3 +210,32 @@ def test_containers_validate() -> None:
         request(np.ones(16, bool), t_map_from_ego=np.diag([2.0, 1.0, 1.0, 1.0]))
     with pytest.raises(ValueError, match="layer"):
         request(np.ones(16, bool)).mask("lane")
+
+
+def test_planar_takes_yaw_and_xy_only() -> None:
+    a, b = math.radians(3.0), math.radians(-2.0)  # roll, pitch of a tilted sensor
+    roll = np.array([[1, 0, 0], [0, math.cos(a), -math.sin(a)], [0, math.sin(a), math.cos(a)]])
+    pitch = np.array([[math.cos(b), 0, math.sin(b)], [0, 1, 0], [-math.sin(b), 0, math.cos(b)]])
+    t = rigid(40.0, 2.0, -3.0)
+    t[:3, :3] = t[:3, :3] @ pitch @ roll
+    t[2, 3] = 1.7
+    rot, shift = planar(t)
+    np.testing.assert_allclose(rot, rigid(40.0, 0, 0)[:2, :2], atol=1e-12)
+    np.testing.assert_allclose(shift, [2.0, -3.0])
+
+
+def test_response_with_the_real_evidence_field() -> None:
+    evidential = pytest.importorskip("gevbev_core.evidential.field")
+    rng = np.random.default_rng(5)
+    grid = GridSpec(0.4, 30, 25, -6.0, -5.0)
+    centers = rng.uniform(-4, 6, (60, 2)).astype(np.float32)
+    ev = rng.uniform(0, 5, (60, 2)).astype(np.float32)
+    real = evidential.EvidenceField(centers, ev, np.full((60, 4), 0.6, np.float32), "cav_1/lidar")
+    ref = GaussianField(centers.astype(np.float64), ev.astype(np.float64), sigma=0.6, nu=2.0)
+    req = request(rng.random(grid.num_cells) < 0.6, None, rigid(-20.0, 3.0, 1.0), grid)
+    t_map_from_coop = rigid(17.0, 4.0, -1.0)
+    got = make_response(req, real, real, t_map_from_coop, sender_id="c", stamp_ns=0)
+    want = make_response(req, ref, ref, t_map_from_coop, sender_id="c", stamp_ns=0)
+    assert len(want.road) > 50
+    np.testing.assert_array_equal(got.road.cells, want.road.cells)
+    np.testing.assert_allclose(got.road.evidence, want.road.evidence, rtol=1e-4, atol=1e-6)
