@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 from collections.abc import Callable, Sequence
+from pathlib import Path
 
 Handler = Callable[[argparse.Namespace], int]
 
@@ -52,7 +53,93 @@ def _ament_packages() -> set[str]:
     return set(get_packages_with_prefixes())
 
 
-SUBCOMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [_add_run]
+def _cmd_synth(args: argparse.Namespace) -> int:
+    from gevbev_core.data.synth import generate
+
+    paths = generate(
+        args.out,
+        scenarios=args.scenarios,
+        frames=args.frames,
+        cavs=args.cavs,
+        seed=args.seed,
+        beams=args.beams,
+        split=args.split,
+        points_format=args.points,
+        progress=not args.quiet,
+    )
+    print(f"gevbev synth: wrote {len(paths)} scenario(s) under {args.out / args.split}")
+    return 0
+
+
+def _add_synth(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "synth",
+        help="generate synthetic scenes in the OPV2V on-disk format",
+        description="Procedural towns, traffic and ray-cast LiDAR written as OPV2V scenarios "
+        "(<out>/<split>/<scenario>/<cav>/<ts>.pcd|.bin|.yaml|_bev.png, hd_map.png).",
+    )
+    p.add_argument("--out", type=Path, required=True, help="dataset root folder")
+    p.add_argument("--scenarios", type=int, default=1)
+    p.add_argument("--frames", type=int, default=20, help="frames per scenario (10 Hz)")
+    p.add_argument("--cavs", type=int, default=3, choices=range(2, 6), metavar="2..5")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--beams", type=int, default=64, choices=(32, 64))
+    p.add_argument("--split", default="train", choices=("train", "validate", "test"))
+    p.add_argument("--points", default="pcd", choices=("pcd", "bin"), help="point file format")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(handler=_cmd_synth)
+
+
+def _cmd_convert(args: argparse.Namespace) -> int:
+    from gevbev_core.errors import DataFormatError
+    from gevbev_ros.convert import convert
+
+    try:
+        report = convert(
+            args.scenario,
+            args.out,
+            fmt=args.format,
+            skip_bad=args.skip_bad,
+            compress=not args.no_compress,
+            max_frames=args.max_frames,
+            progress=not args.quiet,
+        )
+    except (DataFormatError, FileExistsError) as exc:
+        print(f"gevbev convert: {exc}", file=sys.stderr)
+        return 1
+    rate = report.frames / report.seconds if report.seconds else float("inf")
+    print(
+        f"gevbev convert: {report.frames} frames, {report.messages} messages, "
+        f"{report.bytes / 1e6:.1f} MB of CDR -> {report.bag} in {report.seconds:.1f} s "
+        f"({rate:.1f} frames/s)"
+    )
+    for index, reason in report.skipped:
+        print(f"  skipped frame {index:06d}: {reason}")
+    return 0
+
+
+def _add_convert(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "convert",
+        help="convert an OPV2V / V2V4Real scenario folder to a rosbag2 MCAP bag",
+        description="Writes a rosbag2 directory (metadata.yaml + .mcap with embedded schemas, "
+        "zstd chunks). Nothing is left at --out if it fails.",
+    )
+    p.add_argument("scenario", type=Path, help="scenario folder (<split>/<scenario>)")
+    p.add_argument("--out", type=Path, required=True, help="bag directory to create")
+    p.add_argument("--format", default="opv2v", choices=("opv2v", "v2v4real"))
+    p.add_argument("--skip-bad", action="store_true", help="skip unreadable frames, report them")
+    p.add_argument("--max-frames", type=int, default=None, help="convert only the first N")
+    p.add_argument("--no-compress", action="store_true", help="no zstd chunk compression")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(handler=_cmd_convert)
+
+
+SUBCOMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [
+    _add_run,
+    _add_synth,
+    _add_convert,
+]
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -48,7 +48,7 @@ def occupancy_grid_to_raster(msg: Any, threshold: int = 50) -> BevRaster:
     if abs(q.x) + abs(q.y) + abs(q.z) > 1e-9:
         raise ValueError("OccupancyGrid with a rotated origin is not supported")
     grid = GridSpec(
-        float(info.resolution),
+        round(float(info.resolution), 6),  # float32 on the wire: 0.2 arrives as 0.20000000298
         int(info.width),
         int(info.height),
         float(info.origin.position.x),

@@ -43,7 +43,9 @@ def parse_args(argv: Sequence[str]) -> argparse.Namespace:
         metavar="S",
         help="before playing, wait up to S seconds until every topic has a subscriber",
     )
-    p.add_argument("--wait-topics", nargs="+", default=None, help="topics --wait-subscribers checks")
+    p.add_argument(
+        "--wait-topics", nargs="+", default=None, help="topics --wait-subscribers checks"
+    )
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     args = p.parse_args(argv)
     if args.rate <= 0:
@@ -137,7 +139,9 @@ class BagPlayer:
         last_report = wall_start
         published = 0
         for conn, stamp, raw in self.reader.messages(connections=self.connections, start=start):
-            self._sleep_until(wall_start + (stamp - start) / 1e9 / self.args.rate, start, wall_start)
+            self._sleep_until(
+                wall_start + (stamp - start) / 1e9 / self.args.rate, start, wall_start
+            )
             self._publish_clock(stamp)
             self.publishers[conn.topic].publish(pad_cdr(raw))
             self.counts[conn.topic] += 1

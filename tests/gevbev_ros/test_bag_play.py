@@ -38,8 +38,7 @@ def _write_bag(path: Path, frames: int = 8, points: int = 60_000) -> None:
                 height=1,
                 width=points,
                 fields=[
-                    field(name=n, offset=4 * k, datatype=7, count=1)
-                    for k, n in enumerate("xyz") 
+                    field(name=n, offset=4 * k, datatype=7, count=1) for k, n in enumerate("xyz")
                 ]
                 + [field(name="intensity", offset=12, datatype=7, count=1)],
                 is_bigendian=False,

@@ -1,0 +1,234 @@
+"""OPV2V / V2V4Real scenario folder -> rosbag2 directory (MCAP, schemas embedded, zstd chunks).
+
+Topic table (README "Bag topics"):
+  /cav_<id>/lidar/points  sensor_msgs/PointCloud2   x, y, z, intensity float32, cav_<id>/lidar
+  /cav_<id>/pose          geometry_msgs/PoseStamped  LiDAR pose in "map"
+  /cav_<id>/gt/objects    gevbev_msgs/BoxArray       vehicles this CAV's LiDAR hits, "map"
+  /tf                     tf2_msgs/TFMessage         map -> cav_<id>/lidar, cav_<id>/base_link
+  /gt/objects             gevbev_msgs/BoxArray       all vehicles seen by any CAV, "map"
+  /gt/objects/markers     visualization_msgs/MarkerArray  the same as RViz cubes
+  /gt/road                nav_msgs/OccupancyGrid     HD-map road raster of the town, "map" (once)
+  /clock                  rosgraph_msgs/Clock        the frame stamps
+Every message is serialized once by rclpy and stored padded to 4 bytes, exactly the bytes that
+cross DDS (gevbev_ros.bridge.wire). Stamps: 10 Hz from the frame ids, starting at the scenario
+folder's date (OPV2V names like 2021_08_18_19_48_05) or at 2021-01-01 otherwise.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import shutil
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+
+from gevbev_core.data.opv2v import Opv2vScenario
+from gevbev_core.data.types import Boxes3D, ScenarioFrame
+from gevbev_core.data.v2v4real import V2v4RealScenario
+from gevbev_core.errors import DataFormatError
+
+Format = Literal["opv2v", "v2v4real"]
+DEFAULT_EPOCH_NS = int(datetime(2021, 1, 1, tzinfo=UTC).timestamp()) * 1_000_000_000
+
+
+@dataclass
+class ConvertReport:
+    """What a conversion wrote and skipped."""
+
+    bag: Path
+    frames: int = 0
+    messages: int = 0
+    bytes: int = 0
+    skipped: list[tuple[int, str]] = field(default_factory=list)
+    seconds: float = 0.0
+    points: dict[str, int] = field(default_factory=dict)
+
+
+def open_scenario(path: Path, fmt: Format) -> Opv2vScenario:
+    if fmt == "opv2v":
+        return Opv2vScenario(path)
+    if fmt == "v2v4real":
+        return V2v4RealScenario(path)
+    raise ValueError(f"unknown format {fmt!r}: use opv2v or v2v4real")
+
+
+def scenario_epoch_ns(name: str) -> int:
+    """Start time of a scenario from its OPV2V-style folder name, else 2021-01-01 UTC."""
+    try:
+        start = datetime.strptime(name[:19], "%Y_%m_%d_%H_%M_%S").replace(tzinfo=UTC)
+    except ValueError:
+        return DEFAULT_EPOCH_NS
+    return int(start.timestamp()) * 1_000_000_000
+
+
+def cav_topic(cav_id: str, leaf: str) -> str:
+    return f"/cav_{cav_id}/{leaf}"
+
+
+def _union_objects(frame: ScenarioFrame) -> Boxes3D:
+    """Vehicles seen by any CAV, each once (by id; the first CAV's box wins)."""
+    seen: set[int] = set()
+    keep_rows, keep_ids, keep_labels = [], [], []
+    for cav in frame.cavs:
+        for row, vid, label in zip(
+            cav.objects.data, cav.objects.ids, cav.objects.labels, strict=True
+        ):
+            if int(vid) in seen:
+                continue
+            seen.add(int(vid))
+            keep_rows.append(row)
+            keep_ids.append(vid)
+            keep_labels.append(label)
+    if not keep_rows:
+        return Boxes3D.empty("map")
+    return Boxes3D(
+        np.array(keep_rows), "map", np.array(keep_ids, np.int64), np.array(keep_labels, np.uint8)
+    )
+
+
+class _BagSink:
+    """rosbags Writer with one connection per topic, fed with rclpy messages."""
+
+    def __init__(self, path: Path, compress: bool) -> None:
+        from rosbags.rosbag2 import Writer
+        from rosbags.rosbag2.enums import CompressionFormat, CompressionMode, StoragePlugin
+
+        from gevbev_ros.bridge.typestore import typestore
+
+        self.store = typestore()
+        self.writer = Writer(path, version=9, storage_plugin=StoragePlugin.MCAP)
+        if compress:
+            self.writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
+        self.writer.open()
+        self.connections: dict[str, Any] = {}
+        self.messages = 0
+        self.bytes = 0
+
+    def write(self, topic: str, msg: Any, stamp_ns: int) -> None:
+        from gevbev_ros.bridge.wire import wire_bytes
+
+        conn = self.connections.get(topic)
+        if conn is None:
+            msgtype = type(msg).__module__.split(".")[0] + "/msg/" + type(msg).__name__
+            conn = self.writer.add_connection(topic, msgtype, typestore=self.store)
+            self.connections[topic] = conn
+        data = wire_bytes(msg)
+        self.writer.write(conn, stamp_ns, data)
+        self.messages += 1
+        self.bytes += len(data)
+
+    def close(self) -> None:
+        self.writer.close()
+
+    def abort(self) -> None:
+        """Close the files without finishing the bag (the caller deletes the directory)."""
+        with contextlib.suppress(Exception):  # already failing; the directory goes anyway
+            self.writer.abort()
+
+
+def _frame_messages(frame: ScenarioFrame, stamp_ns: int) -> Iterator[tuple[str, Any]]:
+    from geometry_msgs.msg import PoseStamped
+    from tf2_msgs.msg import TFMessage
+
+    from gevbev_ros.bridge.boxes import box_markers, to_box_array
+    from gevbev_ros.bridge.geometry import header, pose_from_matrix, transform_stamped
+    from gevbev_ros.bridge.pointcloud import to_pointcloud2
+
+    transforms = []
+    for cav in frame.cavs:
+        lidar_frame = cav.points.frame_id
+        yield cav_topic(cav.cav_id, "lidar/points"), to_pointcloud2(cav.points, stamp_ns)
+        yield (
+            cav_topic(cav.cav_id, "pose"),
+            PoseStamped(header=header(stamp_ns, "map"), pose=pose_from_matrix(cav.lidar_pose)),
+        )
+        yield cav_topic(cav.cav_id, "gt/objects"), to_box_array(cav.objects, stamp_ns)
+        transforms.append(transform_stamped(cav.lidar_pose, stamp_ns, "map", lidar_frame))
+        transforms.append(
+            transform_stamped(cav.true_ego_pose, stamp_ns, "map", f"cav_{cav.cav_id}/base_link")
+        )
+    yield "/tf", TFMessage(transforms=transforms)
+    objects = _union_objects(frame)
+    yield "/gt/objects", to_box_array(objects, stamp_ns)
+    yield "/gt/objects/markers", box_markers(objects, stamp_ns, "gt", (0.1, 0.9, 0.2, 0.5))
+
+
+def convert(
+    scenario_dir: Path,
+    out: Path,
+    *,
+    fmt: Format = "opv2v",
+    skip_bad: bool = False,
+    compress: bool = True,
+    max_frames: int | None = None,
+    progress: bool = True,
+) -> ConvertReport:
+    """Write the bag directory `out` from a scenario folder; nothing is left at `out` on failure.
+
+    The bag is written under a temporary sibling name and renamed when complete. A frame that
+    cannot be read raises DataFormatError (naming the file) unless skip_bad, which skips it and
+    records it in the report.
+    """
+    from rosgraph_msgs.msg import Clock
+
+    from gevbev_ros.bridge.geometry import time_from_ns
+    from gevbev_ros.bridge.grid import raster_to_occupancy_grid
+
+    scenario_dir, out = Path(scenario_dir), Path(out)
+    if out.exists():
+        raise FileExistsError(f"{out}: already exists; remove it or choose another --out")
+    scenario = open_scenario(scenario_dir, fmt)
+    epoch = scenario_epoch_ns(scenario.name)
+    indices = list(scenario.frame_indices)[: max_frames if max_frames else None]
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.parent / f".{out.name}.partial-{os.getpid()}"
+    shutil.rmtree(tmp, ignore_errors=True)
+    report = ConvertReport(bag=out)
+    started = time.monotonic()
+    sink = _BagSink(tmp, compress)
+    try:
+        hd_map = scenario.hd_map()
+        bar = _progress(indices, f"convert {scenario.name}", progress)
+        for index in bar:
+            try:
+                frame = scenario.read_frame(index)
+            except DataFormatError as exc:
+                if not skip_bad:
+                    raise
+                report.skipped.append((index, str(exc)))
+                continue
+            stamp = epoch + scenario.stamp_ns(index)
+            sink.write("/clock", Clock(clock=time_from_ns(stamp)), stamp)
+            if hd_map is not None and report.frames == 0:
+                sink.write("/gt/road", raster_to_occupancy_grid(hd_map, stamp), stamp)
+            for topic, msg in _frame_messages(frame, stamp):
+                sink.write(topic, msg, stamp)
+            for cav in frame.cavs:
+                report.points[cav.cav_id] = report.points.get(cav.cav_id, 0) + len(cav.points)
+            report.frames += 1
+        sink.close()
+    except BaseException:
+        sink.abort()
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    if report.frames == 0:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise DataFormatError(f"{scenario_dir}: no readable frame to convert")
+    tmp.rename(out)
+    report.messages, report.bytes = sink.messages, sink.bytes
+    report.seconds = time.monotonic() - started
+    return report
+
+
+def _progress(items: list[int], desc: str, enabled: bool) -> Any:
+    if not enabled:
+        return items
+    from tqdm import tqdm
+
+    return tqdm(items, desc=desc, unit="frame")
