@@ -34,7 +34,7 @@ def write_scenario(
             boxes = Boxes3D(
                 np.column_stack(
                     [
-                        rng.uniform(-30, 30, (4, 2)) + [100, -50],
+                        rng.uniform(-30, 30, (4, 2)) + np.array([100.0, -50.0]),
                         np.full(4, 0.8),
                         np.full(4, 4.5),
                         np.full(4, 1.9),

@@ -111,7 +111,7 @@ def test_corrupt_frame_names_the_file_and_leaves_no_bag(scenario: Path, tmp_path
     pcd = broken / "650" / "000070.pcd"
     pcd.write_text(pcd.read_text()[:5000])  # truncated
     out = tmp_path / "bags" / "broken"
-    with pytest.raises(DataFormatError, match="000070.pcd"):
+    with pytest.raises(DataFormatError, match=r"000070\.pcd"):
         convert(broken, out, progress=False)
     assert not out.exists()
     assert not list((tmp_path / "bags").iterdir())  # no half-written temp bag either
@@ -124,9 +124,9 @@ def test_corrupt_frame_names_the_file_and_leaves_no_bag(scenario: Path, tmp_path
 def test_cli_convert_reports_and_refuses_to_overwrite(scenario: Path, tmp_path: Path) -> None:
     cmd = [sys.executable, "-m", "gevbev_ros.cli", "convert", str(scenario), "--quiet"]
     out = tmp_path / "bag"
-    done = subprocess.run([*cmd, "--out", str(out)], capture_output=True, text=True)
+    done = subprocess.run([*cmd, "--out", str(out)], capture_output=True, text=True, check=False)
     assert done.returncode == 0, done.stderr
     assert f"{FRAMES} frames" in done.stdout and "frames/s" in done.stdout
-    again = subprocess.run([*cmd, "--out", str(out)], capture_output=True, text=True)
+    again = subprocess.run([*cmd, "--out", str(out)], capture_output=True, text=True, check=False)
     assert again.returncode == 1
     assert "already exists" in again.stderr
