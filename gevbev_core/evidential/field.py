@@ -1,0 +1,200 @@
+"""Evidence fields: Dirichlet evidence drawn at any BEV point from Gaussian-weighted centres."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from gevbev_core.data.types import GridSpec
+from gevbev_core.evidential.neighbours import pair_blocks
+
+__all__ = ["EvidenceField", "draw_in_frame"]
+
+F32 = NDArray[np.float32]
+F64 = NDArray[np.float64]
+
+#: Default range nu (m) within which a centre contributes evidence and makes a point observed.
+NU_DEFAULT = 2.0
+#: Default cell size (m) of the Gaussian-free variants (the distribution head's 0.4 m cells).
+CELL_DEFAULT = 0.4
+#: Distances within this fraction of nu below nu count as "not within nu": grids whose spacing
+#: divides nu (0.4 m cells, nu = 2 m) then decide their exact-nu pairs the same way whatever the
+#: float rounding of the coordinates.
+BOUNDARY_TOL = 1e-6
+
+
+def _as_f32(x: NDArray[np.floating], cols: int, what: str) -> F32:
+    arr = np.ascontiguousarray(x, np.float32)
+    if arr.ndim != 2 or arr.shape[1] != cols:
+        raise ValueError(f"EvidenceField.{what} must be [N, {cols}], got {arr.shape}")
+    return arr
+
+
+@dataclass(frozen=True)
+class EvidenceField:
+    """Sparse evidential BEV map of one CAV layer (road or objects) in `frame_id`.
+
+    centers: float32[N, 2] (m); evidence: float32[N, 2] = (o_fg, o_bg) >= 0; sigmas:
+    float32[N, 4] = (sx_fg, sy_fg, sx_bg, sy_bg) > 0 (m, sigma_0 already added) or None.
+
+    With sigmas, the evidence at x is e_k(x) = sum over centres c with |x - c| < nu of
+    o_k(c) * exp(-0.5 * ((dx / sx_k(c))^2 + (dy / sy_k(c))^2)) (method.md section 4; no
+    normalising constant). Without sigmas (EviBEV / BEV ablations) evidence lives only on
+    cells: the plane is cut into cells of `cell_size` anchored at the frame origin (cell
+    (i, j) = [i*s, (i+1)*s) x [j*s, (j+1)*s)), a query gets the sum of the evidences of the
+    centres in its own cell, and 0 elsewhere. In both cases a point is observed when a centre
+    lies strictly within nu (metric distance, paper section Evaluation); an observed point may
+    carry zero evidence (u = 1).
+    """
+
+    centers: F32
+    evidence: F32
+    sigmas: F32 | None
+    frame_id: str
+    nu: float = NU_DEFAULT
+    cell_size: float = CELL_DEFAULT
+
+    def __post_init__(self) -> None:
+        c = _as_f32(self.centers, 2, "centers")
+        e = _as_f32(self.evidence, 2, "evidence")
+        if e.shape[0] != c.shape[0]:
+            raise ValueError(f"EvidenceField.evidence has {e.shape[0]} rows, centers {len(c)}")
+        if not (np.isfinite(e).all() and (e >= 0).all()):
+            raise ValueError("EvidenceField.evidence must be finite and >= 0 (apply relu)")
+        object.__setattr__(self, "centers", c)
+        object.__setattr__(self, "evidence", e)
+        if self.sigmas is not None:
+            s = _as_f32(self.sigmas, 4, "sigmas")
+            if s.shape[0] != c.shape[0] or not (np.isfinite(s).all() and (s > 0).all()):
+                raise ValueError(
+                    "EvidenceField.sigmas must be [N, 4], finite and > 0 (add sigma_0)"
+                )
+            object.__setattr__(self, "sigmas", s)
+        if not (self.nu > 0 and self.cell_size > 0):
+            raise ValueError(
+                f"EvidenceField nu and cell_size must be > 0: {self.nu}, {self.cell_size}"
+            )
+
+    def __len__(self) -> int:
+        return int(self.centers.shape[0])
+
+    @staticmethod
+    def empty(frame_id: str, *, gaussian: bool = True, nu: float = NU_DEFAULT) -> EvidenceField:
+        z2 = np.zeros((0, 2), np.float32)
+        sig = np.zeros((0, 4), np.float32) if gaussian else None
+        return EvidenceField(z2, z2.copy(), sig, frame_id, nu)
+
+    def draw(self, query_xy: NDArray[np.floating]) -> F32:
+        """Float32[M, 2] evidence (e_fg, e_bg) at query points float[M, 2] of this frame."""
+        return self._evaluate(query_xy, want_evidence=True)[0]
+
+    def observed(self, query_xy: NDArray[np.floating]) -> NDArray[np.bool_]:
+        """Bool[M]: a centre lies strictly within nu of the query point."""
+        return self._evaluate(query_xy, want_evidence=False)[1]
+
+    def draw_observed(self, query_xy: NDArray[np.floating]) -> tuple[F32, NDArray[np.bool_]]:
+        """Evidence float32[M, 2] and observed bool[M] in one neighbour sweep."""
+        return self._evaluate(query_xy, want_evidence=True)
+
+    def rasterize(self, grid: GridSpec) -> tuple[NDArray[np.uint32], F32]:
+        """Observed cells of `grid` (cell centre observed): row-major cell index uint32[M] in
+        increasing order and their evidence float32[M, 2] drawn at the cell centres."""
+        ev, obs = self.draw_observed(grid.cell_centers())
+        idx = np.flatnonzero(obs)
+        return idx.astype(np.uint32), ev[idx]
+
+    def _evaluate(
+        self, query_xy: NDArray[np.floating], *, want_evidence: bool
+    ) -> tuple[F32, NDArray[np.bool_]]:
+        q = np.asarray(query_xy, np.float64).reshape(-1, 2)
+        m = len(q)
+        # One spare slot: blocks point missing pairs at index m and may write garbage there.
+        ev = np.zeros((m + 1, 2), np.float32)
+        obs = np.zeros(m + 1, np.bool_)
+        if m == 0 or len(self) == 0:
+            return ev[:m], obs[:m]
+        gauss = want_evidence and self.sigmas is not None
+        cols: list[F32] = []
+        if gauss:
+            assert self.sigmas is not None
+            # Per class k: half inverse variances along x and y and the evidence, with a
+            # dummy centre at index N (no evidence) for the blocks' missing pairs.
+            inv = np.ones((len(self) + 1, 4), np.float32)
+            inv[:-1] = 0.5 / self.sigmas.astype(np.float64) ** 2
+            o = np.zeros((len(self) + 1, 2), np.float32)
+            o[:-1] = self.evidence
+            cols = [np.ascontiguousarray(x) for x in (inv[:, 0], inv[:, 1], o[:, 0])]
+            cols += [np.ascontiguousarray(x) for x in (inv[:, 2], inv[:, 3], o[:, 1])]
+        acc = (np.zeros(m + 1, np.float32), np.zeros(m + 1, np.float32))
+        cached_ia: object = None
+        per_c: list[F32] = []
+        reach = self.nu * (1.0 - BOUNDARY_TOL)
+        for blk in pair_blocks(self.centers, q, reach):
+            if blk.b_unique:
+                obs[blk.ib] |= blk.hit
+            else:
+                np.logical_or.at(obs, blk.ib, blk.hit)
+            if not gauss:
+                continue
+            if blk.ia is not cached_ia:
+                # Row-side blocks of one sweep layer share their ia array: gather once.
+                cached_ia = blk.ia
+                per_c = [col[blk.ia] for col in cols]
+            dx2, dy2 = blk.dx * blk.dx, blk.dy * blk.dy
+            for k in (0, 1):
+                hx_c, hy_c, o_c = per_c[3 * k : 3 * k + 3]
+                w = hx_c * dx2
+                w += hy_c * dy2
+                np.negative(w, out=w)
+                np.exp(w, out=w)
+                w *= o_c
+                w *= blk.hit
+                if blk.b_unique:
+                    acc[k][blk.ib] += w
+                else:
+                    acc[k] += np.bincount(blk.ib, w, minlength=m + 1).astype(np.float32)
+        if gauss:
+            ev = np.stack(acc, axis=1)
+        if want_evidence and self.sigmas is None:
+            ev[:m] = self._cell_evidence(q)
+        return ev[:m], obs[:m]
+
+    def _cell_evidence(self, q: F64) -> F32:
+        """Sum of the evidences of the centres in each query's cell (Gaussian-free variants)."""
+        s = self.cell_size
+        kc = np.floor(self.centers.astype(np.float64) / s).astype(np.int64)
+        kq = np.floor(q / s).astype(np.int64)
+        keys, inv = np.unique(kc, axis=0, return_inverse=True)
+        sums = np.zeros((len(keys), 2), np.float64)
+        np.add.at(sums, inv.ravel(), self.evidence.astype(np.float64))
+        # Lexicographic search on (kx, ky) via a structured view of the sorted unique keys.
+        kt = np.dtype([("x", np.int64), ("y", np.int64)])
+        sk = np.ascontiguousarray(keys).view(kt).ravel()
+        qk = np.ascontiguousarray(kq).view(kt).ravel()
+        pos = np.clip(np.searchsorted(sk, qk), 0, len(sk) - 1)
+        found = sk[pos] == qk
+        out = np.where(found[:, None], sums[pos], 0.0)
+        return out.astype(np.float32)
+
+
+def draw_in_frame(
+    field: EvidenceField, query_xy: NDArray[np.floating], t_field_from_query: F64
+) -> tuple[F32, NDArray[np.bool_]]:
+    """Evidence float32[M, 2] and observed bool[M] of `field` at points query_xy float[M, 2]
+    given in another frame; t_field_from_query: float64[4, 4] rigid transform.
+
+    The queries are moved into the field's frame (yaw and xy translation only, as for BEV
+    boxes) and the field is evaluated there, which is exact. A `transformed` field is
+    deliberately not offered: an axis-aligned Gaussian rotated by an angle other than a
+    multiple of 90 deg has a full covariance that the field cannot represent.
+    """
+    t = np.asarray(t_field_from_query, np.float64)
+    if t.shape != (4, 4):
+        raise ValueError(f"draw_in_frame: t_field_from_query must be 4x4, got {t.shape}")
+    yaw = np.arctan2(t[1, 0], t[0, 0])
+    c, s = np.cos(yaw), np.sin(yaw)
+    q = np.asarray(query_xy, np.float64).reshape(-1, 2)
+    moved = q @ np.array([[c, s], [-s, c]]) + t[:2, 3]
+    return field.draw_observed(moved)
