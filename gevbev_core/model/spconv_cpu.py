@@ -82,8 +82,9 @@ def conv_output_shape(
     """Output extent per axis of a regular sparse conv that never drops an input site.
 
     torch's floor-mode extent floor((n + 2p - d(k - 1) - 1) / s) + 1, grown where the last
-    input cell n - 1 would otherwise feed no output: 15 cells, kernel 2, stride 2 give 8 (torch:
-    7, losing cell 14); kernel 3, stride 2, padding 1 on 30 cells give 15, as torch.
+    input cell n - 1 would otherwise feed no output (for kernels at least as wide as the
+    stride): 15 cells, kernel 2, stride 2 give 8 (torch: 7, losing cell 14); kernel 3,
+    stride 2, padding 1 on 30 cells give 15, as torch.
     """
     out = []
     for n, k, s, p, d in zip(in_shape, kernel_size, stride, padding, dilation, strict=True):
@@ -245,7 +246,7 @@ def get_indice_pairs(
             (empty,) * kv,
             (empty,) * kv,
             coords,
-            coords.new_zeros((0, ndim + 1)),
+            coords if subm else coords.new_zeros((0, ndim + 1)),
             tuple(spatial_shape),
             out_shape,
             tuple(ksize),
@@ -318,6 +319,10 @@ def sparse_conv_features(
         # The centre offset is the identity map: one dense matmul, no gather.
         out = features @ w[kv // 2]
         skip = kv // 2
+    elif sum(int(t.numel()) for t in src_all) == 0:
+        # No pair at all (e.g. an empty batch): the output is zero, but keep it in the autograd
+        # graph (zero gradients) so that a loss over an empty batch can still run backward.
+        return features.new_zeros((num_out, c_in)) @ w[0] + features.sum() * 0.0
     else:
         out = features.new_zeros((num_out, c_out))
         skip = -1
