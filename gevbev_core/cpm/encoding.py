@@ -45,8 +45,9 @@ _FLAGS_KNOWN = 3 | _FLAG_16BIT | _FLAG_DELTA
 # The codes span e_max * 2**-20 .. e_max (six decades below the message's largest evidence).
 DYNAMIC_RANGE_LOG2 = 20
 _LEVELS = {8: 255, 16: 65535}
-# zlib level 4: within 2 % of level 9's size on smooth evidence at a third of level 6's time.
-ZLIB_LEVEL = 4
+# zlib level 1: 3 % larger than level 4 and 4 % larger than level 9 on GevBEV-like evidence
+# (benchmarks/bench_cpm.py), 12 % less frame time than level 4, 6x less than level 9.
+ZLIB_LEVEL = 1
 _LZMA_FILTERS = [{"id": lzma.FILTER_LZMA2, "preset": 6, "dict_size": 1 << 16}]
 
 
@@ -141,14 +142,15 @@ def decode_float32(data: bytes, *, num_grid_cells: int) -> tuple[U32, F32]:
 
 def _quantise(evidence: F32, bits: int) -> tuple[NDArray[np.uint16], float]:
     e_max = float(np.float32(evidence.max())) if evidence.size else 0.0
-    codes = np.zeros(evidence.shape, np.uint16)
-    if e_max > 0:
-        levels, step = _LEVELS[bits], _step(bits)
-        pos = evidence > 0
-        with np.errstate(divide="ignore"):
-            c = levels + np.rint(np.log(evidence[pos].astype(np.float64) / e_max) / step)
-        codes[pos] = np.clip(c, 0, levels).astype(np.uint16)
-    return codes, e_max
+    if e_max == 0:
+        return np.zeros(evidence.shape, np.uint16), e_max
+    levels, step = _LEVELS[bits], _step(bits)
+    with np.errstate(divide="ignore"):  # log(0) = -inf: clipped to code 0
+        c = np.log(evidence.astype(np.float64) / e_max)
+    c /= step
+    np.rint(c, out=c)
+    c += levels
+    return np.clip(c, 0, levels).astype(np.uint16), e_max
 
 
 def _dequantise(codes: NDArray[np.uint16], e_max: float, bits: int) -> F32:
@@ -223,7 +225,7 @@ def encode_compact(
     evidence: F32,
     *,
     bits: int = 8,
-    delta: bool = True,
+    delta: bool | None = True,
     compressor: Compressor = "zlib",
 ) -> bytes:
     """COMPACT format: the answered cells as one bit per REQUESTED cell, log-quantised evidence.
@@ -233,7 +235,8 @@ def encode_compact(
     request, strictly increasing; evidence: float32[K, 2], finite, >= 0.
     Layout: 17-byte header (magic "GV", version, format 1, flags, R, K, e_max float32), then
     compressor(bitmap ceil(R / 8) bytes | e_fg codes [K] | e_bg codes [K]), codes of `bits`
-    (8 or 16) bits, optionally delta-coded along the cells, the 16-bit codes byte-split.
+    (8 or 16) bits, delta-coded along the cells or not (delta None: whichever is smaller,
+    one more compression), the 16-bit codes byte-split (high bytes first).
     Quantisation, e_max = the layer's largest evidence (shared by both classes, so the
     order of e_fg and e_bg is never inverted: e1 <= e2 gives d(e1) <= d(e2)):
       |d(e) - e| <= COMPACT_REL_ERROR * e   for e >= e_max * 2**-20   (8 bits: 2.8 %;
@@ -257,11 +260,18 @@ def encode_compact(
         raise ValueError("encode_compact: cells must be a subset of the request mask")
     bitmap = answered[request_mask]
     codes, e_max = _quantise(evidence, bits)
-    raw = np.packbits(bitmap, bitorder="little").tobytes() + _layout(codes, bits, delta)
-    flags = _COMPRESSORS[compressor] | (_FLAG_16BIT if bits == 16 else 0)
-    flags |= _FLAG_DELTA if delta else 0
-    head = _CMP_HEAD.pack(MAGIC, VERSION, FORMAT_COMPACT, flags, bitmap.size, cells.size, e_max)
-    return head + _compress(raw, compressor)
+    packed = np.packbits(bitmap, bitorder="little").tobytes()
+    best = b""
+    for d in (False, True) if delta is None else (delta,):
+        flags = _COMPRESSORS[compressor] | (_FLAG_16BIT if bits == 16 else 0)
+        flags |= _FLAG_DELTA if d else 0
+        head = _CMP_HEAD.pack(
+            MAGIC, VERSION, FORMAT_COMPACT, flags, bitmap.size, cells.size, e_max
+        )
+        data = head + _compress(packed + _layout(codes, bits, d), compressor)
+        if not best or len(data) < len(best):
+            best = data
+    return best
 
 
 def decode_compact(data: bytes, request_mask: BoolA) -> tuple[U32, F32]:

@@ -83,9 +83,9 @@ def test_float32_last_cell_and_empty() -> None:
 
 @pytest.mark.parametrize("bits", [8, 16])
 @pytest.mark.parametrize("compressor", ["zlib", "lzma", "none"])
-@pytest.mark.parametrize("delta", [True, False])
-def test_compact_roundtrip(bits: int, compressor: str, delta: bool) -> None:
-    rng = np.random.default_rng(bits + len(compressor) + delta)
+@pytest.mark.parametrize("delta", [True, False, None])
+def test_compact_roundtrip(bits: int, compressor: str, delta: bool | None) -> None:
+    rng = np.random.default_rng(bits + len(compressor) + (delta is True))
     for _ in range(40):
         n = int(rng.integers(1, 2000))
         req, cells, ev = random_case(rng, n)
@@ -145,6 +145,8 @@ def test_compact_plausible_is_4x_smaller() -> None:
         assert cells.size > 2000
         size = len(encode_compact(req, cells, ev))
         assert paper_bytes(cells.size) >= 4 * size, (cells.size, size)
+        sizes = [len(encode_compact(req, cells, ev, delta=d)) for d in (True, False, None)]
+        assert sizes[2] == min(sizes[:2])
 
 
 def test_encoders_reject_bad_input() -> None:
