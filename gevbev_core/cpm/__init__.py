@@ -11,6 +11,7 @@ from gevbev_core.cpm.encoding import (
     encode_float32,
     encode_request_mask,
     paper_bytes,
+    validate_float32,
 )
 from gevbev_core.cpm.fusion import (
     FusionResult,
@@ -54,4 +55,5 @@ __all__ = [
     "response_bytes",
     "road_cells_in_frame",
     "share_all_request",
+    "validate_float32",
 ]

@@ -27,6 +27,7 @@ __all__ = [
     "encode_float32",
     "encode_request_mask",
     "paper_bytes",
+    "validate_float32",
 ]
 
 BoolA = NDArray[np.bool_]
@@ -92,14 +93,33 @@ def _check_cells_evidence(cells: U32, evidence: F32, where: str) -> None:
 
 
 def _check_decoded(cells: U32, evidence: F32, num_grid_cells: int, where: str) -> None:
-    if cells.size and int(cells[-1]) >= num_grid_cells:
-        raise _fail(where, f"cell index {int(cells.max())} outside the grid of {num_grid_cells}")
     if np.any(np.diff(cells.astype(np.int64)) <= 0):
         raise _fail(where, "cell indices do not strictly increase")
+    if cells.size and int(cells[-1]) >= num_grid_cells:
+        raise _fail(where, f"cell index {int(cells[-1])} outside the grid of {num_grid_cells}")
     if not np.all(np.isfinite(evidence)):
         raise _fail(where, "evidence is NaN or infinite")
     if np.any(evidence < 0):
         raise _fail(where, "evidence is negative")
+
+
+def validate_float32(
+    cell_index: NDArray[np.integer], evidence: NDArray[np.floating], *, num_grid_cells: int
+) -> tuple[U32, F32]:
+    """Checked (cells uint32[K], evidence float32[K, 2]) from a received CellEvidence's
+    FLOAT32 arrays (cell_index [K], evidence [K * 2] or [K, 2]); CpmDecodeError if invalid."""
+    where = "CellEvidence (FLOAT32)"
+    cells = np.asarray(cell_index)
+    ev = np.asarray(evidence)
+    if not np.issubdtype(cells.dtype, np.integer):
+        raise _fail(where, f"cell_index has dtype {cells.dtype}, need uint32")
+    if cells.ndim != 1 or ev.size != 2 * cells.size:
+        raise _fail(where, f"{cells.size} cell indices but {ev.size} evidence values (need 2 K)")
+    if cells.size and (int(cells.min()) < 0 or int(cells.max()) >= 2**32):
+        raise _fail(where, "cell indices do not fit uint32")
+    out = cells.astype(np.uint32), ev.astype(np.float32).reshape(cells.size, 2)
+    _check_decoded(*out, num_grid_cells, where)
+    return out
 
 
 def encode_float32(cells: U32, evidence: F32) -> bytes:
@@ -239,9 +259,10 @@ def encode_compact(
     one more compression), the 16-bit codes byte-split (high bytes first).
     Quantisation, e_max = the layer's largest evidence (shared by both classes, so the
     order of e_fg and e_bg is never inverted: e1 <= e2 gives d(e1) <= d(e2)):
-      |d(e) - e| <= COMPACT_REL_ERROR * e   for e >= e_max * 2**-20   (8 bits: 2.8 %;
-      |d(e) - e| <  e_max * 2**-20          below that (decoded as 0); 16 bits: 0.011 %),
-    d(0) = 0 and d(e) <= e_max. compact_error_bound(bits) gives the relative bound.
+      |d(e) - e| <= compact_error_bound(bits) * e  for e >= e_max * 2**-20
+                                                   (8 bits: 2.77 %, 16 bits: 0.0106 %),
+      |d(e) - e| <  e_max * 2**-20                 below (decoded as 0 or e_max * 2**-20),
+    d(0) = 0 and d(e) <= e_max. COMPACT_REL_ERROR is the 8-bit relative bound.
     """
     cells = np.asarray(cells)
     evidence = np.asarray(evidence, np.float32)

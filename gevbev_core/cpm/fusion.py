@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Sequence
+from collections.abc import Collection, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -81,7 +81,8 @@ class FusionStats:
     """What happened to the responses: used once, late (after the deadline), duplicate (same
     sender and seq again), stale (for another ego or request seq), invalid (cells outside the
     request or bad evidence); cells_by_sender: sender -> (road cells, object cells) used;
-    problems: one line per dropped response, for the log."""
+    missing: expected senders (sorted) of which no response was used; problems: one line per
+    dropped response, for the log."""
 
     used: int = 0
     late: int = 0
@@ -89,6 +90,7 @@ class FusionStats:
     stale: int = 0
     invalid: int = 0
     cells_by_sender: dict[str, tuple[int, int]] = field(default_factory=dict)
+    missing: tuple[str, ...] = ()
     problems: tuple[str, ...] = ()
 
 
@@ -133,13 +135,16 @@ def fuse(
     responses: Sequence[CpmResponseData],
     *,
     arrival_ns: Sequence[int] | None = None,
+    expected_senders: Collection[str] = (),
 ) -> FusionResult:
     """Fuse the ego's layers with the responses to `request`, in arrival order.
 
     A response is late when its arrival time (arrival_ns[i], or its stamp_ns when arrival_ns
     is None) exceeds request.deadline_ns; late, stale, invalid and repeated (same sender and
     seq: the first valid copy counts) responses are not fused, only counted. A missing
-    response is simply absent. For the share-all reference, answer share_all_request(request).
+    response is simply absent; those of `expected_senders` (e.g. the request's recipients)
+    are listed in stats.missing. For the share-all reference, the coops answer
+    share_all_request(request) and that request is fused.
     """
     n = request.grid.num_cells
     for name, ego in (("road", ego_road), ("object", ego_object)):
@@ -176,6 +181,7 @@ def fuse(
     stats = FusionStats(
         used=len(used),
         cells_by_sender={r.sender_id: (len(r.road), len(r.object)) for r in used},
+        missing=tuple(sorted(set(expected_senders) - seen)),
         problems=tuple(problems),
         **counts,
     )

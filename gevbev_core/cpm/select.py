@@ -179,7 +179,11 @@ class LayerEvidence:
 
 @dataclass(frozen=True)
 class CpmResponseData:
-    """A cooperative CAV's answer to the request `request_seq` of `ego_id` (request grid)."""
+    """A cooperative CAV's answer to the request `request_seq` of `ego_id`: per layer the
+    answered cells of the request's grid (ego frame) and the coop's evidence there.
+
+    t_map_from_sender: float64[4, 4], the sender's sensor frame -> "map"; stamp_ns: the
+    sender's LiDAR time; u_coop: the threshold it answered with (see answer_layer)."""
 
     sender_id: str
     ego_id: str
@@ -189,6 +193,10 @@ class CpmResponseData:
     u_coop: float
     road: LayerEvidence
     object: LayerEvidence
+
+    def __post_init__(self) -> None:
+        _check(_is_rigid(self.t_map_from_sender), "CpmResponseData.t_map_from_sender: rigid 4x4")
+        _check(0.0 < self.u_coop <= 1.0, f"CpmResponseData.u_coop {self.u_coop} not in (0, 1]")
 
     def layer(self, name: str) -> LayerEvidence:
         _check(name in ("road", "object"), f"unknown layer {name!r}: use 'road' or 'object'")

@@ -22,6 +22,7 @@ from gevbev_core.cpm.encoding import (
     encode_float32,
     encode_request_mask,
     paper_bytes,
+    validate_float32,
 )
 from gevbev_core.errors import CpmDecodeError
 from tests.gevbev_core.cpm.fields import plausible_layer
@@ -321,3 +322,22 @@ def test_decode_request_mask_rejects() -> None:
     for data, n, enc, message in cases:
         with pytest.raises(CpmDecodeError, match=message):
             decode_request_mask(data, n, enc)
+
+
+def test_validate_float32_arrays() -> None:
+    cells = np.array([1, 4], np.uint32)
+    flat = np.array([1, 2, 3, 4], np.float32)
+    c, e = validate_float32(cells, flat, num_grid_cells=5)
+    assert c.tolist() == [1, 4] and e.tolist() == [[1, 2], [3, 4]]
+    cases = [
+        (cells, flat[:3], 5, "need 2 K"),
+        (cells, flat, 4, "outside the grid"),
+        (cells[::-1].copy(), flat, 5, "strictly"),
+        (cells.astype(np.float32), flat, 5, "dtype"),
+        (np.array([-1, 2]), flat, 5, "uint32"),
+        (cells, np.array([1, np.inf, 3, 4], np.float32), 5, "infinite"),
+        (cells, -flat, 5, "negative"),
+    ]
+    for c_in, e_in, n, message in cases:
+        with pytest.raises(CpmDecodeError, match=message):
+            validate_float32(c_in, e_in, num_grid_cells=n)

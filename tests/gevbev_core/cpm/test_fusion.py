@@ -209,3 +209,13 @@ def test_grid_evidence_from_source_and_validation() -> None:
     with pytest.raises(ValueError, match="ego_road"):
         fuse(make_req(np.random.default_rng(0)), GridEvidence(np.zeros((1, 2), np.float32),
              np.ones(1, bool)), g, [])  # fmt: skip
+
+
+def test_missing_expected_senders() -> None:
+    rng = np.random.default_rng(6)
+    req = make_req(rng, deadline_ns=200)
+    road, obj = ego_layer(rng), ego_layer(rng)
+    a = response(rng, req, "a")
+    late = response(rng, req, "b", stamp_ns=300)
+    out = fuse(req, road, obj, [a, late], expected_senders=["a", "b", "c"])
+    assert out.stats.missing == ("b", "c") and out.stats.late == 1
