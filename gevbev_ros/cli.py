@@ -102,6 +102,7 @@ def _cmd_convert(args: argparse.Namespace) -> int:
             skip_bad=args.skip_bad,
             compress=not args.no_compress,
             max_frames=args.max_frames,
+            crop=args.crop,
             progress=not args.quiet,
         )
     except (DataFormatError, FileExistsError) as exc:
@@ -131,6 +132,9 @@ def _add_convert(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--skip-bad", action="store_true", help="skip unreadable frames, report them")
     p.add_argument("--max-frames", type=int, default=None, help="convert only the first N")
     p.add_argument("--no-compress", action="store_true", help="no zstd chunk compression")
+    p.add_argument(
+        "--crop", type=float, default=None, metavar="M", help="keep points with |x|,|y| <= M m"
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(handler=_cmd_convert)
 

@@ -29,7 +29,7 @@ from typing import Any, Literal
 import numpy as np
 
 from gevbev_core.data.opv2v import Opv2vScenario
-from gevbev_core.data.types import Boxes3D, ScenarioFrame
+from gevbev_core.data.types import Boxes3D, PointCloud, ScenarioFrame
 from gevbev_core.data.v2v4real import V2v4RealScenario
 from gevbev_core.errors import DataFormatError
 
@@ -132,7 +132,15 @@ class _BagSink:
             self.writer.abort()
 
 
-def _frame_messages(frame: ScenarioFrame, stamp_ns: int) -> Iterator[tuple[str, Any]]:
+def crop_points(cloud: PointCloud, half_size: float) -> PointCloud:
+    """Points with |x|, |y| <= half_size in their own (sensor) frame."""
+    keep = np.all(np.abs(cloud.xyz[:, :2]) <= half_size, axis=1)
+    return PointCloud(cloud.xyz[keep], cloud.intensity[keep], cloud.frame_id)
+
+
+def _frame_messages(
+    frame: ScenarioFrame, stamp_ns: int, crop: float | None
+) -> Iterator[tuple[str, Any]]:
     from geometry_msgs.msg import PoseStamped
     from tf2_msgs.msg import TFMessage
 
@@ -143,7 +151,8 @@ def _frame_messages(frame: ScenarioFrame, stamp_ns: int) -> Iterator[tuple[str, 
     transforms = []
     for cav in frame.cavs:
         lidar_frame = cav.points.frame_id
-        yield cav_topic(cav.cav_id, "lidar/points"), to_pointcloud2(cav.points, stamp_ns)
+        cloud = cav.points if crop is None else crop_points(cav.points, crop)
+        yield cav_topic(cav.cav_id, "lidar/points"), to_pointcloud2(cloud, stamp_ns)
         yield (
             cav_topic(cav.cav_id, "pose"),
             PoseStamped(header=header(stamp_ns, "map"), pose=pose_from_matrix(cav.lidar_pose)),
@@ -167,13 +176,14 @@ def convert(
     skip_bad: bool = False,
     compress: bool = True,
     max_frames: int | None = None,
+    crop: float | None = None,
     progress: bool = True,
 ) -> ConvertReport:
     """Write the bag directory `out` from a scenario folder; nothing is left at `out` on failure.
 
     The bag is written under a temporary sibling name and renamed when complete. A frame that
     cannot be read raises DataFormatError (naming the file) unless skip_bad, which skips it and
-    records it in the report.
+    records it in the report. crop: keep only points with |x|, |y| <= crop m (sensor frame).
     """
     from rosgraph_msgs.msg import Clock
 
@@ -207,10 +217,11 @@ def convert(
             sink.write("/clock", Clock(clock=time_from_ns(stamp)), stamp)
             if hd_map is not None and report.frames == 0:
                 sink.write("/gt/road", raster_to_occupancy_grid(hd_map, stamp), stamp)
-            for topic, msg in _frame_messages(frame, stamp):
+            for topic, msg in _frame_messages(frame, stamp, crop):
                 sink.write(topic, msg, stamp)
             for cav in frame.cavs:
-                report.points[cav.cav_id] = report.points.get(cav.cav_id, 0) + len(cav.points)
+                n_points = len(cav.points if crop is None else crop_points(cav.points, crop))
+                report.points[cav.cav_id] = report.points.get(cav.cav_id, 0) + n_points
             report.frames += 1
         sink.close()
     except BaseException:
