@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -201,6 +202,13 @@ class SparseTensor:
         return out.movedim(-1, 1).contiguous()
 
 
+@functools.cache
+def _spconv_is_cpu_only() -> bool:
+    from spconv.core_cc.csrc.sparse.all import SpconvOps
+
+    return bool(SpconvOps.is_cpu_only_build())
+
+
 def get_indice_pairs(
     coords: Tensor,
     batch_size: int,
@@ -255,8 +263,13 @@ def get_indice_pairs(
             tuple(dil),
             subm,
         )
+    device = coords.device
+    spconv_coords = coords.contiguous()
+    if coords.is_cuda and _spconv_is_cpu_only():
+        # The PyPI wheel has no CUDA kernels: build the pairs on the CPU and move them over.
+        spconv_coords = spconv_coords.cpu()
     out_coords, pairs, counts = ops.get_indice_pairs(
-        coords.contiguous(),
+        spconv_coords,
         batch_size,
         call_shape,
         ConvAlgo.Native,
@@ -269,13 +282,14 @@ def get_indice_pairs(
         transpose=False,
     )
     counts_list = [int(c) for c in counts.tolist()]
-    pairs64 = pairs.long()
+    pairs64 = pairs.to(device=device, dtype=torch.int64)
+    out_coords = out_coords.to(device)
     in_idx: list[Tensor] = []
     out_idx: list[Tensor] = []
     center = kv // 2
     for k in range(kv):
         if subm and k == center:
-            ident = torch.arange(coords.shape[0], dtype=torch.int64, device=coords.device)
+            ident = torch.arange(coords.shape[0], dtype=torch.int64, device=device)
             in_idx.append(ident)
             out_idx.append(ident)
             continue
