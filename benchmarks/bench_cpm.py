@@ -185,6 +185,38 @@ def main() -> None:
 
     med, p90 = timed(float32_frame, args.repeats)
     print(f"  FLOAT32            median {med:6.2f} ms  p90 {p90:6.2f} ms")
+    response_time(rng, msgs[0][0], max(3, args.repeats // 5))
+
+
+def response_time(rng: np.random.Generator, mask: NDArray[np.bool_], repeats: int) -> None:
+    """make_response of one coop (both layers) drawing a real EvidenceField."""
+    from gevbev_core.cpm.select import CpmRequestData, Strategy, make_response
+    from gevbev_core.evidential import EvidenceField
+
+    centres = GRID.cell_centers()
+    keep = np.hypot(centres[:, 0] - 20, centres[:, 1]) < 30.0  # a coop 20 m ahead
+    keep &= rng.random(N) < 0.6
+    xy = (centres[keep] - [20.0, 0.0]).astype(np.float32)  # in the coop's own frame
+    m = len(xy)
+    field = EvidenceField(
+        xy,
+        rng.uniform(0, 5, (m, 2)).astype(np.float32),
+        rng.uniform(0.1, 1.0, (m, 4)).astype(np.float32),
+        "coop/lidar",
+    )
+    req = CpmRequestData("ego", 0, 0, np.eye(4), GRID, 0.5, Strategy.ALL, mask, mask.copy())
+    t_map_from_coop = np.eye(4)
+    t_map_from_coop[0, 3] = 20.0
+    resp = make_response(req, field, field, t_map_from_coop, sender_id="c", stamp_ns=0)
+    med, p90 = timed(
+        lambda: make_response(req, field, field, t_map_from_coop, sender_id="c", stamp_ns=0),
+        repeats,
+    )
+    print(
+        f"\nmake_response, EvidenceField of {m} centres, {int(mask.sum())} requested and "
+        f"{len(resp.road)} answered cells per layer, 2 layers: "
+        f"median {med:.1f} ms, p90 {p90:.1f} ms"
+    )
 
 
 if __name__ == "__main__":

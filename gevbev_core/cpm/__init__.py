@@ -17,7 +17,6 @@ from gevbev_core.cpm.fusion import (
     FusionResult,
     GridEvidence,
     fuse,
-    probs_uncertainty,
     share_all_request,
 )
 from gevbev_core.cpm.select import (
@@ -50,7 +49,6 @@ __all__ = [
     "make_request",
     "make_response",
     "paper_bytes",
-    "probs_uncertainty",
     "request_bytes",
     "response_bytes",
     "road_cells_in_frame",

@@ -25,7 +25,6 @@ __all__ = [
     "GridEvidence",
     "fuse",
     "fuse_layer",
-    "probs_uncertainty",
     "share_all_request",
 ]
 
@@ -33,9 +32,10 @@ BoolA = NDArray[np.bool_]
 LAYERS = ("road", "object")
 
 
-def probs_uncertainty(evidence: F32) -> tuple[F32, F32]:
+def _probs_uncertainty(evidence: F32) -> tuple[F32, F32]:
     """Dirichlet (K = 2) of evidence float32[N, 2]: p float32[N, 2] = alpha / S, u float32[N]
-    = 2 / S, with alpha = evidence + 1 and S = sum alpha."""
+    = 2 / S, with alpha = evidence + 1 and S = sum alpha; as evidential.probs_uncertainty,
+    computed in float64 and without importing torch (the ROS nodes use this module)."""
     alpha = np.asarray(evidence, np.float64) + 1.0
     s = alpha.sum(axis=1)
     return (alpha / s[:, None]).astype(np.float32), (2.0 / s).astype(np.float32)
@@ -57,6 +57,11 @@ class GridEvidence:
             raise ValueError(f"GridEvidence.observed must be bool[{e.shape[0]}], got {o.shape}")
         if not np.all(np.isfinite(e)) or np.any(e < 0):
             raise ValueError("GridEvidence.evidence must be finite and >= 0")
+
+    def uncertainty(self) -> F32:
+        """u float32[H*W] = 2 / (2 + e_fg + e_bg), 1.0 where unobserved: make_request's input."""
+        u = _probs_uncertainty(self.evidence)[1]
+        return np.where(self.observed, u, np.float32(1.0)).astype(np.float32)
 
     @staticmethod
     def from_source(source: EvidenceSource, grid: GridSpec) -> GridEvidence:
@@ -112,7 +117,7 @@ def fuse_layer(ego: GridEvidence, answers: Sequence[LayerEvidence]) -> FusedLaye
         acc[a.cells] += a.evidence  # cells of one answer are unique: no lost updates
         observed[a.cells] = True
     evidence = acc.astype(np.float32)
-    p, u = probs_uncertainty(evidence)
+    p, u = _probs_uncertainty(evidence)
     return FusedLayer(evidence, p, u, observed)
 
 

@@ -9,7 +9,7 @@ import pytest
 
 from gevbev_core.cpm.accounting import request_bytes, response_bytes
 from gevbev_core.cpm.encoding import decode_compact, encode_compact
-from gevbev_core.cpm.fusion import GridEvidence, fuse, probs_uncertainty, share_all_request
+from gevbev_core.cpm.fusion import GridEvidence, fuse, share_all_request
 from gevbev_core.cpm.select import (
     CpmRequestData,
     CpmResponseData,
@@ -19,6 +19,7 @@ from gevbev_core.cpm.select import (
     make_response,
 )
 from gevbev_core.data.types import GridSpec
+from gevbev_core.evidential import probs_uncertainty
 from tests.gevbev_core.cpm.fields import GaussianField, rigid
 
 GRID = GridSpec(0.4, 20, 15, -4.0, -3.0)
@@ -101,8 +102,9 @@ def test_fusion_without_responses_is_the_ego() -> None:
     out = fuse(req, road, obj, [])
     np.testing.assert_array_equal(out.road.evidence, road.evidence)
     np.testing.assert_array_equal(out.object.observed, obj.observed)
-    _, u = probs_uncertainty(road.evidence)
-    np.testing.assert_array_equal(out.road.u, u)
+    p, u = probs_uncertainty(road.evidence)  # the evidential package's Dirichlet
+    np.testing.assert_allclose(out.road.u, u, rtol=1e-6)
+    np.testing.assert_allclose(out.road.p, p, rtol=1e-6)
     assert out.stats.used == 0
     # an ego that observes nothing: u = 1, p = 0.5 everywhere
     blind = GridEvidence(np.zeros((N, 2), np.float32), np.zeros(N, bool))
@@ -173,8 +175,9 @@ def test_end_to_end_through_compact_bytes() -> None:
     # Ego -> request -> coop answers -> COMPACT bytes -> decode -> fuse: close to exact fusion.
     rng = np.random.default_rng(4)
     road, obj = ego_layer(rng), ego_layer(rng)
-    _, u = probs_uncertainty(road.evidence)
-    u = np.where(road.observed, u, 1.0).astype(np.float32)
+    u = road.uncertainty()
+    _, u_ref = probs_uncertainty(road.evidence)
+    np.testing.assert_allclose(u, np.where(road.observed, u_ref, 1.0), rtol=1e-6)
     mask = make_request(u, None, 0.4)
     req = dataclasses.replace(make_req(rng), road_mask=mask, object_mask=mask.copy())
     f = GaussianField(rng.uniform(-3, 5, (25, 2)), rng.uniform(0, 3, (25, 2)))

@@ -18,6 +18,7 @@ from gevbev_core.cpm.select import (
     road_cells_in_frame,
 )
 from gevbev_core.data.types import BevRaster, GridSpec
+from gevbev_core.evidential import EvidenceField
 from tests.gevbev_core.cpm.fields import BoxField, GaussianField, rigid
 
 # 4 x 4 cells of 1 m over [-2, 2]^2: centres at -1.5, -0.5, 0.5, 1.5; index = row * 4 + col.
@@ -225,12 +226,11 @@ def test_planar_takes_yaw_and_xy_only() -> None:
 
 
 def test_response_with_the_real_evidence_field() -> None:
-    evidential = pytest.importorskip("gevbev_core.evidential.field")
     rng = np.random.default_rng(5)
     grid = GridSpec(0.4, 30, 25, -6.0, -5.0)
     centers = rng.uniform(-4, 6, (60, 2)).astype(np.float32)
     ev = rng.uniform(0, 5, (60, 2)).astype(np.float32)
-    real = evidential.EvidenceField(centers, ev, np.full((60, 4), 0.6, np.float32), "cav_1/lidar")
+    real = EvidenceField(centers, ev, np.full((60, 4), 0.6, np.float32), "cav_1/lidar")
     ref = GaussianField(centers.astype(np.float64), ev.astype(np.float64), sigma=0.6, nu=2.0)
     req = request(rng.random(grid.num_cells) < 0.6, None, rigid(-20.0, 3.0, 1.0), grid)
     t_map_from_coop = rigid(17.0, 4.0, -1.0)
