@@ -46,7 +46,8 @@ class ConvertReport:
     messages: int = 0
     bytes: int = 0
     skipped: list[tuple[int, str]] = field(default_factory=list)
-    seconds: float = 0.0
+    seconds: float = 0.0  # whole conversion
+    frame_seconds: float = 0.0  # the frame loop only (no imports, no bag set-up)
     points: dict[str, int] = field(default_factory=dict)
 
 
@@ -132,6 +133,49 @@ class _BagSink:
             self.writer.abort()
 
 
+_WORKER_SCENARIO: Opv2vScenario | None = None
+
+
+def _worker_init(path: Path, fmt: Format) -> None:
+    global _WORKER_SCENARIO  # noqa: PLW0603 - one scenario reader per worker process
+    _WORKER_SCENARIO = open_scenario(path, fmt)
+
+
+def _worker_read(index: int) -> ScenarioFrame:
+    assert _WORKER_SCENARIO is not None
+    return _WORKER_SCENARIO.read_frame(index)
+
+
+def read_ahead(
+    path: Path, fmt: Format, indices: list[int], lookahead: int = 2
+) -> Iterator[tuple[int, ScenarioFrame | DataFormatError]]:
+    """Frames read in a worker process, `lookahead` ahead of the consumer (bounded memory).
+
+    Parsing the files (YAML, PCD) and writing the bag then run on two cores at once. A frame
+    that cannot be read comes back as its DataFormatError, in order.
+    """
+    import multiprocessing
+    from concurrent.futures import Future, ProcessPoolExecutor
+
+    ctx = multiprocessing.get_context("fork")
+    with ProcessPoolExecutor(1, ctx, initializer=_worker_init, initargs=(path, fmt)) as pool:
+        pending: list[tuple[int, Future[ScenarioFrame]]] = []
+        queue = iter(indices)
+        for index in queue:
+            pending.append((index, pool.submit(_worker_read, index)))
+            if len(pending) > lookahead:
+                break
+        while pending:
+            index, future = pending.pop(0)
+            nxt = next(queue, None)
+            if nxt is not None:
+                pending.append((nxt, pool.submit(_worker_read, nxt)))
+            try:
+                yield index, future.result()
+            except DataFormatError as exc:
+                yield index, exc
+
+
 def crop_points(cloud: PointCloud, half_size: float) -> PointCloud:
     """Points with |x|, |y| <= half_size in their own (sensor) frame."""
     keep = np.all(np.abs(cloud.xyz[:, :2]) <= half_size, axis=1)
@@ -204,14 +248,13 @@ def convert(
     sink = _BagSink(tmp, compress)
     try:
         hd_map = scenario.hd_map()
-        bar = _progress(indices, f"convert {scenario.name}", progress)
-        for index in bar:
-            try:
-                frame = scenario.read_frame(index)
-            except DataFormatError as exc:
+        loop_started = time.monotonic()
+        frames = read_ahead(scenario_dir, fmt, indices)
+        for index, frame in _progress(frames, len(indices), f"convert {scenario.name}", progress):
+            if isinstance(frame, DataFormatError):
                 if not skip_bad:
-                    raise
-                report.skipped.append((index, str(exc)))
+                    raise frame
+                report.skipped.append((index, str(frame)))
                 continue
             stamp = epoch + scenario.stamp_ns(index)
             sink.write("/clock", Clock(clock=time_from_ns(stamp)), stamp)
@@ -223,6 +266,7 @@ def convert(
                 n_points = len(cav.points if crop is None else crop_points(cav.points, crop))
                 report.points[cav.cav_id] = report.points.get(cav.cav_id, 0) + n_points
             report.frames += 1
+        report.frame_seconds = time.monotonic() - loop_started
         sink.close()
     except BaseException:
         sink.abort()
@@ -237,9 +281,9 @@ def convert(
     return report
 
 
-def _progress(items: list[int], desc: str, enabled: bool) -> Any:
+def _progress(items: Iterator[Any], total: int, desc: str, enabled: bool) -> Any:
     if not enabled:
         return items
     from tqdm import tqdm
 
-    return tqdm(items, desc=desc, unit="frame")
+    return tqdm(items, total=total, desc=desc, unit="frame")
