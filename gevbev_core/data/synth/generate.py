@@ -24,6 +24,7 @@ from gevbev_core.data.types import (
     GridSpec,
     PointCloud,
     lidar_frame_id,
+    wrap_angle,
 )
 from gevbev_core.errors import ConfigError
 
@@ -147,7 +148,7 @@ def render_frame(sc: SynthScenario, k: int) -> tuple[CavFrame, ...]:
                 st[seen, :2],
                 tr.sizes[seen, 2:3] / 2,
                 tr.sizes[seen],
-                st[seen, 2:3],
+                wrap_angle(st[seen, 2])[:, None],
             ],
             axis=1,
         ).reshape(-1, 7)

@@ -371,10 +371,12 @@ def _curb_loop(  # noqa: PLR0917
 
 
 def _tree(rng: np.random.Generator, pb: PrimitiveBuilder, x: float, y: float, big: bool) -> None:
-    trunk_h = rng.uniform(2.2, 3.5) if big else rng.uniform(1.6, 2.6)
+    trunk_h = rng.uniform(2.2, 3.5) if big else rng.uniform(2.6, 3.4)
     crown = rng.uniform(1.8, 3.2) if big else rng.uniform(1.2, 2.0)
-    pb.cylinder(x, y, rng.uniform(0.15, 0.3), 0.0, trunk_h + crown * 0.5, REFLECTIVITY[TRUNK])
-    pb.sphere(x, y, trunk_h + crown * 0.8, crown, REFLECTIVITY[CROWN] * rng.uniform(0.85, 1.15))
+    # Street-tree crowns overhang the road: keep them above the tallest vehicles (3.4 m).
+    cz = trunk_h + crown * 0.8 if big else max(trunk_h + crown * 0.8, 3.5 + crown)
+    pb.cylinder(x, y, rng.uniform(0.15, 0.3), 0.0, cz - crown * 0.3, REFLECTIVITY[TRUNK])
+    pb.sphere(x, y, cz, crown, REFLECTIVITY[CROWN] * rng.uniform(0.85, 1.15))
 
 
 def _fence(

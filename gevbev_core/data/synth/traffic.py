@@ -110,7 +110,7 @@ def build_route(  # noqa: PLR0917
             inward = np.zeros(2)
             inward[1 - s_cur.axis] = -np.sign(s_cur.c)
             q = s_cur.point(t_end, 0.0) + town.ring_radius * inward
-            left = float(np.cross(h, q - p1)) > 0
+            left = float(h[0] * (q - p1)[1] - h[1] * (q - p1)[0]) > 0
             r = float(np.linalg.norm(p1 - q))
             a0 = math.atan2(p1[1] - q[1], p1[0] - q[0])
             arc = _arc(q, r, a0, 0.5 * math.pi if left else -0.5 * math.pi)
