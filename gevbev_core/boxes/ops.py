@@ -28,6 +28,7 @@ F64 = NDArray[np.float64]
 Fl = NDArray[np.floating]
 _EPS = 1e-9
 _CHUNK = 2_000_000  # point-box pairs per chunk in points_in_boxes
+_PAIR_CHUNK = 4_096  # box pairs per chunk of the polygon clipping
 
 
 def _boxes(b: Fl, what: str = "boxes") -> F64:
@@ -207,7 +208,15 @@ def _overlap_pairs(a: F64, b: F64) -> tuple[NDArray[np.intp], NDArray[np.intp], 
     keep = (ba[i, 0] <= bb[j, 2]) & (bb[j, 0] <= ba[i, 2])
     keep &= (ba[i, 1] <= bb[j, 3]) & (bb[j, 1] <= ba[i, 3])
     i, j = i[keep], j[keep]
-    inter = _intersection_area(box_corners_bev(a[i]), box_corners_bev(b[j]))
+    ca, cb = box_corners_bev(a), box_corners_bev(b)
+    # Chunks keep the [K, 24, 2] temporaries cache-sized.
+    inter = np.concatenate(
+        [np.zeros(0)]
+        + [
+            _intersection_area(ca[i[s : s + _PAIR_CHUNK]], cb[j[s : s + _PAIR_CHUNK]])
+            for s in range(0, len(i), _PAIR_CHUNK)
+        ]
+    )
     return i, j, inter
 
 
