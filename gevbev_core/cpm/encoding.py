@@ -46,8 +46,8 @@ _FLAGS_KNOWN = 3 | _FLAG_16BIT | _FLAG_DELTA
 # The codes span e_max * 2**-20 .. e_max (six decades below the message's largest evidence).
 DYNAMIC_RANGE_LOG2 = 20
 _LEVELS = {8: 255, 16: 65535}
-# zlib level 1: 3 % larger than level 4 and 4 % larger than level 9 on GevBEV-like evidence
-# (benchmarks/bench_cpm.py), 12 % less frame time than level 4, 6x less than level 9.
+# zlib level 1 on a GevBEV-like frame (benchmarks/bench_cpm.py): output 2.8 % larger than
+# level 4 and 4.6 % larger than level 9; compression 1.3x faster than 4 and 16x faster than 9.
 ZLIB_LEVEL = 1
 _LZMA_FILTERS = [{"id": lzma.FILTER_LZMA2, "preset": 6, "dict_size": 1 << 16}]
 

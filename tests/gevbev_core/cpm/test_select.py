@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 
+from gevbev_core.cpm.fusion import GridEvidence, fuse
 from gevbev_core.cpm.select import (
     CpmRequestData,
     LayerEvidence,
@@ -239,3 +240,26 @@ def test_response_with_the_real_evidence_field() -> None:
     assert len(want.road) > 50
     np.testing.assert_array_equal(got.road.cells, want.road.cells)
     np.testing.assert_allclose(got.road.evidence, want.road.evidence, rtol=1e-4, atol=1e-6)
+
+
+def test_disjoint_views_request_response_fusion() -> None:
+    # Ego sees (certainly) the left half x < 0, nothing on the right; coop A sees only the
+    # right half, coop B only the ego's certain left half.
+    xy = G4.cell_centers()
+    left = xy[:, 0] < 0
+    ego = GridEvidence(np.where(left[:, None], [5.0, 0.0], 0.0).astype(np.float32), left)
+    u = ego.uncertainty()
+    np.testing.assert_allclose(u, np.where(left, 2 / 7, 1.0), rtol=1e-6)
+    mask = make_request(u, None, 0.5)
+    assert np.flatnonzero(mask).tolist() == [2, 3, 6, 7, 10, 11, 14, 15]
+    req = request(mask)
+    right_coop = BoxField(0.0, 2.0, -2.0, 2.0, value=lambda x, y: (0.0, 3.0))
+    left_coop = BoxField(-2.0, 0.0, -2.0, 2.0)
+    a = make_response(req, right_coop, NOTHING, np.eye(4), sender_id="a", stamp_ns=0)
+    b = make_response(req, left_coop, left_coop, np.eye(4), sender_id="b", stamp_ns=0)
+    assert a.road.cells.tolist() == [2, 3, 6, 7, 10, 11, 14, 15] and len(a.object) == 0
+    assert len(b.road) == 0 and len(b.object) == 0
+    out = fuse(req, ego, ego, [a, b])
+    assert out.road.observed.all() and out.object.observed.tolist() == left.tolist()
+    np.testing.assert_allclose(out.road.evidence[~left], [[0.0, 3.0]] * 8)
+    assert out.stats.cells_by_sender == {"a": (8, 0), "b": (0, 0)}
