@@ -19,11 +19,13 @@ from numpy.typing import NDArray
 from scipy.ndimage import convolve, gaussian_filter
 
 from gevbev_core.cpm.encoding import (
+    MaskEncoding,
     compact_roundtrip,
     decode_compact,
     decode_float32,
     encode_compact,
     encode_float32,
+    encode_request_mask,
     paper_bytes,
 )
 from gevbev_core.cpm.select import make_request
@@ -151,6 +153,10 @@ def main() -> None:
             f"{int(req.sum()):9d}  {[int(m[1].size) for m in msgs[-4:]]}"
         )
 
+    masks = [msgs[0][0], msgs[4][0]]
+    packed = [len(encode_request_mask(m, MaskEncoding.PACKED)[1]) for m in masks]
+    zipped = [len(encode_request_mask(m, MaskEncoding.ZLIB)[1]) for m in masks]
+    print(f"\nrequest masks (road, object): MASK_PACKED {packed} B, MASK_ZLIB {zipped} B")
     for name, group in (("selective", msgs), ("share-all", share_all)):
         k = sum(int(m[1].size) for m in group)
         f32 = sum(len(encode_float32(c, e)) for _, c, e in group)
