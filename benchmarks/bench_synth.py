@@ -44,7 +44,7 @@ def main() -> None:
             for f in frames[:3]:
                 t = time.perf_counter()
                 for c in f:
-                    write_cav_frame(Path(tmp) / fmt, c, points_format=fmt)  # type: ignore[arg-type]
+                    write_cav_frame(Path(tmp) / fmt, c, points_format=fmt)
                 io[fmt].append(time.perf_counter() - t)
     ms = np.array(times) * 1e3
     print(f"scenario setup (town + traffic, {a.repeats} frames): {t_setup:.2f} s")

@@ -28,7 +28,7 @@ def render_scene_png(sc: SynthScenario, k: int, path: str | Path) -> None:
 
     cavs = render_frame(sc, k)
     ego = cavs[0]
-    inv = np.linalg.inv(ego.lidar_pose)
+    inv = np.asarray(np.linalg.inv(ego.lidar_pose), np.float64)
     fig, axes = plt.subplots(1, 2, figsize=(16, 8), dpi=100)
     ax = axes[0]
     g = BEV_GRID
