@@ -42,6 +42,7 @@ from gevbev_core.data.carla import (
 from gevbev_core.data.pcd import read_bin_points, read_pcd, write_bin, write_pcd
 from gevbev_core.data.types import (
     F64,
+    FRAME_TICK_NS,
     LABEL_BUS,
     LABEL_CAR,
     LABEL_NAMES,
@@ -198,6 +199,9 @@ class Opv2vScenario:
     center_in_vehicle_frame: see carla_vehicles_to_boxes (default: OpenCOOD's world-axis sum).
     """
 
+    #: nanoseconds per frame-id step: OPV2V ids count 0.05 s CARLA ticks (LiDAR every 2nd tick)
+    frame_tick_ns: int = FRAME_TICK_NS
+
     def __init__(
         self,
         scenario_dir: str | Path,
@@ -231,7 +235,7 @@ class Opv2vScenario:
         return tuple(self._frames[cav_id])
 
     def stamp_ns(self, frame_index: int) -> int:
-        return stamp_from_frame_index(frame_index, self.frame_indices[0])
+        return stamp_from_frame_index(frame_index, self.frame_indices[0], self.frame_tick_ns)
 
     def _file(self, cav_id: str, frame_index: int, suffix: str) -> Path:
         return self.path / cav_id / f"{frame_index:06d}{suffix}"
@@ -471,7 +475,7 @@ def write_data_protocol(
     d.mkdir(parents=True, exist_ok=True)
     doc = {
         "description": description,
-        "world": {"town": town, "seed": seed, "sync_mode": True, "fixed_delta_seconds": 0.1},
+        "world": {"town": town, "seed": seed, "sync_mode": True, "fixed_delta_seconds": 0.05},
         "vehicle_base": {
             "sensing": {
                 "perception": {

@@ -201,7 +201,10 @@ class ScenarioFrame:
         return self.cavs[0]
 
 
-FRAME_PERIOD_NS = 100_000_000  # 10 Hz
+FRAME_PERIOD_NS = 100_000_000  # LiDAR frames at 10 Hz
+# OPV2V frame ids count CARLA ticks of 0.05 s (20 Hz); the LiDAR frames are every other tick,
+# so consecutive ids differ by 2 (000068, 000070, ...).
+FRAME_TICK_NS = 50_000_000
 
 
 def lidar_frame_id(cav_id: str) -> str:
@@ -209,6 +212,8 @@ def lidar_frame_id(cav_id: str) -> str:
     return f"cav_{cav_id}/lidar"
 
 
-def stamp_from_frame_index(frame_index: int, first_index: int = 0) -> int:
-    """Nanosecond stamp of an OPV2V frame id (10 Hz), relative to the scenario's first frame."""
-    return (frame_index - first_index) * FRAME_PERIOD_NS
+def stamp_from_frame_index(
+    frame_index: int, first_index: int = 0, tick_ns: int = FRAME_TICK_NS
+) -> int:
+    """Nanosecond stamp of a frame id, relative to the first frame (OPV2V: 0.05 s ticks)."""
+    return (frame_index - first_index) * tick_ns

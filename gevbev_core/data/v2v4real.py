@@ -30,6 +30,7 @@ from gevbev_core.data.carla import (
 from gevbev_core.data.opv2v import KMH_PER_MS, Opv2vScenario, YamlDoc, parse_vehicles
 from gevbev_core.data.types import (
     F64,
+    FRAME_PERIOD_NS,
     Boxes3D,
     CavFrame,
     PointCloud,
@@ -43,6 +44,8 @@ __all__ = ["V2v4RealScenario"]
 
 class V2v4RealScenario(Opv2vScenario):
     """One V2V4Real scenario folder, same interface as Opv2vScenario; frames in REP-103."""
+
+    frame_tick_ns = FRAME_PERIOD_NS  # V2V4Real ids are consecutive 10 Hz frames
 
     def __init__(self, scenario_dir: str | Path, *, left_handed: bool = False) -> None:
         super().__init__(scenario_dir)

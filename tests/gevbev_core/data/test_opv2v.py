@@ -176,7 +176,7 @@ def test_hand_written_frame(tmp_path: Path) -> None:
     assert sc.cav_ids == ("1045", "641")  # string order, as OpenCOOD's sorted(os.listdir)
     assert sc.frame_indices == (68, 70)
     f = sc.read_cav_frame("641", 70)
-    assert f.stamp_ns == 200_000_000 and f.frame_index == 70
+    assert f.stamp_ns == 100_000_000  # ids 68 -> 70: two 0.05 s ticks and f.frame_index == 70
     # lidar_pose CARLA [10, 20, 2], yaw +90 -> REP-103 t (10, -20, 2), yaw -90 deg
     np.testing.assert_allclose(f.lidar_pose[:3, 3], [10, -20, 2])
     assert math.degrees(math.atan2(f.lidar_pose[1, 0], f.lidar_pose[0, 0])) == pytest.approx(-90)
@@ -216,7 +216,7 @@ def test_read_frame_and_iteration(tmp_path: Path) -> None:
     assert [fr.frame_index for fr in frames] == [68, 70]
     assert [c.cav_id for c in frames[0].cavs] == ["1045", "641"]
     assert [c.cav_id for c in frames[1].cavs] == ["1045"]
-    assert frames[0].ego.cav_id == "1045" and frames[1].stamp_ns == 200_000_000
+    assert frames[0].ego.cav_id == "1045" and frames[1].stamp_ns == 100_000_000
     with pytest.raises(DataFormatError, match="no frame 69"):
         sc.read_frame(69)
     assert list_scenarios(tmp_path) == [s]
@@ -322,7 +322,7 @@ def test_write_read_round_trip(tmp_path: Path, fmt: str) -> None:
     assert sc.cav_ids == ("12", "7") and sc.frame_indices == (100, 102)
     for (c, i), w in written.items():
         r = sc.read_cav_frame(c, i)
-        assert r.stamp_ns == (i - 100) * 100_000_000
+        assert r.stamp_ns == (i - 100) * 50_000_000
         for name in ("lidar_pose", "true_ego_pose", "noisy_ego_pose"):
             np.testing.assert_allclose(getattr(r, name), getattr(w, name), atol=1e-9)
         np.testing.assert_array_equal(r.points.xyz, w.points.xyz)

@@ -1,0 +1,163 @@
+"""Byte accounting of messages as received raw from DDS (no Node here: the cpm_meter uses it)."""
+
+from __future__ import annotations
+
+import csv
+import fnmatch
+import json
+import struct
+from collections import defaultdict
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+CPM_REQUEST = "gevbev_msgs/msg/CpmRequest"
+CPM_RESPONSE = "gevbev_msgs/msg/CpmResponse"
+LAYERS = ("road", "object")
+
+
+@dataclass
+class MeterRecord:
+    """One received message: exact wire bytes; for CPMs the per-layer and paper-count bytes."""
+
+    topic: str
+    msgtype: str
+    stamp_ns: int  # header stamp (the frame), -1 if the type has no leading Header
+    bytes: int
+    sender: str = ""
+    layer_bytes: dict[str, int] = field(default_factory=dict)
+    layer_cells: dict[str, int] = field(default_factory=dict)
+
+    @property
+    def paper_bytes(self) -> dict[str, int]:
+        """The paper's count: 8 bytes per shared cell, positions not counted."""
+        return {layer: 8 * n for layer, n in self.layer_cells.items()}
+
+
+def header_stamp_ns(raw: bytes) -> int:
+    """Stamp of a CDR message whose first field is std_msgs/Header, else -1."""
+    if len(raw) < 12 or raw[1] not in (0, 1):
+        return -1
+    sec, nanosec = struct.unpack("<iI" if raw[1] == 1 else ">iI", raw[4:12])
+    return sec * 1_000_000_000 + nanosec
+
+
+def starts_with_header(msg_class: Any) -> bool:
+    """True when the type's first field is a std_msgs/Header (its stamp names the frame)."""
+    fields = iter(msg_class.get_fields_and_field_types().items())
+    first = next(fields, None)
+    return first is not None and first[1] == "std_msgs/Header"
+
+
+def measure(topic: str, msgtype: str, raw: bytes, msg_class: Any = None) -> MeterRecord:
+    """Record of one raw message; CPM messages are decoded for their per-layer breakdown.
+
+    Layer bytes are the standalone CDR size of the layer's part (CellEvidence of a response,
+    the packed mask of a request) without the 4-byte encapsulation header.
+    """
+    stamped = msg_class is not None and starts_with_header(msg_class)
+    record = MeterRecord(topic, msgtype, header_stamp_ns(raw) if stamped else -1, len(raw))
+    if msgtype not in (CPM_REQUEST, CPM_RESPONSE) or msg_class is None:
+        return record
+    from rclpy.serialization import deserialize_message, serialize_message
+
+    msg = deserialize_message(raw, msg_class)
+    if msgtype == CPM_RESPONSE:
+        record.sender = msg.sender_id
+        for layer in LAYERS:
+            part = getattr(msg, layer)
+            record.layer_bytes[layer] = len(serialize_message(part)) - 4
+            record.layer_cells[layer] = int(part.num_cells)
+    else:
+        record.sender = msg.ego_id
+        record.layer_bytes = {"road": len(msg.road_mask), "object": len(msg.object_mask)}
+        record.layer_cells = {"road": int(msg.road_count), "object": int(msg.object_count)}
+    return record
+
+
+def matches(topic: str, patterns: list[str]) -> bool:
+    return any(fnmatch.fnmatchcase(topic, p) for p in patterns)
+
+
+@dataclass
+class TopicSummary:
+    topic: str
+    msgtype: str
+    messages: int
+    frames: int
+    bytes_total: int
+    bytes_per_message: float
+    bytes_per_frame: float
+    layer_bytes_per_frame: dict[str, float]
+    paper_bytes_per_frame: dict[str, float]
+
+
+def summarize(records: list[MeterRecord]) -> list[TopicSummary]:
+    """Per topic: counts, total bytes, bytes per message and per frame (distinct stamps)."""
+    by_topic: dict[str, list[MeterRecord]] = defaultdict(list)
+    for rec in records:
+        by_topic[rec.topic].append(rec)
+    out = []
+    for topic in sorted(by_topic):
+        recs = by_topic[topic]
+        frames = max(1, len({r.stamp_ns for r in recs}))
+        total = sum(r.bytes for r in recs)
+        layers = sorted({k for r in recs for k in r.layer_bytes})
+        out.append(
+            TopicSummary(
+                topic=topic,
+                msgtype=recs[0].msgtype,
+                messages=len(recs),
+                frames=frames,
+                bytes_total=total,
+                bytes_per_message=total / len(recs),
+                bytes_per_frame=total / frames,
+                layer_bytes_per_frame={
+                    k: sum(r.layer_bytes.get(k, 0) for r in recs) / frames for k in layers
+                },
+                paper_bytes_per_frame={
+                    k: sum(r.paper_bytes.get(k, 0) for r in recs) / frames for k in layers
+                },
+            )
+        )
+    return out
+
+
+def format_table(summaries: list[TopicSummary]) -> str:
+    """Fixed-width table of topic summaries (bytes per frame, with per-layer CPM columns)."""
+    head = f"{'topic':<34} {'msgs':>5} {'frames':>6} {'B/msg':>10} {'B/frame':>10}  layers"
+    lines = [head, "-" * len(head)]
+    for s in summaries:
+        layers = "  ".join(
+            f"{k} {v:,.0f} (paper {s.paper_bytes_per_frame[k]:,.0f})"
+            for k, v in s.layer_bytes_per_frame.items()
+        )
+        lines.append(
+            f"{s.topic:<34} {s.messages:>5} {s.frames:>6} {s.bytes_per_message:>10,.0f} "
+            f"{s.bytes_per_frame:>10,.0f}  {layers}"
+        )
+    return "\n".join(lines)
+
+
+def write_csv(records: list[MeterRecord], path: Path) -> None:
+    with path.open("w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(
+            ["topic", "msgtype", "stamp_ns", "sender", "bytes"]
+            + [f"{kind}_{layer}" for kind in ("bytes", "cells", "paper") for layer in LAYERS]
+        )
+        for r in records:
+            writer.writerow(
+                [r.topic, r.msgtype, r.stamp_ns, r.sender, r.bytes]
+                + [r.layer_bytes.get(layer, "") for layer in LAYERS]
+                + [r.layer_cells.get(layer, "") for layer in LAYERS]
+                + [r.paper_bytes.get(layer, "") for layer in LAYERS]
+            )
+
+
+def write_json(records: list[MeterRecord], path: Path) -> None:
+    data = {
+        "summary": [asdict(s) for s in summarize(records)],
+        "messages": [asdict(r) for r in records],
+    }
+    path.write_text(json.dumps(data, indent=1))

@@ -1,0 +1,120 @@
+"""Child processes of the demo: started with the ROS environment, watched, stopped cleanly."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+
+SHM_DIR = Path("/dev/shm")
+
+
+@dataclass
+class Child:
+    """A running child: its output lines are echoed with a prefix and kept for inspection."""
+
+    name: str
+    proc: subprocess.Popen[str]
+    lines: deque[str] = field(default_factory=lambda: deque(maxlen=2000))
+    echo: bool = True
+    _reader: threading.Thread | None = None
+
+    def start_reader(self) -> None:
+        def read() -> None:
+            assert self.proc.stdout is not None
+            for raw in self.proc.stdout:
+                line = raw.rstrip("\n")
+                self.lines.append(line)
+                if self.echo:
+                    print(f"[{self.name}] {line}", flush=True)
+
+        self._reader = threading.Thread(target=read, daemon=True)
+        self._reader.start()
+
+    def wait_for_line(self, text: str, timeout: float) -> bool:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if any(text in line for line in list(self.lines)):
+                return True
+            if self.proc.poll() is not None:
+                return False
+            time.sleep(0.05)
+        return False
+
+    def stop(self, timeout: float = 10.0) -> int:
+        """SIGINT, then SIGTERM, then SIGKILL; the exit code (negative: killed by a signal)."""
+        for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGKILL):
+            if self.proc.poll() is not None:
+                break
+            self.proc.send_signal(sig)
+            try:
+                self.proc.wait(timeout)
+            except subprocess.TimeoutExpired:
+                continue
+        code = self.proc.wait()
+        if self._reader is not None:
+            self._reader.join(5)
+        return code
+
+
+class ProcessGroup:
+    """Starts Python children with one environment and stops them all (no orphans)."""
+
+    def __init__(self, env: dict[str, str], *, echo: bool = True) -> None:
+        self.env = env
+        self.echo = echo
+        self.children: list[Child] = []
+        self.shm_before = shm_files()
+
+    def start(self, name: str, args: list[str]) -> Child:
+        proc = subprocess.Popen(
+            [sys.executable, *args],
+            env=self.env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            text=True,
+            start_new_session=True,  # our Ctrl-C goes to us; we stop the children ourselves
+        )
+        child = Child(name, proc, echo=self.echo)
+        child.start_reader()
+        self.children.append(child)
+        return child
+
+    def stop_all(self) -> dict[str, int]:
+        codes = {}
+        for child in reversed(self.children):
+            codes[child.name] = child.stop()
+        return codes
+
+    def stale_shm(self) -> list[str]:
+        """Shared-memory files created during our run whose owner process is gone."""
+        return sorted(f for f in shm_files() - self.shm_before if not _shm_in_use(f))
+
+
+def shm_files() -> set[str]:
+    if not SHM_DIR.is_dir():
+        return set()
+    return {
+        p.name for p in SHM_DIR.iterdir() if p.name.startswith(("fastrtps_", "fast_datasharing"))
+    }
+
+
+def _shm_in_use(name: str) -> bool:
+    """Whether any live process maps or holds open /dev/shm/<name>."""
+    target = str(SHM_DIR / name)
+    for proc_dir in Path("/proc").glob("[0-9]*"):
+        try:
+            if target in (proc_dir / "maps").read_text():
+                return True
+            if any(os.readlink(fd) == target for fd in (proc_dir / "fd").iterdir()):
+                return True
+        except OSError:
+            continue
+    return False
