@@ -139,10 +139,41 @@ def _add_convert(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(handler=_cmd_convert)
 
 
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from gevbev_ros.demo import DemoConfig, DemoError, print_table, run_demo
+
+    config = DemoConfig(bag=args.bag, rate=args.rate, json_out=args.json, echo=args.verbose)
+    print(f"gevbev demo: replaying {config.bag} over DDS (separate processes, loopback) ...")
+    try:
+        result = run_demo(config)
+    except DemoError as exc:
+        print(f"gevbev demo: {exc}", file=sys.stderr)
+        return 1
+    print_table(result)
+    return 0
+
+
+def _add_demo(sub: argparse._SubParsersAction) -> None:
+    from gevbev_ros.demo import SAMPLE_BAG
+
+    p = sub.add_parser(
+        "demo",
+        help="run the main job on a bag over DDS and print the byte table",
+        description="Starts bag_play and the cpm_meter as separate processes on their own DDS "
+        "domain (loopback only), replays the bag, stops everything and prints the bytes.",
+    )
+    p.add_argument("--bag", type=Path, default=SAMPLE_BAG, help="rosbag2 directory")
+    p.add_argument("--rate", type=float, default=1.0, help="replay speed factor")
+    p.add_argument("--json", type=Path, default=None, help="write the results as JSON")
+    p.add_argument("--verbose", action="store_true", help="echo the processes' output")
+    p.set_defaults(handler=_cmd_demo)
+
+
 SUBCOMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [
     _add_run,
     _add_synth,
     _add_convert,
+    _add_demo,
 ]
 
 

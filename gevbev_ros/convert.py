@@ -241,8 +241,12 @@ def convert(
     epoch = scenario_epoch_ns(scenario.name)
     indices = list(scenario.frame_indices)[: max_frames if max_frames else None]
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.parent / f".{out.name}.partial-{os.getpid()}"
-    shutil.rmtree(tmp, ignore_errors=True)
+    # Written as <out.parent>/.<name>.partial-<pid>/<name> (rosbags names the .mcap after its
+    # directory), then moved to `out`: a failed run never leaves anything at `out`.
+    staging = out.parent / f".{out.name}.partial-{os.getpid()}"
+    shutil.rmtree(staging, ignore_errors=True)
+    staging.mkdir()
+    tmp = staging / out.name
     report = ConvertReport(bag=out)
     started = time.monotonic()
     sink = _BagSink(tmp, compress)
@@ -270,12 +274,13 @@ def convert(
         sink.close()
     except BaseException:
         sink.abort()
-        shutil.rmtree(tmp, ignore_errors=True)
+        shutil.rmtree(staging, ignore_errors=True)
         raise
     if report.frames == 0:
-        shutil.rmtree(tmp, ignore_errors=True)
+        shutil.rmtree(staging, ignore_errors=True)
         raise DataFormatError(f"{scenario_dir}: no readable frame to convert")
     tmp.rename(out)
+    staging.rmdir()
     report.messages, report.bytes = sink.messages, sink.bytes
     report.seconds = time.monotonic() - started
     return report

@@ -100,7 +100,8 @@ def summarize(records: list[MeterRecord]) -> list[TopicSummary]:
     out = []
     for topic in sorted(by_topic):
         recs = by_topic[topic]
-        frames = max(1, len({r.stamp_ns for r in recs}))
+        stamps = {r.stamp_ns for r in recs if r.stamp_ns >= 0}
+        frames = len(stamps) if stamps else len(recs)  # unstamped types: one message a frame
         total = sum(r.bytes for r in recs)
         layers = sorted({k for r in recs for k in r.layer_bytes})
         out.append(

@@ -94,3 +94,36 @@ def test_bag_play_rejects_a_directory_without_metadata(spawn, tmp_path: Path) ->
     out, _ = player.communicate(timeout=30)
     assert player.returncode == 2
     assert "not a rosbag2 directory (no metadata.yaml)" in out
+
+
+SAMPLE = Path(__file__).resolve().parents[2] / "bags" / "sample"
+
+
+@pytest.mark.ros
+def test_sample_bag_replays_completely_in_order(spawn, tmp_path: Path) -> None:
+    recorded = _recorded(SAMPLE)
+    with Reader(SAMPLE) as reader:
+        types = {c.topic: c.msgtype for c in reader.connections}
+    chosen = sorted(t for t in types if t.endswith(("/lidar/points", "/pose")))
+    chosen += ["/gt/objects", "/gt/road"]
+    specs = [f"{t}={types[t]}={len(recorded[t])}" for t in chosen]
+    listener = spawn(LISTENER, str(tmp_path / "got.json"), "60", *specs)
+    assert listener.stdout.readline().strip() == "listening"
+    player = spawn(
+        "-m",
+        "gevbev_ros.nodes.bag_play",
+        str(SAMPLE),
+        "--rate",
+        "2",
+        "--wait-subscribers",
+        "20",
+        "--topics",
+        *chosen,
+    )
+    out, _ = player.communicate(timeout=90)
+    assert player.returncode == 0, out
+    listener.communicate(timeout=60)
+    got: dict[str, list[str]] = {}
+    for topic, digest in json.loads((tmp_path / "got.json").read_text())["received"]:
+        got.setdefault(topic, []).append(digest)
+    assert got == {t: recorded[t] for t in chosen}

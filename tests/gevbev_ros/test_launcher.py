@@ -19,7 +19,7 @@ def test_resolves_executables_like_ros2_run() -> None:
     path = resolve_executable("gevbev_ros", "bag_play")
     assert path.parent.name == "gevbev_ros" and path.parent.parent.name == "lib"
     assert path.resolve() == (REPO / "scripts" / "bag_play").resolve()
-    with pytest.raises(ExecutableNotFoundError, match="available: .*bag_play"):
+    with pytest.raises(ExecutableNotFoundError, match=r"available: .*bag_play"):
         resolve_executable("gevbev_ros", "no_such_exe")
     with pytest.raises(ExecutableNotFoundError, match="not found in AMENT_PREFIX_PATH"):
         resolve_executable("no_such_package", "x")
