@@ -1,0 +1,220 @@
+"""gevbev_core CPM data <-> gevbev_msgs CpmRequest / CpmResponse (validated both ways)."""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+import numpy as np
+from gevbev_msgs.msg import CellEvidence, CpmRequest, CpmResponse
+
+from gevbev_core.cpm.encoding import (
+    MaskEncoding,
+    decode_compact,
+    decode_request_mask,
+    encode_compact,
+    encode_request_mask,
+    validate_float32,
+)
+from gevbev_core.cpm.select import CpmRequestData, CpmResponseData, LayerEvidence, Strategy
+from gevbev_core.errors import CpmDecodeError
+from gevbev_ros.bridge.arrays import from_seq, to_seq
+from gevbev_ros.bridge.evidential import grid_from_msg, grid_to_msg
+from gevbev_ros.bridge.geometry import (
+    header,
+    matrix_from_pose,
+    ns_from_time,
+    pose_from_matrix,
+    time_from_ns,
+)
+
+Encoding = Literal["float32", "compact"]
+LAYERS = ("road", "object")
+
+
+def _pose(msg: Any, where: str) -> np.ndarray:
+    try:
+        t = matrix_from_pose(msg)
+    except ValueError as exc:
+        raise CpmDecodeError(f"{where}: {exc}") from exc
+    if not np.isfinite(t).all():
+        raise CpmDecodeError(f"{where}: non-finite pose")
+    return t
+
+
+def request_to_msg(
+    request: CpmRequestData, frame_id: str, recipients: list[str] | None = None
+) -> CpmRequest:
+    msg = CpmRequest(
+        header=header(request.stamp_ns, frame_id),
+        ego_id=request.ego_id,
+        seq=request.seq,
+        ego_pose=pose_from_matrix(request.t_map_from_ego),
+        grid=grid_to_msg(request.grid),
+        u_threshold=float(request.u_threshold),
+        strategy=int(request.strategy),
+        mask_encoding=CpmRequest.MASK_ZLIB,
+        recipients=list(recipients or []),
+    )
+    if request.deadline_ns is not None:
+        msg.deadline = time_from_ns(request.deadline_ns)
+    for layer in LAYERS:
+        mask = request.mask(layer)
+        _, data = encode_request_mask(mask, MaskEncoding.ZLIB)
+        setattr(msg, f"{layer}_mask", to_seq(data, np.uint8))
+        setattr(msg, f"{layer}_count", int(mask.sum()))
+    return msg
+
+
+def request_from_msg(msg: Any) -> CpmRequestData:
+    """CpmRequestData of a message; CpmDecodeError naming the field for anything inconsistent."""
+    grid = grid_from_msg(msg.grid, "CpmRequest.grid")
+    masks = {}
+    for layer in LAYERS:
+        data = bytes(from_seq(getattr(msg, f"{layer}_mask"), np.uint8))
+        mask = decode_request_mask(data, grid.num_cells, int(msg.mask_encoding))
+        count = int(getattr(msg, f"{layer}_count"))
+        if int(mask.sum()) != count:
+            raise CpmDecodeError(
+                f"CpmRequest.{layer}_mask has {int(mask.sum())} cells, {layer}_count says {count}"
+            )
+        masks[layer] = mask
+    if int(msg.strategy) not in (s.value for s in Strategy):
+        raise CpmDecodeError(f"CpmRequest.strategy {msg.strategy} is unknown")
+    u = float(msg.u_threshold)
+    if not 0.0 <= u <= 1.0:
+        raise CpmDecodeError(f"CpmRequest.u_threshold {u} not in [0, 1]")
+    deadline = ns_from_time(msg.deadline)
+    return CpmRequestData(
+        ego_id=msg.ego_id,
+        seq=int(msg.seq),
+        stamp_ns=ns_from_time(msg.header.stamp),
+        t_map_from_ego=_pose(msg.ego_pose, "CpmRequest.ego_pose"),
+        grid=grid,
+        u_threshold=u,
+        strategy=Strategy(int(msg.strategy)),
+        road_mask=masks["road"],
+        object_mask=masks["object"],
+        deadline_ns=deadline if deadline > 0 else None,
+    )
+
+
+def cells_to_msg(
+    layer: LayerEvidence, request_mask: np.ndarray, encoding: Encoding
+) -> CellEvidence:
+    if encoding == "float32":
+        return CellEvidence(
+            encoding=CellEvidence.ENCODING_FLOAT32,
+            num_cells=len(layer),
+            cell_index=to_seq(layer.cells, np.uint32),
+            evidence=to_seq(layer.evidence.ravel(), np.float32),
+        )
+    data = encode_compact(request_mask, layer.cells, layer.evidence)
+    return CellEvidence(
+        encoding=CellEvidence.ENCODING_COMPACT,
+        num_cells=len(layer),
+        compact=to_seq(data, np.uint8),
+    )
+
+
+def cells_from_msg(msg: Any, request_mask: np.ndarray, where: str) -> LayerEvidence:
+    if msg.encoding == CellEvidence.ENCODING_FLOAT32:
+        cells = from_seq(msg.cell_index, np.uint32)
+        evidence = from_seq(msg.evidence, np.float32)
+        validate_float32(cells, evidence, num_grid_cells=request_mask.size)
+        evidence = evidence.reshape(-1, 2)
+    elif msg.encoding == CellEvidence.ENCODING_COMPACT:
+        cells, evidence = decode_compact(bytes(from_seq(msg.compact, np.uint8)), request_mask)
+    else:
+        raise CpmDecodeError(f"{where}.encoding {msg.encoding} is unknown")
+    if len(cells) != int(msg.num_cells):
+        raise CpmDecodeError(f"{where}: {len(cells)} cells, num_cells says {msg.num_cells}")
+    if len(cells) and not request_mask[cells].all():
+        raise CpmDecodeError(f"{where}: answers cells that were not requested")
+    return LayerEvidence(cells.astype(np.uint32), np.ascontiguousarray(evidence, np.float32))
+
+
+def response_to_msg(
+    response: CpmResponseData,
+    request: CpmRequestData,
+    frame_id: str,
+    *,
+    encoding: Encoding = "compact",
+    proposals: tuple[np.ndarray, np.ndarray] | None = None,
+    keypoints: tuple[np.ndarray, np.ndarray] | None = None,
+) -> CpmResponse:
+    """CpmResponse; proposals = (boxes float[P, 7], scores [P]); keypoints = (xyz [Q, 3],
+    features [Q, C]), both in the sender's frame."""
+    msg = CpmResponse(
+        header=header(response.stamp_ns, frame_id),
+        sender_id=response.sender_id,
+        ego_id=response.ego_id,
+        request_seq=response.request_seq,
+        sender_pose=pose_from_matrix(response.t_map_from_sender),
+        u_coop=float(response.u_coop),
+        road=cells_to_msg(response.road, request.road_mask, encoding),
+        object=cells_to_msg(response.object, request.object_mask, encoding),
+    )
+    if proposals is not None:
+        boxes, scores = proposals
+        msg.proposal_centers = to_seq(boxes[:, :3].ravel(), np.float32)
+        msg.proposal_sizes = to_seq(boxes[:, 3:6].ravel(), np.float32)
+        msg.proposal_yaws = to_seq(boxes[:, 6], np.float32)
+        msg.proposal_scores = to_seq(scores, np.float32)
+    if keypoints is not None:
+        xyz, features = keypoints
+        msg.keypoint_feature_dim = int(features.shape[1]) if features.ndim == 2 else 0
+        msg.keypoint_xyz = to_seq(xyz.ravel(), np.float32)
+        msg.keypoint_features = to_seq(features.ravel(), np.float32)
+    return msg
+
+
+def response_from_msg(msg: Any, request: CpmRequestData) -> CpmResponseData:
+    """CpmResponseData of a response to `request`; CpmDecodeError if it does not fit it."""
+    if msg.ego_id != request.ego_id or int(msg.request_seq) != request.seq:
+        raise CpmDecodeError(
+            f"CpmResponse from {msg.sender_id!r} answers {msg.ego_id!r}/{msg.request_seq}, "
+            f"not the request {request.ego_id!r}/{request.seq}"
+        )
+    u = float(msg.u_coop)
+    if not 0.0 < u <= 1.0:
+        raise CpmDecodeError(f"CpmResponse.u_coop {u} not in (0, 1]")
+    return CpmResponseData(
+        sender_id=msg.sender_id,
+        ego_id=msg.ego_id,
+        request_seq=int(msg.request_seq),
+        stamp_ns=ns_from_time(msg.header.stamp),
+        t_map_from_sender=_pose(msg.sender_pose, "CpmResponse.sender_pose"),
+        u_coop=u,
+        road=cells_from_msg(msg.road, request.road_mask, "CpmResponse.road"),
+        object=cells_from_msg(msg.object, request.object_mask, "CpmResponse.object"),
+    )
+
+
+def proposals_from_msg(msg: Any) -> tuple[np.ndarray, np.ndarray]:
+    """(boxes float64[P, 7], scores float32[P]) in the sender's frame; CpmDecodeError if the
+    arrays disagree."""
+    yaws = from_seq(msg.proposal_yaws, np.float32)
+    p = yaws.size
+    centers = from_seq(msg.proposal_centers, np.float32)
+    sizes = from_seq(msg.proposal_sizes, np.float32)
+    scores = from_seq(msg.proposal_scores, np.float32)
+    if centers.size != 3 * p or sizes.size != 3 * p or scores.size != p:
+        raise CpmDecodeError("CpmResponse proposals: array lengths disagree")
+    boxes = np.concatenate([centers.reshape(p, 3), sizes.reshape(p, 3), yaws[:, None]], axis=1)
+    if not np.isfinite(boxes).all() or not np.isfinite(scores).all():
+        raise CpmDecodeError("CpmResponse proposals: non-finite values")
+    return boxes.astype(np.float64), scores.copy()
+
+
+def keypoints_from_msg(msg: Any) -> tuple[np.ndarray, np.ndarray]:
+    """(xyz float32[Q, 3], features float32[Q, C]); CpmDecodeError if the arrays disagree."""
+    xyz = from_seq(msg.keypoint_xyz, np.float32)
+    feats = from_seq(msg.keypoint_features, np.float32)
+    c = int(msg.keypoint_feature_dim)
+    q = xyz.size // 3
+    if xyz.size % 3 or feats.size != q * c:
+        raise CpmDecodeError(
+            f"CpmResponse keypoints: {xyz.size} coordinates, {feats.size} feature values, "
+            f"feature_dim {c}"
+        )
+    return xyz.reshape(q, 3).copy(), feats.reshape(q, c).copy()

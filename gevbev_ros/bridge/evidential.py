@@ -1,0 +1,137 @@
+"""gevbev_core EvidenceField <-> gevbev_msgs EvidenceLayer / EvidentialMap."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from gevbev_msgs.msg import EvidenceLayer, EvidentialMap
+from gevbev_msgs.msg import GridSpec as GridSpecMsg
+
+from gevbev_core.data.types import GridSpec
+from gevbev_core.errors import CpmDecodeError
+from gevbev_core.evidential.field import EvidenceField
+from gevbev_ros.bridge.arrays import from_seq, to_seq
+from gevbev_ros.bridge.geometry import header, matrix_from_pose, ns_from_time, pose_from_matrix
+
+LAYER_IDS = {"road": EvidenceLayer.LAYER_ROAD, "object": EvidenceLayer.LAYER_OBJECT}
+
+
+def grid_to_msg(grid: GridSpec) -> GridSpecMsg:
+    return GridSpecMsg(
+        resolution=float(grid.resolution),
+        width=grid.width,
+        height=grid.height,
+        origin_x=float(grid.origin_x),
+        origin_y=float(grid.origin_y),
+    )
+
+
+def grid_from_msg(msg: Any, where: str = "grid") -> GridSpec:
+    """GridSpec of a message; CpmDecodeError for a zero/negative or absurd grid."""
+    res, w, h = float(msg.resolution), int(msg.width), int(msg.height)
+    if not (res > 0 and np.isfinite(res)) or w <= 0 or h <= 0 or w * h > 2**24:
+        raise CpmDecodeError(f"{where}: invalid grid {w} x {h} cells of {res} m")
+    # float32 on the wire: round so 0.4 comes back as 0.4
+    return GridSpec(
+        round(res, 6), w, h, round(float(msg.origin_x), 4), round(float(msg.origin_y), 4)
+    )
+
+
+def field_to_layer(
+    field: EvidenceField, layer: str, grid: GridSpec | None = None
+) -> EvidenceLayer:
+    """EvidenceLayer of a field; with a grid also the evidence drawn at its observed cells."""
+    cells, cell_ev = (
+        field.rasterize(grid)
+        if grid is not None
+        else (np.zeros(0, np.uint32), np.zeros((0, 2), np.float32))
+    )
+    return EvidenceLayer(
+        layer=LAYER_IDS[layer],
+        nu=float(field.nu),
+        centers_xy=to_seq(field.centers.ravel(), np.float32),
+        evidence=to_seq(field.evidence.ravel(), np.float32),
+        sigmas=to_seq(
+            field.sigmas.ravel() if field.sigmas is not None else np.zeros(0), np.float32
+        ),
+        cell_index=to_seq(cells, np.uint32),
+        cell_evidence=to_seq(cell_ev.ravel(), np.float32),
+    )
+
+
+def layer_to_field(msg: Any, frame_id: str, cell_size: float = 0.4) -> EvidenceField:
+    """EvidenceField of an EvidenceLayer; CpmDecodeError when the arrays are inconsistent."""
+    centers = from_seq(msg.centers_xy, np.float32)
+    evidence = from_seq(msg.evidence, np.float32)
+    sigmas = from_seq(msg.sigmas, np.float32)
+    n = centers.size // 2
+    if centers.size % 2 or evidence.size != 2 * n or sigmas.size not in (0, 4 * n):
+        raise CpmDecodeError(
+            f"EvidenceLayer: {centers.size} centre values, {evidence.size} evidence values, "
+            f"{sigmas.size} sigma values do not describe the same N centres"
+        )
+    try:
+        return EvidenceField(
+            centers.reshape(n, 2),
+            evidence.reshape(n, 2),
+            sigmas.reshape(n, 4) if sigmas.size else None,
+            frame_id,
+            nu=float(msg.nu),
+            cell_size=cell_size,
+        )
+    except ValueError as exc:
+        raise CpmDecodeError(f"EvidenceLayer: {exc}") from exc
+
+
+@dataclass(frozen=True)
+class MapData:
+    """A decoded EvidentialMap: both fields in `frame_id`, its pose in "map" and its grid."""
+
+    cav_id: str
+    stamp_ns: int
+    frame_id: str
+    t_map_from_sensor: np.ndarray
+    grid: GridSpec
+    road: EvidenceField
+    object: EvidenceField
+    processing_time: float
+
+
+def map_to_msg(
+    cav_id: str,
+    stamp_ns: int,
+    *,
+    t_map_from_sensor: np.ndarray,
+    grid: GridSpec,
+    road: EvidenceField,
+    obj: EvidenceField,
+    processing_time: float = 0.0,
+    with_cells: bool = True,
+) -> EvidentialMap:
+    """EvidentialMap of both fields (frame: the fields'); with_cells adds the raster part."""
+    g = grid if with_cells else None
+    return EvidentialMap(
+        header=header(stamp_ns, road.frame_id),
+        cav_id=cav_id,
+        sensor_pose=pose_from_matrix(t_map_from_sensor),
+        grid=grid_to_msg(grid),
+        road=field_to_layer(road, "road", g),
+        object=field_to_layer(obj, "object", g),
+        processing_time=float(processing_time),
+    )
+
+
+def map_from_msg(msg: Any) -> MapData:
+    frame = msg.header.frame_id
+    return MapData(
+        cav_id=msg.cav_id,
+        stamp_ns=ns_from_time(msg.header.stamp),
+        frame_id=frame,
+        t_map_from_sensor=matrix_from_pose(msg.sensor_pose),
+        grid=grid_from_msg(msg.grid, "EvidentialMap.grid"),
+        road=layer_to_field(msg.road, frame),
+        object=layer_to_field(msg.object, frame),
+        processing_time=float(msg.processing_time),
+    )
