@@ -33,18 +33,23 @@ from tests.gevbev_core.data.test_sample import (
 # ------------------------------------------------------------------------------------ free space
 
 
-def slow_free_space(xyz: np.ndarray, cfg: FreeSpaceConfig) -> list[tuple[float, float, float]]:
+OPV2V_DISTANCES = (1.5, 3.0, 4.5, 6.0, 7.5)  # the paper: a 1.5 m step up to 7.5 m
+
+
+def slow_free_space(
+    xyz: np.ndarray, height: float = -1.5, distances: tuple[float, ...] = OPV2V_DISTANCES
+) -> list[tuple[float, float, float]]:
     """Every candidate point, ray by ray, before the voxel down-sampling."""
     out = []
     for x, y, z in np.asarray(xyz, np.float64):
-        if z >= cfg.height:
+        if z >= height:
             continue
         d = math.hypot(x, y)
-        for delta in cfg.distances():
+        for delta in distances:
             if d <= delta:
                 continue
             f = (d - delta) / d
-            if z * f < cfg.height:
+            if z * f < height:
                 out.append((x * f, y * f, z * f))
     return out
 
@@ -66,10 +71,11 @@ def test_free_space_distances() -> None:
 def test_free_space_points_match_a_per_ray_loop() -> None:
     rng = np.random.default_rng(0)
     xyz = ground_ring(rng, 1500, r_max=30.0)
-    xyz[:5] = [[0.5, 0, -1.8], [1.0, 0.0, -1.6], [0, 0, -1.8], [20, 0, -1.0], [3, 4, -3.0]]
+    # near the sensor, right below it, not ground, deep below (a ramp): rays of every kind
+    xyz[:6] = [[0.5, 0, -1.8], [1, 0, -1.6], [0, 0, -1.8], [20, 0, -1.0], [3, 4, -3], [0, 25, -3]]
     cfg = FreeSpaceConfig()
     got = free_space_points(xyz, cfg)
-    ref = np.array(slow_free_space(xyz, cfg))
+    ref = np.array(slow_free_space(xyz))
     assert got.dtype == np.float32 and len(got) > 100
     # one point per occupied voxel, the voxels are exactly those of the candidates ...
     assert len(voxel_keys(got, 0.4)) == len(got)
@@ -104,7 +110,7 @@ def test_build_sample_free_space_lies_on_each_cavs_rays() -> None:
         t_inv = np.linalg.inv(s.t_ego_from_cav[k])
         local = mine @ t_inv[:3, :3].T + t_inv[:3, 3]
         assert (local[:, 2] < -1.5).all()
-        ref = np.array(slow_free_space(cav.points.xyz, FreeSpaceConfig()))
+        ref = np.array(slow_free_space(cav.points.xyz))
         d = np.abs(local[:, None, :] - ref[None, :, :]).max(axis=2).min(axis=1)
         assert d.max() < 1e-3
 
