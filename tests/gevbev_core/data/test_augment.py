@@ -65,7 +65,7 @@ def test_free_space_distances() -> None:
     np.testing.assert_allclose(public.distances(), [1, 2.5, 4, 5.5, 7, 8.5])
     for bad in ({"step": 0.0}, {"start": 9.0}, {"voxel": -1.0}):
         with pytest.raises(ConfigError):
-            FreeSpaceConfig(**bad)  # type: ignore[arg-type]
+            FreeSpaceConfig(**bad)
 
 
 def test_free_space_points_match_a_per_ray_loop() -> None:

@@ -340,3 +340,31 @@ def test_count_points_in_boxes_matches_the_dense_op() -> None:
     got = count_points_in_boxes(xyz, boxes)
     np.testing.assert_array_equal(got, points_in_boxes(xyz, boxes).sum(axis=0))
     assert got.sum() > 100
+
+
+@pytest.fixture(scope="module")
+def synth_frame() -> ScenarioFrame:
+    from gevbev_core.data.synth.generate import make_scenario, render_frame
+
+    sc = make_scenario(3, frames=1, cavs=3, beams=32)
+    return ScenarioFrame(sc.name, 0, 0, render_frame(sc, 0))
+
+
+def test_synthetic_frame_cooperative_cavs_are_gt_boxes_and_the_ego_is_not(
+    synth_frame: ScenarioFrame,
+) -> None:
+    s = build_sample(synth_frame)
+    assert s.num_cavs == 3 and len(s.boxes) > 3
+    inside, _ = bev_box_query(s.origins[:, :2], s.boxes.data, 0.0)
+    # the ego's own vehicle was removed; each cooperative CAV (seen by the others) is a GT box
+    # around its own sensor, with the CAV's id (the synthetic world numbers CAVs like vehicles)
+    assert inside[0] == -1 and int(s.cav_ids[0]) not in s.boxes.ids.tolist()
+    for k in (1, 2):
+        assert inside[k] >= 0 and s.boxes.ids[inside[k]] == int(s.cav_ids[k])
+        assert s.box_num_points[inside[k]] > 3
+    assert s.box_num_points.tolist() == points_in_boxes(s.points, s.boxes.data).sum(0).tolist()
+    # the ego's road raster comes along unchanged, in the ego frame
+    assert s.road is synth_frame.ego.road and s.road is not None
+    ground = s.points[(s.cav_index == 0) & (s.points[:, 2] < -1.7)]
+    on_road, _ = s.road.grid.cell_of(ground[:, :2].astype(np.float64))
+    assert 0.2 < s.road.mask.ravel()[on_road[on_road >= 0]].mean() < 1.0
