@@ -76,7 +76,7 @@ class Sample:
     t_ego_from_cav float64[K, 4, 4]: CAV k's sensor frame -> ego frame as the model believes it
     (with localization noise if any; after geometric augmentation an affine map that may scale
     and mirror). boxes: GT in the ego frame; box_num_points int64[M]: real (non-free-space)
-    points of all CAVs inside each box, counted when the sample was built.
+    points of the sample inside each box (build_sample, ego_only and augment_geometric recount).
     road / vehicles: the ego's BEV ground truth (None when the dataset has none);
     road_valid / vehicles_valid bool[H, W]: cells whose value is known (None: all; geometric
     augmentation rotates part of the raster in from outside the original one).
