@@ -60,6 +60,8 @@ class DistHeadConfig:
       softplus every observed cell would carry evidence. The dead-ReLU risk is bounded by the BN
       in front of the last Linear (pre-activations stay centred, so about half the units fire
       for any input) and softplus stays available for ablation.
+    - executor: how the expansion convs run, "sparse" (gather / matmul / scatter on index
+      pairs) or "dense" (masked dense conv2d, same sites and weights; see CoordinateExpansion).
     - leaky_slope / bn_momentum: LeakyReLU slope and BN momentum of the expansion blocks.
     """
 
@@ -73,6 +75,7 @@ class DistHeadConfig:
     dropout: float = 0.5
     max_centres: int = 300_000
     activation: Literal["relu", "softplus"] = "relu"
+    executor: Literal["sparse", "dense"] = "sparse"
     leaky_slope: float = 0.01
     bn_momentum: float = 0.1
 
@@ -107,6 +110,10 @@ class DistHeadConfig:
         _require(
             self.activation in ("relu", "softplus"),
             f"DistHeadConfig.activation must be 'relu' or 'softplus', got {self.activation!r}",
+        )
+        _require(
+            self.executor in ("sparse", "dense"),
+            f"DistHeadConfig.executor must be 'sparse' or 'dense', got {self.executor!r}",
         )
         _require(0.0 <= self.leaky_slope < 1.0, "DistHeadConfig.leaky_slope must be in [0, 1)")
         _require(0.0 < self.bn_momentum <= 1.0, "DistHeadConfig.bn_momentum must be in (0, 1]")
@@ -172,7 +179,11 @@ class CoordinateExpansion(nn.Module):
     (conv, activation, norm). Gaps between laser rings close within the total growth.
 
     forward(p2: Sparse2D) -> Sparse2D with `channels` features, rows sorted by (b, y, x), same
-    grid and stride.
+    grid and stride. executor "sparse" runs the convs on index pairs (spconv_cpu); "dense"
+    runs the same weights as masked dense conv2d on the [B, C, H, W] grid (zeros off the active
+    set, the output sites from a max-pool of the occupancy): the same sites and, up to float
+    summation order, the same features; much faster once the expansion fills most of the grid
+    (a 64-beam sweep fills about 95 % of it), at B * C * H * W floats of memory.
     """
 
     def __init__(
@@ -183,9 +194,11 @@ class CoordinateExpansion(nn.Module):
         *,
         slope: float = 0.01,
         momentum: float = 0.1,
+        executor: Literal["sparse", "dense"] = "sparse",
     ) -> None:
         super().__init__()
         self.kernels = tuple(kernels)
+        self.executor = executor
         self.convs = nn.ModuleList()
         self.norms = nn.ModuleList()
         cin = in_channels
@@ -196,12 +209,20 @@ class CoordinateExpansion(nn.Module):
         self.act = nn.LeakyReLU(slope)
         self.out_channels = cin
 
+    def _layers(self) -> list[tuple[SparseConv2d, nn.BatchNorm1d]]:
+        out = []
+        for conv, bn in zip(self.convs, self.norms, strict=True):
+            assert isinstance(conv, SparseConv2d) and isinstance(bn, nn.BatchNorm1d)
+            out.append((conv, bn))
+        return out
+
     def forward(self, p2: Sparse2D) -> Sparse2D:
+        if self.executor == "dense":
+            return self._forward_dense(p2)
         # A fresh tensor: the expansion's pairs must not land in the backbone's index cache.
         x = SparseTensor(p2.features, p2.coords, p2.tensor.spatial_shape, p2.batch_size)
-        for conv, bn in zip(self.convs, self.norms, strict=True):
+        for conv, bn in self._layers():
             y: SparseTensor = conv(x)
-            assert isinstance(bn, nn.BatchNorm1d)
             x = y.replace_features(_batch_norm(bn, self.act(y.features)))
         c = x.coords.to(torch.int64)
         ny, nx = x.spatial_shape
@@ -209,6 +230,28 @@ class CoordinateExpansion(nn.Module):
         out = SparseTensor(
             x.features[order], x.coords[order].contiguous(), x.spatial_shape, x.batch_size
         )
+        return Sparse2D(out, p2.grid, p2.stride)
+
+    def _forward_dense(self, p2: Sparse2D) -> Sparse2D:
+        b = p2.batch_size
+        h, w = p2.tensor.spatial_shape
+        feats = p2.features
+        idx = p2.coords.to(torch.int64)
+        occ = feats.new_zeros((b, 1, h, w))
+        occ[idx[:, 0], 0, idx[:, 1], idx[:, 2]] = 1.0
+        for conv, bn in self._layers():
+            k = conv.kernel_size[0]
+            grid = feats.new_zeros((b, h, w, feats.shape[1]))
+            grid = grid.index_put((idx[:, 0], idx[:, 1], idx[:, 2]), feats)
+            # Sparse weight [C_out, ky, kx, C_in] is torch's cross-correlation kernel
+            # [C_out, C_in, ky, kx]: input cell = output cell - padding + offset.
+            y = F.conv2d(grid.permute(0, 3, 1, 2), conv.weight.permute(0, 3, 1, 2), padding=k // 2)
+            # A regular conv's output sites: every cell whose window holds an active input.
+            occ = F.max_pool2d(occ, k, stride=1, padding=k // 2)
+            idx = torch.nonzero(occ[:, 0] > 0)  # sorted by (b, y, x)
+            feats = y.permute(0, 2, 3, 1)[idx[:, 0], idx[:, 1], idx[:, 2]]
+            feats = _batch_norm(bn, self.act(feats))
+        out = SparseTensor(feats, idx.to(torch.int32), (h, w), b)
         return Sparse2D(out, p2.grid, p2.stride)
 
 
@@ -244,6 +287,7 @@ class DistributionHead(nn.Module):
             cfg.expansion_kernels,
             slope=cfg.leaky_slope,
             momentum=cfg.bn_momentum,
+            executor=cfg.executor,
         )
         self.fc1 = nn.Linear(cfg.channels, cfg.hidden, bias=True)
         self.bn1 = nn.BatchNorm1d(cfg.hidden, momentum=cfg.bn_momentum)

@@ -159,6 +159,7 @@ def slow_cell_rows(
         {"nu": -1.0},
         {"channels": 0},
         {"activation": "tanh"},
+        {"executor": "gpu"},
     ],
 )
 def test_bad_config_raises_config_error(kwargs: dict[str, object]) -> None:
@@ -208,12 +209,15 @@ def test_output_shapes_ranges_and_centres(variant: str, training: bool) -> None:
     assert bool((key[1:] > key[:-1]).all())
 
 
+@pytest.mark.parametrize("executor", ["sparse", "dense"])
 @pytest.mark.parametrize("kernels", [(5, 5, 3), (3,), (1, 3)])
-def test_expansion_grows_sites_exactly_as_dense_reference(kernels: tuple[int, ...]) -> None:
+def test_expansion_grows_sites_exactly_as_dense_reference(
+    kernels: tuple[int, ...], executor: str
+) -> None:
     # Sites near the border too: growth is clipped to the grid.
     sites = [*random_sites(12, (30, 40), 2, seed=5), (0, 0, 0), (1, 29, 39), (1, 0, 20)]
     p2 = make_p2(sites)
-    exp = head(expansion_kernels=kernels).expand(p2)
+    exp = head(expansion_kernels=kernels, executor=executor).expand(p2)
     got = {tuple(r) for r in exp.coords.tolist()}
     assert len(got) == exp.coords.shape[0]
     assert got == dense_expanded_sites(p2, kernels)
@@ -246,6 +250,29 @@ def test_expansion_features_match_dense_reference() -> None:
     assert len(ref) == exp.coords.shape[0]
     for site, feat in zip(exp.coords.tolist(), exp.features, strict=True):
         torch.testing.assert_close(feat, ref[tuple(site)], rtol=1e-10, atol=1e-10)
+
+
+@pytest.mark.parametrize("training", [True, False])
+def test_dense_executor_equals_sparse_with_same_weights(training: bool) -> None:
+    p2 = make_p2(random_sites(30, (30, 40), 2, seed=12), dtype=torch.float64)
+    sparse = head("gevbev").double()
+    dense = head("gevbev", executor="dense").double()
+    dense.load_state_dict(sparse.state_dict())
+    sparse.train(training)
+    dense.train(training)
+    outs = []
+    for hd in (sparse, dense):
+        f = p2.features.clone().requires_grad_(True)
+        e = hd.expand(p2.replace_features(f))
+        (
+            e.features * torch.linspace(-1, 1, e.features.numel()).view_as(e.features)
+        ).sum().backward()
+        outs.append((e, f.grad, hd.expansion.convs[0].weight.grad))
+    (es, gs, ws), (ed, gd, wd) = outs
+    assert torch.equal(es.coords, ed.coords)
+    torch.testing.assert_close(es.features, ed.features, rtol=1e-10, atol=1e-10)
+    torch.testing.assert_close(gs, gd, rtol=1e-10, atol=1e-10)
+    torch.testing.assert_close(ws, wd, rtol=1e-10, atol=1e-10)
 
 
 def test_samples_do_not_mix_in_the_expansion() -> None:
@@ -604,11 +631,12 @@ def test_to_fields_needs_one_frame_id_per_sample() -> None:
 # ---------------------------------------------------------------- empty input
 
 
+@pytest.mark.parametrize("executor", ["sparse", "dense"])
 @pytest.mark.parametrize("variant", VARIANTS)
 @pytest.mark.parametrize("training", [True, False])
-def test_zero_sites(variant: str, training: bool) -> None:
+def test_zero_sites(variant: str, training: bool, executor: str) -> None:
     p2 = make_p2(torch.zeros(0, 3, dtype=torch.int64))
-    hd = head(variant)
+    hd = head(variant, executor=executor)
     hd.train(training)
     out = hd(p2)
     assert len(out) == 0 and out.num_sites == 0
