@@ -53,45 +53,29 @@ def ring_cloud(
     return xyz[keep].astype(np.float32), inten[keep].astype(np.float32)
 
 
-def time_config(name: str, config: BackboneConfig, points: PointBatch, runs: int) -> None:
-    model = Backbone(config).eval()
-    stages: dict[str, list[float]] = {
-        "voxelize": [],
-        "encoder": [],
-        "decoder": [],
-        "compress": [],
-        "total": [],
-    }
-    with torch.inference_mode():
-        for i in range(runs + 2):
-            t0 = time.perf_counter()
-            voxels, x0, embed = model.voxelize(points)
-            t1 = time.perf_counter()
-            enc = model.unet.encode(x0)
-            t2 = time.perf_counter()
-            unet = model.unet.decode(enc)
-            torch.cat([model.point_voxel_features(unet, voxels), embed], dim=1)
-            t3 = time.perf_counter()
-            p2, p4 = model.compress(unet)
-            t4 = time.perf_counter()
-            if i < 2:  # warm-up
-                continue
-            for key, dt in zip(stages, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t4 - t0), strict=True):
-                stages[key].append(dt * 1e3)
-    sizes = [e.num_sites for e in enc]
-    print(
-        f"{name}: {points.xyz.shape[0]} points, voxels per stride 1/2/4/8 = {sizes}, "
-        f"BEV cells p2 {p2.num_cells} p4 {p4.num_cells}"
-    )
-    for key, values in stages.items():
-        arr = np.asarray(values)
-        print(f"  {key:9s} median {np.median(arr):7.1f} ms  p90 {np.percentile(arr, 90):7.1f} ms")
-    print(f"  total mean {statistics.fmean(stages['total']):.1f} ms over {runs} runs")
+STAGES = ("voxelize", "encoder", "decoder", "compress", "total")
+
+
+def run_once(model: Backbone, points: PointBatch) -> tuple[list[float], list[int], list[int]]:
+    """Stage latencies in ms, active sites per encoder stride and BEV cells (P2, P4)."""
+    t0 = time.perf_counter()
+    voxels, x0, embed = model.voxelize(points)
+    t1 = time.perf_counter()
+    enc = model.unet.encode(x0)
+    t2 = time.perf_counter()
+    unet = model.unet.decode(enc)
+    torch.cat([model.point_voxel_features(unet, voxels), embed], dim=1)
+    t3 = time.perf_counter()
+    p2, p4 = model.compress(unet)
+    t4 = time.perf_counter()
+    times = [(b - a) * 1e3 for a, b in ((t0, t1), (t1, t2), (t2, t3), (t3, t4), (t0, t4))]
+    return times, [e.num_sites for e in enc], [p2.num_cells, p4.num_cells]
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--runs", type=int, default=15)
+    parser.add_argument("--warmup", type=int, default=4)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--beams", type=int, default=64)
     args = parser.parse_args()
@@ -99,9 +83,34 @@ def main() -> None:
     torch.manual_seed(0)
     xyz, inten = ring_cloud(beams=args.beams)
     points = PointBatch.from_clouds([(xyz, inten)])
-    print(f"torch {torch.__version__}, {args.threads} threads (timings under shared-CPU load)")
-    for name, cfg in (("paper", BackboneConfig.paper()), ("fast", BackboneConfig.fast())):
-        time_config(name, cfg, points, args.runs)
+    models = {
+        "paper": Backbone(BackboneConfig.paper()).eval(),
+        "fast": Backbone(BackboneConfig.fast()).eval(),
+    }
+    times: dict[str, list[list[float]]] = {name: [] for name in models}
+    sizes: dict[str, tuple[list[int], list[int]]] = {}
+    print(
+        f"torch {torch.__version__}, {args.threads} threads, {points.xyz.shape[0]} points "
+        f"({args.beams} beams); CPU shared with other jobs: read medians"
+    )
+    with torch.inference_mode():
+        # Warm-up: this VM backs fresh memory lazily, so the first runs are up to 20x slower.
+        for _ in range(args.warmup):
+            for model in models.values():
+                run_once(model, points)
+        for _ in range(args.runs):  # interleaved, so load spikes hit both alike
+            for name, model in models.items():
+                t, enc, bev = run_once(model, points)
+                times[name].append(t)
+                sizes[name] = (enc, bev)
+    for name, runs in times.items():
+        enc, bev = sizes[name]
+        print(f"{name}: sites per stride 1/2/4/8 = {enc}, BEV cells P2 {bev[0]} P4 {bev[1]}")
+        arr = np.asarray(runs)
+        for i, stage in enumerate(STAGES):
+            med, p90 = np.median(arr[:, i]), np.percentile(arr[:, i], 90)
+            print(f"  {stage:9s} median {med:7.1f} ms  p90 {p90:7.1f} ms")
+        print(f"  total mean {statistics.fmean(arr[:, -1]):.1f} ms over {args.runs} runs")
 
 
 if __name__ == "__main__":

@@ -340,11 +340,24 @@ def sparse_conv_features(
     else:
         out = features.new_zeros((num_out, c_out))
         skip = -1
-    for k in range(kv):
-        if k == skip or src_all[k].numel() == 0:
-            continue
-        gathered = features.index_select(0, src_all[k])
-        out.index_add_(0, dst_all[k], gathered @ w[k])
+    offsets = [k for k in range(kv) if k != skip and src_all[k].numel() > 0]
+    if not offsets:
+        return out
+    if torch.is_grad_enabled() and (features.requires_grad or weight.requires_grad):
+        for k in offsets:
+            gathered = features.index_select(0, src_all[k])
+            out.index_add_(0, dst_all[k], gathered @ w[k])
+        return out
+    # Inference: the same ops into two reused buffers (fewer large allocations, which this
+    # kind of VM backs lazily and slowly).
+    most = max(int(src_all[k].numel()) for k in offsets)
+    gather_buf = features.new_empty((most, c_in))
+    mm_buf = features.new_empty((most, c_out))
+    for k in offsets:
+        n = int(src_all[k].numel())
+        torch.index_select(features, 0, src_all[k], out=gather_buf[:n])
+        torch.mm(gather_buf[:n], w[k], out=mm_buf[:n])
+        out.index_add_(0, dst_all[k], mm_buf[:n])
     return out
 
 

@@ -203,6 +203,25 @@ def test_one_and_two_threads_agree(dtype: torch.dtype) -> None:
         torch.testing.assert_close(a, b, rtol=tol, atol=tol)
 
 
+def test_inference_path_matches_autograd_path() -> None:
+    # Without autograd the executor reuses buffers (out= ops): same numbers, any thread count.
+    torch.manual_seed(1)
+    x = random_sites(3000, (12, 60, 60), 2, seed=8, channels=16)
+    convs: list[torch.nn.Module] = [
+        SubMConv3d(16, 24, 3, indice_key="s1").double(),
+        SparseConv3d(24, 24, 2, stride=2, indice_key="d2").double(),
+        SparseInverseConv3d(24, 8, 2, indice_key="d2").double(),
+    ]
+    reference, _ = _run_chain(x, convs)
+    for n in (1, 2):
+        with threads(n), torch.no_grad():
+            y = x
+            for conv in convs:
+                y = conv(y)
+                y = y.replace_features(torch.nn.functional.leaky_relu(y.features, 0.1))
+        torch.testing.assert_close(y.features, reference, rtol=1e-12, atol=1e-12)
+
+
 def test_matches_spconv_single_thread_with_same_weights() -> None:
     # Cross-checks the weight layout against spconv itself and needs the CPU stream patch for
     # spconv's backward pass.
