@@ -404,7 +404,7 @@ class _SparseConvNd(nn.Module):
         self.reset_parameters()
 
     def reset_parameters(self) -> None:
-        """Kaiming-uniform over the fan-in C_in * kernel volume, as torch's ConvNd."""
+        """Uniform with standard deviation 1 / sqrt(fan-in), fan-in = C_in * kernel volume."""
         fan_in = self.in_channels * math.prod(self.kernel_size)
         bound = 1.0 / math.sqrt(fan_in)
         nn.init.uniform_(self.weight, -math.sqrt(3.0) * bound, math.sqrt(3.0) * bound)
