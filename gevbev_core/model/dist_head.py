@@ -60,8 +60,11 @@ class DistHeadConfig:
       softplus every observed cell would carry evidence. The dead-ReLU risk is bounded by the BN
       in front of the last Linear (pre-activations stay centred, so about half the units fire
       for any input) and softplus stays available for ablation.
-    - executor: how the expansion convs run, "sparse" (gather / matmul / scatter on index
-      pairs) or "dense" (masked dense conv2d, same sites and weights; see CoordinateExpansion).
+    - executor: how the expansion convs run, "dense" (masked dense conv2d) or "sparse"
+      (gather / matmul / scatter on spconv index pairs). Both are the same regular sparse conv
+      (same weights, same output sites; tested equal); dense is the default because the
+      expansion fills ~95 % of a 64-beam P2 grid, where it was 10-20x faster on this machine
+      (see CoordinateExpansion).
     - leaky_slope / bn_momentum: LeakyReLU slope and BN momentum of the expansion blocks.
     """
 
@@ -75,7 +78,7 @@ class DistHeadConfig:
     dropout: float = 0.5
     max_centres: int = 300_000
     activation: Literal["relu", "softplus"] = "relu"
-    executor: Literal["sparse", "dense"] = "sparse"
+    executor: Literal["sparse", "dense"] = "dense"
     leaky_slope: float = 0.01
     bn_momentum: float = 0.1
 
@@ -194,7 +197,7 @@ class CoordinateExpansion(nn.Module):
         *,
         slope: float = 0.01,
         momentum: float = 0.1,
-        executor: Literal["sparse", "dense"] = "sparse",
+        executor: Literal["sparse", "dense"] = "dense",
     ) -> None:
         super().__init__()
         self.kernels = tuple(kernels)

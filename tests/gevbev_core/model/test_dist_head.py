@@ -172,6 +172,7 @@ def test_reference_defaults_grow_by_two_metres() -> None:
     assert cfg.expansion_kernels == (5, 5, 3)
     assert cfg.growth_cells * RES == pytest.approx(2.0)
     assert (cfg.nu, cfg.sigma0, cfg.dropout, cfg.num_outputs) == (2.0, 0.1, 0.5, 6)
+    assert cfg.executor == "dense" and cfg.activation == "relu"
 
 
 # ---------------------------------------------------------------- forward
@@ -232,9 +233,10 @@ def test_single_site_grows_to_a_square_of_two_metres() -> None:
     assert (int(c[:, 2].min()), int(c[:, 2].max())) == (15, 25)
 
 
-def test_expansion_features_match_dense_reference() -> None:
+@pytest.mark.parametrize("executor", ["sparse", "dense"])
+def test_expansion_features_match_dense_reference(executor: str) -> None:
     p2 = make_p2(random_sites(20, (20, 24), 2, seed=8), (20, 24), channels=6, dtype=torch.float64)
-    hd = head(in_channels=6, channels=5).double()
+    hd = head(in_channels=6, channels=5, executor=executor).double()
     g = torch.Generator().manual_seed(2)
     for bn in hd.expansion.norms:
         assert isinstance(bn, torch.nn.BatchNorm1d)
@@ -255,7 +257,7 @@ def test_expansion_features_match_dense_reference() -> None:
 @pytest.mark.parametrize("training", [True, False])
 def test_dense_executor_equals_sparse_with_same_weights(training: bool) -> None:
     p2 = make_p2(random_sites(30, (30, 40), 2, seed=12), dtype=torch.float64)
-    sparse = head("gevbev").double()
+    sparse = head("gevbev", executor="sparse").double()
     dense = head("gevbev", executor="dense").double()
     dense.load_state_dict(sparse.state_dict())
     sparse.train(training)
@@ -275,12 +277,13 @@ def test_dense_executor_equals_sparse_with_same_weights(training: bool) -> None:
     torch.testing.assert_close(ws, wd, rtol=1e-10, atol=1e-10)
 
 
-def test_samples_do_not_mix_in_the_expansion() -> None:
+@pytest.mark.parametrize("executor", ["sparse", "dense"])
+def test_samples_do_not_mix_in_the_expansion(executor: str) -> None:
     # The same cell in two samples, different features: each sample's output equals its own
     # single-sample run.
     sites = [(0, 10, 10), (0, 12, 13), (1, 10, 10)]
     p2 = make_p2(sites)
-    hd = head().eval()
+    hd = head(executor=executor).eval()
     with torch.no_grad():
         both = hd.expand(p2)
         for b in (0, 1):
