@@ -169,10 +169,61 @@ def _add_demo(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(handler=_cmd_demo)
 
 
+def _cmd_train(args: argparse.Namespace) -> int:
+    from gevbev_core.errors import GevbevError
+    from gevbev_core.model.gevbev import ModelConfig
+    from gevbev_core.train.loop import TrainConfig, train
+
+    model = ModelConfig.for_variant(args.variant, paper_backbone=args.paper_backbone)
+    config = TrainConfig(
+        epochs=args.epochs,
+        batch_size=args.batch_size,
+        lr=args.lr,
+        seed=args.seed,
+        workers=args.workers,
+        max_steps=args.max_steps,
+        threads=args.threads,
+        device=args.device,
+    )
+    try:
+        train(args.data, args.out, model, config)
+    except GevbevError as exc:
+        print(f"gevbev train: {exc}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _add_train(sub: argparse._SubParsersAction) -> None:
+    from gevbev_core.model.gevbev import VARIANTS
+
+    p = sub.add_parser(
+        "train",
+        help="train a GevBEV model on OPV2V-format scenarios",
+        description="Trains on every (frame, CAV) of the scenarios under --data (a split or a "
+        "scenario folder); checkpoints to --out every 200 steps and resumes from it.",
+    )
+    p.add_argument("--data", type=Path, required=True)
+    p.add_argument("--variant", default="gevbev", choices=VARIANTS)
+    p.add_argument("--out", type=Path, required=True, help="checkpoint file (.pt)")
+    p.add_argument("--epochs", type=int, default=10)
+    p.add_argument("--batch-size", type=int, default=2)
+    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--max-steps", type=int, default=0, help="stop after N steps (0: no cap)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--workers", type=int, default=1, help="data loading processes")
+    p.add_argument("--threads", type=int, default=2, help="torch CPU threads")
+    p.add_argument("--device", default="auto", help="auto | cpu | cuda")
+    p.add_argument(
+        "--paper-backbone", action="store_true", help="the paper's U-Net widths (slower)"
+    )
+    p.set_defaults(handler=_cmd_train)
+
+
 SUBCOMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [
     _add_run,
     _add_synth,
     _add_convert,
+    _add_train,
     _add_demo,
 ]
 

@@ -1,0 +1,205 @@
+"""The GevBEV model: backbone, road and object distribution heads, stage-one detection head."""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+import torch
+from numpy.typing import NDArray
+from torch import Tensor, nn
+
+from gevbev_core.data.augment import FreeSpaceConfig
+from gevbev_core.errors import ConfigError
+from gevbev_core.evidential.field import EvidenceField
+from gevbev_core.model.backbone import Backbone, BackboneOutput
+from gevbev_core.model.config import BackboneConfig
+from gevbev_core.model.det_head import DetectionHead, Detections, DetHeadConfig, DetOutput
+from gevbev_core.model.dist_head import DistHeadConfig, DistOutput, DistributionHead
+from gevbev_core.model.dist_head_fields import SoftmaxField
+from gevbev_core.model.voxelize import PointBatch
+
+__all__ = ["VARIANTS", "GevBEV", "ModelConfig", "ModelOutput", "Prediction", "TargetBatch"]
+
+Variant = Literal["gevbev", "evibev", "bev", "gevbev-nofs"]
+VARIANTS: tuple[Variant, ...] = ("gevbev", "evibev", "bev", "gevbev-nofs")
+LAYERS = ("road", "object")
+
+
+@dataclass(frozen=True, kw_only=True)
+class ModelConfig:
+    """The whole model. variant picks the heads' variant and free space (paper ablations):
+    gevbev (full), evibev (no Gaussian spread), bev (softmax + cross-entropy), gevbev-nofs
+    (gevbev without free-space augmentation). Head configs' `variant` is set from it."""
+
+    variant: Variant = "gevbev"
+    backbone: BackboneConfig = field(default_factory=BackboneConfig.fast)
+    road_head: DistHeadConfig = field(default_factory=DistHeadConfig)
+    object_head: DistHeadConfig = field(default_factory=DistHeadConfig)
+    det_head: DetHeadConfig = field(default_factory=DetHeadConfig)
+    free_space: FreeSpaceConfig | None = field(default_factory=FreeSpaceConfig)
+    weights: tuple[float, float, float] = (1.0, 1.0, 1.0)  # road, object, detection
+
+    def __post_init__(self) -> None:
+        if self.variant not in VARIANTS:
+            raise ConfigError(f"unknown variant {self.variant!r}: use one of {VARIANTS}")
+        head_variant = "gevbev" if self.variant == "gevbev-nofs" else self.variant
+        for name in ("road_head", "object_head"):
+            cfg = getattr(self, name)
+            if cfg.variant != head_variant:
+                object.__setattr__(self, name, dataclasses.replace(cfg, variant=head_variant))
+        if self.variant == "gevbev-nofs" and self.free_space is not None:
+            object.__setattr__(self, "free_space", None)
+
+    @staticmethod
+    def for_variant(variant: str, *, paper_backbone: bool = False) -> ModelConfig:
+        backbone = BackboneConfig.paper() if paper_backbone else BackboneConfig.fast()
+        return ModelConfig(variant=variant, backbone=backbone)  # type: ignore[arg-type]
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @staticmethod
+    def from_dict(data: Mapping[str, Any], *, source: str = "<dict>") -> ModelConfig:
+        def tuples(d: Mapping[str, Any]) -> dict[str, Any]:
+            return {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
+
+        try:
+            fs = data.get("free_space")
+            return ModelConfig(
+                variant=data["variant"],
+                backbone=BackboneConfig.from_dict(data["backbone"], source=source),
+                road_head=DistHeadConfig(**tuples(data["road_head"])),
+                object_head=DistHeadConfig(**tuples(data["object_head"])),
+                det_head=DetHeadConfig.from_dict(data["det_head"], source=source),
+                free_space=FreeSpaceConfig(**tuples(fs)) if fs is not None else None,
+                weights=tuple(data.get("weights", (1.0, 1.0, 1.0))),
+            )
+        except (KeyError, TypeError) as exc:
+            raise ConfigError(f"{source}: bad model configuration ({exc})") from exc
+
+
+@dataclass(frozen=True, eq=False)
+class ModelOutput:
+    backbone: BackboneOutput
+    road: DistOutput
+    object: DistOutput
+    det: DetOutput
+
+
+@dataclass(frozen=True, eq=False)
+class TargetBatch:
+    """Training targets of a batch of B samples (sensor / ego frame of each sample).
+
+    road_xy / object_xy: float32[M, 2]; *_labels: int64[M] (1 fg, 0 bg, -1 ignored);
+    *_batch: int64[M] sample index; gt_boxes[b]: float[K_b, 7]; gt_num_points[b]: int[K_b].
+    """
+
+    road_xy: Tensor
+    road_labels: Tensor
+    road_batch: Tensor
+    object_xy: Tensor
+    object_labels: Tensor
+    object_batch: Tensor
+    gt_boxes: Sequence[NDArray[np.floating]]
+    gt_num_points: Sequence[NDArray[np.floating] | NDArray[np.integer]]
+
+
+@dataclass(frozen=True)
+class Prediction:
+    """What one CAV's model gives for one frame, in its sensor frame `frame_id`."""
+
+    frame_id: str
+    road: EvidenceField | SoftmaxField
+    object: EvidenceField | SoftmaxField
+    detections: Detections
+
+
+class GevBEV(nn.Module):
+    """forward(points) -> ModelOutput; loss(out, targets, epoch); predict(points, frame_ids)."""
+
+    def __init__(self, config: ModelConfig | None = None) -> None:
+        super().__init__()
+        self.config = config = config if config is not None else ModelConfig()
+        self.backbone = Backbone(config.backbone)
+        self.road_head = DistributionHead(config.road_head)
+        self.object_head = DistributionHead(config.object_head)
+        self.det_head = DetectionHead(config.det_head)
+
+    def forward(self, points: PointBatch) -> ModelOutput:
+        feats = self.backbone(points)
+        return ModelOutput(
+            backbone=feats,
+            road=self.road_head(feats.p2),
+            object=self.object_head(feats.p2),
+            det=self.det_head(feats.p4),
+        )
+
+    def loss(
+        self,
+        out: ModelOutput,
+        targets: TargetBatch,
+        *,
+        epoch: float,
+        annealing_epochs: float,
+        generator: torch.Generator | None = None,
+    ) -> tuple[Tensor, dict[str, float]]:
+        """Weighted sum of the road, object and detection losses; terms for logging."""
+        w_road, w_obj, w_det = self.config.weights
+        road, road_terms = self.road_head.loss(
+            out.road,
+            targets.road_xy,
+            targets.road_labels,
+            targets.road_batch,
+            epoch=epoch,
+            annealing_epochs=annealing_epochs,
+        )
+        obj, obj_terms = self.object_head.loss(
+            out.object,
+            targets.object_xy,
+            targets.object_labels,
+            targets.object_batch,
+            epoch=epoch,
+            annealing_epochs=annealing_epochs,
+        )
+        det, det_terms = self.det_head.loss(
+            out.det,
+            targets.gt_boxes,
+            [np.asarray(n, np.float64) for n in targets.gt_num_points],
+            generator=generator,
+        )
+        total = w_road * road + w_obj * obj + w_det * det
+        terms = {
+            "loss": float(total.detach()),
+            "road": road_terms["loss"],
+            "road_acc": road_terms["accuracy"],
+            "object": obj_terms["loss"],
+            "object_acc": obj_terms["accuracy"],
+            "det": float(det.detach()),
+            **{f"det_{k}": float(v.detach()) for k, v in det_terms.items()},
+        }
+        return total, terms
+
+    @torch.no_grad()
+    def predict(self, points: PointBatch, frame_ids: Sequence[str]) -> list[Prediction]:
+        """Eval-mode inference: per sample the two fields and the stage-one detections."""
+        was_training = self.training
+        self.eval()
+        try:
+            out = self(points)
+            road: Sequence[EvidenceField | SoftmaxField] = self.road_head.to_fields(
+                out.road, frame_ids
+            )
+            obj: Sequence[EvidenceField | SoftmaxField] = self.object_head.to_fields(
+                out.object, frame_ids
+            )
+            dets = self.det_head.decode(out.det)
+        finally:
+            self.train(was_training)
+        return [
+            Prediction(fid, r, o, d)
+            for fid, r, o, d in zip(frame_ids, road, obj, dets, strict=True)
+        ]

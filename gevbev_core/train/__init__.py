@@ -1,0 +1,1 @@
+"""Training: samples from OPV2V-format scenarios, the training loop, checkpoints."""
