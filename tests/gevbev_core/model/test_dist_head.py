@@ -684,3 +684,36 @@ def test_fields_refuse_dropped_centres_and_wrong_kind() -> None:
     with pytest.raises(ValueError, match="to_evidence_fields"):
         hd.to_softmax_fields(out, ["a", "b"])
     assert len(hd.to_evidence_fields(out, ["a", "b"])) == 2
+
+
+def test_gauss_draw_gradients_match_finite_differences() -> None:
+    out = _fake_output(21)
+    q, qb = _queries(22, 30)
+    assert out.evidence is not None and out.sigmas is not None
+    ev = out.evidence.double().requires_grad_(True)
+    sg = out.sigmas.double().requires_grad_(True)
+
+    def draw(e: Tensor, s: Tensor) -> Tensor:
+        return gauss_draw(out.centers, out.batch, e, s, q, qb, 2.0)[0]
+
+    assert torch.autograd.gradcheck(draw, (ev, sg), eps=1e-6, atol=1e-6)
+
+
+@pytest.mark.parametrize("executor", ["sparse", "dense"])
+def test_one_and_two_threads_agree(executor: str) -> None:
+    p2 = make_p2(random_sites(40, (30, 40), 2, seed=17), dtype=torch.float64)
+    hd = head("gevbev", executor=executor).double().eval()
+    before = torch.get_num_threads()
+    results = []
+    try:
+        for threads in (1, 2, 2):
+            torch.set_num_threads(threads)
+            with torch.no_grad():
+                out = hd(p2)
+            assert out.evidence is not None and out.sigmas is not None
+            results.append((out.centers, out.evidence, out.sigmas))
+    finally:
+        torch.set_num_threads(before)
+    for other in results[1:]:
+        for a, b in zip(results[0], other, strict=True):
+            torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
