@@ -41,8 +41,9 @@ def make_anchors(
     out = centers.new_zeros((m, a, 7), dtype=torch.float32)
     out[:, :, 0:2] = centers.to(torch.float32)[:, None, :]
     out[:, :, 2] = float(z)
-    out[:, :, 3:6] = torch.tensor([float(s) for s in size], dtype=torch.float32)
-    out[:, :, 6] = torch.tensor([float(y) for y in yaws], dtype=torch.float32)
+    dev = centers.device
+    out[:, :, 3:6] = torch.tensor([float(s) for s in size], dtype=torch.float32, device=dev)
+    out[:, :, 6] = torch.tensor([float(y) for y in yaws], dtype=torch.float32, device=dev)
     return out
 
 

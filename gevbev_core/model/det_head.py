@@ -34,6 +34,7 @@ __all__ = [
 
 F64 = NDArray[np.float64]
 Fl = NDArray[np.floating]
+Counts = NDArray[np.integer[Any]]
 _REG, _DIR = 6, 4  # H_reg: loc 3 + dim 3; H_dir: cos/sin differences to a and to a + pi
 
 
@@ -267,6 +268,8 @@ class DetectionHead(nn.Module):
     sit only at observed cells (paper: "two reference anchors at each observation point").
     loss(out, gt_boxes, gt_num_points) -> (total, {"cls", "iou", "reg", "dir"}).
     decode(out) -> list[Detections], one per sample, after score threshold and rotated NMS.
+    CPU or CUDA (assignment, IoU targets and NMS run in numpy on the CPU). Zero active cells
+    give empty outputs; BatchNorm needs at least 2 cells in a training batch.
     """
 
     def __init__(self, config: DetHeadConfig | None = None) -> None:
@@ -343,7 +346,7 @@ class DetectionHead(nn.Module):
 
     # ------------------------------------------------------------------------------ training
 
-    def _used_gt(self, boxes: F64, num_points: Fl | None, b: int) -> NDArray[np.bool_]:
+    def _used_gt(self, boxes: F64, num_points: Counts | None, b: int) -> NDArray[np.bool_]:
         if num_points is None:
             return np.ones(len(boxes), bool)
         npts = np.asarray(num_points).reshape(-1)
@@ -358,14 +361,15 @@ class DetectionHead(nn.Module):
         self,
         out: DetOutput,
         gt_boxes: Sequence[Fl],
-        gt_num_points: Sequence[Fl] | None = None,
+        gt_num_points: Sequence[Counts] | None = None,
         *,
         generator: torch.Generator | None = None,
     ) -> DetTargets:
         """Assign the anchors of every sample (see det_anchors.assign_anchors).
 
         gt_boxes[b]: float[G_b, 7] GT boxes of sample b in its sensor frame; gt_num_points[b]:
-        int[G_b] LiDAR points inside each (count_points_in_boxes); None: all boxes are used.
+        int[G_b] LiDAR points inside each (count_points_in_boxes): boxes with fewer than
+        min_gt_points are not trained on; None: all boxes are used.
         """
         cfg = self.config
         if len(gt_boxes) != out.batch_size:
@@ -409,7 +413,7 @@ class DetectionHead(nn.Module):
         self,
         out: DetOutput,
         gt_boxes: Sequence[Fl],
-        gt_num_points: Sequence[Fl] | None = None,
+        gt_num_points: Sequence[Counts] | None = None,
         *,
         generator: torch.Generator | None = None,
     ) -> tuple[Tensor, dict[str, Tensor]]:

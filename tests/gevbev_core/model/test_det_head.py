@@ -308,7 +308,7 @@ def test_loss_finite_and_gradients_reach_all_heads() -> None:
     out = head(p4)
     total, terms = head.loss(out, [gt0, gt0[:1]], generator=torch.Generator().manual_seed(0))
     assert set(terms) == {"cls", "iou", "reg", "dir"}
-    assert torch.isfinite(total) and all(float(t) > 0 for t in terms.values())
+    assert torch.isfinite(total) and all(float(t.detach()) > 0 for t in terms.values())
     total.backward()
     for name in ("convs", "cls_head", "iou_head", "reg_head", "dir_head"):
         grads = [p.grad for p in getattr(head, name).parameters()]
