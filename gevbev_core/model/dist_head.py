@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal
 
 import torch
 import torch.nn.functional as F
@@ -48,7 +49,9 @@ class DistHeadConfig:
     - expansion_kernels: kernel of each coordinate-expanding 2D sparse conv (reference
       (5, 5, 3)); each grows the active set by k // 2 cells (0.4 m) on every side, a square
       (Chebyshev) dilation: 2 + 2 + 1 = 5 cells = 2.0 m in total, as the reference (its config
-      says "receptive field: 2.0m"; MinkowskiEngine scales kernel offsets by the tensor stride).
+      says "receptive field: 2.0m"; MinkowskiEngine scales kernel offsets by the tensor stride,
+      so its kernel 5 at stride 2 also spans +-2 P2 cells). method.md's "about 1.2 m" matches
+      neither; 1.0 m would be the growth counted in 0.2 m voxels.
     - nu: range (m) of a centre's Gaussian and of the observed rule (2.0).
     - sigma0: added to the standard deviations, sigma = act(s) + sigma0 (0.1 m, reference).
     - dropout: probability that a centre is dropped in training (point sampling module, 0.5).
@@ -57,9 +60,11 @@ class DistHeadConfig:
     - activation: "relu" (paper and reference) or "softplus" for evidence and sigma terms.
       ReLU is the default because exact zeros matter downstream: a centre with no evidence gives
       u = 1, and the CPM response rule (u_coop < 1) shares only cells with some evidence; with
-      softplus every observed cell would carry evidence. The dead-ReLU risk is bounded by the BN
-      in front of the last Linear (pre-activations stay centred, so about half the units fire
-      for any input) and softplus stays available for ablation.
+      softplus every observed cell would carry evidence. The risk: an output column that is
+      negative at every centre gets no gradient and stays dead (a dead sigma term still leaves
+      sigma0). The BN in front of the last Linear keeps its inputs centred, so at start about
+      half the centres are live per column; loss() reports the fraction of centres with no
+      evidence at all ("zero_evidence") to watch for it, and softplus is there if it happens.
     - executor: how the expansion convs run, "dense" (masked dense conv2d) or "sparse"
       (gather / matmul / scatter on spconv index pairs). Both are the same regular sparse conv
       (same weights, same output sites; tested equal); dense is the default because the
@@ -120,6 +125,24 @@ class DistHeadConfig:
         )
         _require(0.0 <= self.leaky_slope < 1.0, "DistHeadConfig.leaky_slope must be in [0, 1)")
         _require(0.0 < self.bn_momentum <= 1.0, "DistHeadConfig.bn_momentum must be in (0, 1]")
+
+    @staticmethod
+    def from_dict(data: Mapping[str, Any], *, source: str = "<dict>") -> DistHeadConfig:
+        """Build from a mapping (e.g. parsed YAML); lists become tuples; unknown keys raise
+        ConfigError naming `source`."""
+        known = {f.name for f in dataclasses.fields(DistHeadConfig)}
+        unknown = sorted(set(data) - known)
+        _require(
+            not unknown,
+            f"{source}: unknown distribution-head keys {unknown}; known: {sorted(known)}",
+        )
+        kwargs: dict[str, Any] = {
+            k: tuple(v) if isinstance(v, list) else v for k, v in data.items()
+        }
+        try:
+            return DistHeadConfig(**kwargs)
+        except TypeError as exc:
+            raise ConfigError(f"{source}: bad distribution-head configuration: {exc}") from exc
 
     @property
     def growth_cells(self) -> int:
@@ -376,7 +399,8 @@ class DistributionHead(nn.Module):
         and are left out. EDL MSE loss with lambda_t = min(1, epoch / annealing_epochs) for
         gevbev / evibev, softmax cross-entropy for bev; mean over the used targets.
         terms: loss, n_targets (labelled), n_used, accuracy (p_fg > p_bg against the label,
-        over the used targets; nan when none).
+        over the used targets; nan when none), zero_evidence (fraction of centres whose two
+        evidences are 0: the dead-ReLU watch; nan for bev or no centres).
         """
         xy, labels, batch = _check_targets(target_xy, target_labels, target_batch, out)
         if out.variant == "gevbev":
@@ -403,11 +427,15 @@ class DistributionHead(nn.Module):
         with torch.no_grad():
             pred_fg = scores[:, 0] > scores[:, 1]
             acc = float((pred_fg == (lab == 1)).float().mean()) if n_used else float("nan")
+            zero = float("nan")
+            if out.evidence is not None and len(out):
+                zero = float((out.evidence.detach().amax(dim=1) == 0).float().mean())
         terms = {
             "loss": float(loss.detach()),
             "n_targets": float(int((labels >= 0).sum())),
             "n_used": float(n_used),
             "accuracy": acc,
+            "zero_evidence": zero,
         }
         return loss, terms
 

@@ -167,6 +167,13 @@ def test_bad_config_raises_config_error(kwargs: dict[str, object]) -> None:
         DistHeadConfig(**kwargs)  # type: ignore[arg-type]
 
 
+def test_config_from_dict() -> None:
+    cfg = DistHeadConfig.from_dict({"variant": "evibev", "expansion_kernels": [5, 3]})
+    assert cfg.variant == "evibev" and cfg.expansion_kernels == (5, 3)
+    with pytest.raises(ConfigError, match=r"heads\.yaml: unknown distribution-head keys"):
+        DistHeadConfig.from_dict({"kernel": 5}, source="heads.yaml")
+
+
 def test_reference_defaults_grow_by_two_metres() -> None:
     cfg = DistHeadConfig()
     assert cfg.expansion_kernels == (5, 5, 3)
@@ -424,6 +431,12 @@ def test_loss_is_finite_and_reaches_every_head(variant: str) -> None:
     assert terms["n_targets"] == float((labels >= 0).sum())
     assert 0 < terms["n_used"] <= terms["n_targets"]
     assert 0.0 <= terms["accuracy"] <= 1.0
+    if variant == "bev":
+        assert math.isnan(terms["zero_evidence"])
+    else:
+        assert out.evidence is not None
+        dead = float((out.evidence.amax(dim=1) == 0).float().mean())
+        assert terms["zero_evidence"] == pytest.approx(dead)
     loss.backward()
     grad = hd.fc2.weight.grad
     assert grad is not None
