@@ -17,8 +17,8 @@ from gevbev_core.evidential.field import EvidenceField
 from gevbev_core.evidential.loss import ANNEALING_EPOCHS, cross_entropy_loss, edl_mse_loss
 from gevbev_core.model.compress import Sparse2D, cells_to_metric
 from gevbev_core.model.dist_head_draw import cell_rows, gauss_draw
+from gevbev_core.model.dist_head_expand import CoordinateExpansion, batch_norm_any
 from gevbev_core.model.dist_head_fields import SoftmaxField, evidence_fields, softmax_fields
-from gevbev_core.model.spconv_cpu import SparseConv2d, SparseTensor
 
 __all__ = [
     "CoordinateExpansion",
@@ -189,98 +189,6 @@ class DistOutput:
         return out
 
 
-def _batch_norm(bn: nn.BatchNorm1d, x: Tensor) -> Tensor:
-    """BN that also works on 0 or 1 rows in training: running statistics, no update, there
-    (torch refuses one row and would write NaN statistics for zero rows)."""
-    if not bn.training or x.shape[0] > 1:
-        out: Tensor = bn(x)
-        return out
-    return F.batch_norm(x, bn.running_mean, bn.running_var, bn.weight, bn.bias, False, 0.0, bn.eps)
-
-
-class CoordinateExpansion(nn.Module):
-    """Coordinate-expanding 2D sparse convs on P2: each a regular (not submanifold) SparseConv2d
-    with stride 1 and padding k // 2, which creates every site within k // 2 cells (Chebyshev)
-    of an active one, clipped to the grid; then LeakyReLU and BN, in the reference's order
-    (conv, activation, norm). Gaps between laser rings close within the total growth.
-
-    forward(p2: Sparse2D) -> Sparse2D with `channels` features, rows sorted by (b, y, x), same
-    grid and stride. executor "sparse" runs the convs on index pairs (spconv_cpu); "dense"
-    runs the same weights as masked dense conv2d on the [B, C, H, W] grid (zeros off the active
-    set, the output sites from a max-pool of the occupancy): the same sites and, up to float
-    summation order, the same features; much faster once the expansion fills most of the grid
-    (a 64-beam sweep fills about 95 % of it), at B * C * H * W floats of memory.
-    """
-
-    def __init__(
-        self,
-        in_channels: int,
-        channels: int,
-        kernels: Sequence[int],
-        *,
-        slope: float = 0.01,
-        momentum: float = 0.1,
-        executor: Literal["sparse", "dense"] = "dense",
-    ) -> None:
-        super().__init__()
-        self.kernels = tuple(kernels)
-        self.executor = executor
-        self.convs = nn.ModuleList()
-        self.norms = nn.ModuleList()
-        cin = in_channels
-        for k in self.kernels:
-            self.convs.append(SparseConv2d(cin, channels, k, padding=k // 2))
-            self.norms.append(nn.BatchNorm1d(channels, momentum=momentum))
-            cin = channels
-        self.act = nn.LeakyReLU(slope)
-        self.out_channels = cin
-
-    def _layers(self) -> list[tuple[SparseConv2d, nn.BatchNorm1d]]:
-        out = []
-        for conv, bn in zip(self.convs, self.norms, strict=True):
-            assert isinstance(conv, SparseConv2d) and isinstance(bn, nn.BatchNorm1d)
-            out.append((conv, bn))
-        return out
-
-    def forward(self, p2: Sparse2D) -> Sparse2D:
-        if self.executor == "dense":
-            return self._forward_dense(p2)
-        # A fresh tensor: the expansion's pairs must not land in the backbone's index cache.
-        x = SparseTensor(p2.features, p2.coords, p2.tensor.spatial_shape, p2.batch_size)
-        for conv, bn in self._layers():
-            y: SparseTensor = conv(x)
-            x = y.replace_features(_batch_norm(bn, self.act(y.features)))
-        c = x.coords.to(torch.int64)
-        ny, nx = x.spatial_shape
-        order = torch.argsort((c[:, 0] * ny + c[:, 1]) * nx + c[:, 2])
-        out = SparseTensor(
-            x.features[order], x.coords[order].contiguous(), x.spatial_shape, x.batch_size
-        )
-        return Sparse2D(out, p2.grid, p2.stride)
-
-    def _forward_dense(self, p2: Sparse2D) -> Sparse2D:
-        b = p2.batch_size
-        h, w = p2.tensor.spatial_shape
-        feats = p2.features
-        idx = p2.coords.to(torch.int64)
-        occ = feats.new_zeros((b, 1, h, w))
-        occ[idx[:, 0], 0, idx[:, 1], idx[:, 2]] = 1.0
-        for conv, bn in self._layers():
-            k = conv.kernel_size[0]
-            grid = feats.new_zeros((b, h, w, feats.shape[1]))
-            grid = grid.index_put((idx[:, 0], idx[:, 1], idx[:, 2]), feats)
-            # Sparse weight [C_out, ky, kx, C_in] is torch's cross-correlation kernel
-            # [C_out, C_in, ky, kx]: input cell = output cell - padding + offset.
-            y = F.conv2d(grid.permute(0, 3, 1, 2), conv.weight.permute(0, 3, 1, 2), padding=k // 2)
-            # A regular conv's output sites: every cell whose window holds an active input.
-            occ = F.max_pool2d(occ, k, stride=1, padding=k // 2)
-            idx = torch.nonzero(occ[:, 0] > 0)  # sorted by (b, y, x)
-            feats = y.permute(0, 2, 3, 1)[idx[:, 0], idx[:, 1], idx[:, 2]]
-            feats = _batch_norm(bn, self.act(feats))
-        out = SparseTensor(feats, idx.to(torch.int32), (h, w), b)
-        return Sparse2D(out, p2.grid, p2.stride)
-
-
 def _check_cell_anchor(out_cell: float, origin: tuple[float, float]) -> None:
     """The Gaussian-free variants look targets up in origin-anchored cells (EvidenceField's
     rule): that equals the P2 cell only when the grid origin is a whole number of cells."""
@@ -348,7 +256,7 @@ class DistributionHead(nn.Module):
                 rows = rows[torch.sort(pick).values]
             feats = feats.index_select(0, rows)
             coords = coords.index_select(0, rows)
-        h = F.relu(_batch_norm(self.bn1, self.fc1(feats)))
+        h = F.relu(batch_norm_any(self.bn1, self.fc1(feats)))
         raw = self.fc2(h)
         xy = cells_to_metric(coords, expanded.grid)
         evidence = sigmas = logits = None

@@ -1,0 +1,107 @@
+"""Coordinate expansion of the distribution head: expanding 2D convs on P2, sparse or dense."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Literal
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from gevbev_core.model.compress import Sparse2D
+from gevbev_core.model.spconv_cpu import SparseConv2d, SparseTensor
+
+__all__ = ["CoordinateExpansion", "batch_norm_any"]
+
+
+def batch_norm_any(bn: nn.BatchNorm1d, x: Tensor) -> Tensor:
+    """BN that also works on 0 or 1 rows in training: running statistics, no update, there
+    (torch refuses one row and would write NaN statistics for zero rows)."""
+    if not bn.training or x.shape[0] > 1:
+        out: Tensor = bn(x)
+        return out
+    return F.batch_norm(x, bn.running_mean, bn.running_var, bn.weight, bn.bias, False, 0.0, bn.eps)
+
+
+class CoordinateExpansion(nn.Module):
+    """Coordinate-expanding 2D sparse convs on P2: each a regular (not submanifold) SparseConv2d
+    with stride 1 and padding k // 2, which creates every site within k // 2 cells (Chebyshev)
+    of an active one, clipped to the grid; then LeakyReLU and BN, in the reference's order
+    (conv, activation, norm). Gaps between laser rings close within the total growth.
+
+    forward(p2: Sparse2D) -> Sparse2D with `channels` features, rows sorted by (b, y, x), same
+    grid and stride. executor "sparse" runs the convs on index pairs (spconv_cpu); "dense"
+    runs the same weights as masked dense conv2d on the [B, C, H, W] grid (zeros off the active
+    set, the output sites from a max-pool of the occupancy): the same sites and, up to float
+    summation order, the same features; much faster once the expansion fills most of the grid
+    (a 64-beam sweep fills about 95 % of it), at B * C * H * W floats of memory.
+    """
+
+    def __init__(
+        self,
+        in_channels: int,
+        channels: int,
+        kernels: Sequence[int],
+        *,
+        slope: float = 0.01,
+        momentum: float = 0.1,
+        executor: Literal["sparse", "dense"] = "dense",
+    ) -> None:
+        super().__init__()
+        self.kernels = tuple(kernels)
+        self.executor = executor
+        self.convs = nn.ModuleList()
+        self.norms = nn.ModuleList()
+        cin = in_channels
+        for k in self.kernels:
+            self.convs.append(SparseConv2d(cin, channels, k, padding=k // 2))
+            self.norms.append(nn.BatchNorm1d(channels, momentum=momentum))
+            cin = channels
+        self.act = nn.LeakyReLU(slope)
+        self.out_channels = cin
+
+    def _layers(self) -> list[tuple[SparseConv2d, nn.BatchNorm1d]]:
+        out = []
+        for conv, bn in zip(self.convs, self.norms, strict=True):
+            assert isinstance(conv, SparseConv2d) and isinstance(bn, nn.BatchNorm1d)
+            out.append((conv, bn))
+        return out
+
+    def forward(self, p2: Sparse2D) -> Sparse2D:
+        if self.executor == "dense":
+            return self._forward_dense(p2)
+        # A fresh tensor: the expansion's pairs must not land in the backbone's index cache.
+        x = SparseTensor(p2.features, p2.coords, p2.tensor.spatial_shape, p2.batch_size)
+        for conv, bn in self._layers():
+            y: SparseTensor = conv(x)
+            x = y.replace_features(batch_norm_any(bn, self.act(y.features)))
+        c = x.coords.to(torch.int64)
+        ny, nx = x.spatial_shape
+        order = torch.argsort((c[:, 0] * ny + c[:, 1]) * nx + c[:, 2])
+        out = SparseTensor(
+            x.features[order], x.coords[order].contiguous(), x.spatial_shape, x.batch_size
+        )
+        return Sparse2D(out, p2.grid, p2.stride)
+
+    def _forward_dense(self, p2: Sparse2D) -> Sparse2D:
+        b = p2.batch_size
+        h, w = p2.tensor.spatial_shape
+        feats = p2.features
+        idx = p2.coords.to(torch.int64)
+        occ = feats.new_zeros((b, 1, h, w))
+        occ[idx[:, 0], 0, idx[:, 1], idx[:, 2]] = 1.0
+        for conv, bn in self._layers():
+            k = conv.kernel_size[0]
+            grid = feats.new_zeros((b, h, w, feats.shape[1]))
+            grid = grid.index_put((idx[:, 0], idx[:, 1], idx[:, 2]), feats)
+            # Sparse weight [C_out, ky, kx, C_in] is torch's cross-correlation kernel
+            # [C_out, C_in, ky, kx]: input cell = output cell - padding + offset.
+            y = F.conv2d(grid.permute(0, 3, 1, 2), conv.weight.permute(0, 3, 1, 2), padding=k // 2)
+            # A regular conv's output sites: every cell whose window holds an active input.
+            occ = F.max_pool2d(occ, k, stride=1, padding=k // 2)
+            idx = torch.nonzero(occ[:, 0] > 0)  # sorted by (b, y, x)
+            feats = y.permute(0, 2, 3, 1)[idx[:, 0], idx[:, 1], idx[:, 2]]
+            feats = batch_norm_any(bn, self.act(feats))
+        out = SparseTensor(feats, idx.to(torch.int32), (h, w), b)
+        return Sparse2D(out, p2.grid, p2.stride)
