@@ -1,0 +1,187 @@
+"""Accumulating the evaluation metrics of FrameMaps over frames, and their JSON layout."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from gevbev_core.boxes.ops import boxes_iou_bev
+from gevbev_core.eval.frame import LAYERS, FrameMaps, MapSet
+from gevbev_core.metrics.bev import (
+    BevIouMeter,
+    BevIouResult,
+    CalibrationCurve,
+    CalibrationMeter,
+    jiou_matched,
+)
+from gevbev_core.metrics.detection import DetectionApMeter
+
+__all__ = ["JIOU_MATCH_IOU", "KindMeters", "Metrics", "jiou_pairs"]
+
+F64 = NDArray[np.float64]
+Fl = NDArray[np.floating]
+I64 = NDArray[np.int64]
+
+#: A detection and a GT box form a JIoU pair when their BEV IoU reaches this (greedy in
+#: descending score). Low on purpose: the paper discusses JIoU of badly aligned boxes too.
+JIOU_MATCH_IOU = 0.1
+AP_KEYS = {0.3: "ap30", 0.5: "ap50", 0.7: "ap70"}
+
+
+def jiou_pairs(
+    pred_boxes: Fl, scores: Fl, gt_boxes: Fl, iou_thr: float = JIOU_MATCH_IOU
+) -> tuple[I64, I64]:
+    """Matched (detection, GT) index pairs int64[P] each: detections in descending score take
+    the unmatched GT box of highest BEV IoU when it is >= iou_thr (match_frame's rule)."""
+    sc = np.asarray(scores, np.float64).reshape(-1)
+    iou = boxes_iou_bev(pred_boxes, gt_boxes)
+    pi: list[int] = []
+    gi: list[int] = []
+    if iou.shape[1] == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    free = np.ones(iou.shape[1], bool)
+    for d in np.argsort(-sc, kind="stable"):  # over boxes: the matching is sequential
+        cand = np.where(free, iou[d], -1.0)
+        g = int(np.argmax(cand))
+        if cand[g] >= iou_thr:
+            pi.append(int(d))
+            gi.append(g)
+            free[g] = False
+    return np.array(pi, np.int64), np.array(gi, np.int64)
+
+
+def _finite(x: float) -> float | None:
+    return None if not math.isfinite(x) else float(x)
+
+
+def _pct(x: float) -> float | None:
+    return None if not math.isfinite(x) else 100.0 * float(x)
+
+
+@dataclass
+class KindMeters:
+    """Meters of one way of perceiving (ego-only or fused) over frames.
+
+    Per layer: BevIouMeter over the evaluated cells, CalibrationMeter over the evaluated
+    observed cells (class-balanced per bin, method.md section 6). Detection: DetectionApMeter
+    of the boxes against the GT boxes. JIoU: see Metrics.
+    """
+
+    iou: dict[str, BevIouMeter] = field(default_factory=lambda: {k: BevIouMeter() for k in LAYERS})
+    calibration: dict[str, CalibrationMeter] = field(
+        default_factory=lambda: {k: CalibrationMeter() for k in LAYERS}
+    )
+    ap: DetectionApMeter = field(default_factory=DetectionApMeter)
+    jiou: list[F64] = field(default_factory=list)
+    jiou_box_iou: list[F64] = field(default_factory=list)
+    softmax: bool = False
+
+    def add(self, maps: MapSet, frame: FrameMaps) -> None:
+        valid = {"road": frame.road_valid, "object": np.ones(frame.grid.num_cells, np.bool_)}
+        gt = {"road": frame.road_gt, "object": frame.object_gt}
+        for name in LAYERS:
+            lm, v = maps.layer(name), valid[name]
+            self.softmax = lm.evidence is None
+            if not v.any():
+                continue  # no GT for this layer (e.g. no road raster): no vote
+            self.iou[name].add(lm.positive[v], gt[name][v], lm.observed[v])
+            o = v & lm.observed
+            self.calibration[name].add(lm.positive[o], lm.unc[o], gt[name][o])
+        self.ap.add(maps.boxes, maps.scores, frame.gt_boxes)
+        pi, gi = jiou_pairs(maps.boxes, maps.scores, frame.gt_boxes)
+        if len(pi):
+            cells = frame.grid.cell_centers()
+            j, i = jiou_matched(cells, maps.object.weight, maps.boxes[pi], frame.gt_boxes[gi])
+            self.jiou.append(j)
+            self.jiou_box_iou.append(i)
+
+    def result(self) -> dict[str, Any]:
+        ious: dict[str, BevIouResult] = {k: self.iou[k].result() for k in LAYERS}
+        curves: dict[str, CalibrationCurve] = {k: self.calibration[k].curve() for k in LAYERS}
+        out: dict[str, Any] = {}
+        for k in LAYERS:
+            out[k] = {
+                "iou_all": _pct(ious[k].iou_all),
+                "iou_obs": _pct(ious[k].iou_obs),
+                "calibration_offset": _finite(curves[k].average_offset),
+            }
+        ap = self.ap.ap()
+        out["detection"] = {AP_KEYS[t]: _pct(ap[t]) for t in self.ap.iou_thresholds}
+        out["calibration"] = {
+            k: {
+                "u": [float(x) for x in curves[k].bin_centers],
+                "accuracy": [_finite(float(x)) for x in curves[k].accuracy],
+                "counts": [int(x) for x in curves[k].counts],
+                "ideal": [float(x) for x in curves[k].ideal],
+            }
+            for k in LAYERS
+        }
+        j = np.concatenate([np.zeros(0), *self.jiou])
+        bi = np.concatenate([np.zeros(0), *self.jiou_box_iou])
+        ok = np.isfinite(j)
+        out["jiou"] = {
+            "mean": _finite(float(j[ok].mean())) if ok.any() else None,
+            "box_iou_mean": _finite(float(bi[ok].mean())) if ok.any() else None,
+            "pairs": int(ok.sum()),
+            "match_iou": JIOU_MATCH_IOU,
+            "weight": "p_fg" if self.softmax else "e_fg",
+        }
+        out["iou_frame_mean"] = {
+            k: {
+                "iou_all": _pct(ious[k].iou_all_frame_mean),
+                "iou_obs": _pct(ious[k].iou_obs_frame_mean),
+            }
+            for k in LAYERS
+        }
+        return out
+
+    def curves(self) -> dict[str, CalibrationCurve]:
+        return {k: self.calibration[k].curve() for k in LAYERS}
+
+
+@dataclass
+class Metrics:
+    """All metrics of an evaluation run, ego-only and fused.
+
+    Headline IoUs are POOLED over frames (sum of intersections / sum of unions); the
+    per-frame means are under iou_frame_mean. IoU_all counts unobserved cells as negative
+    predictions; IoU_obs uses the observed cells only. JIoU: for the pairs of jiou_pairs
+    (detection, GT box) at BEV IoU >= JIOU_MATCH_IOU, JIoU = sum of the object weight over
+    the cell centres inside both boxes / sum over the cells inside either (the paper's
+    "evidence in the detection" vs "all evidence describing the object"); the weight is the
+    object foreground evidence e_fg of the same map (ego-only or fused), or p_fg at observed
+    cells for the softmax `bev` variant. Reported as the mean over pairs with some weight.
+    """
+
+    ego_only: KindMeters = field(default_factory=KindMeters)
+    fused: KindMeters = field(default_factory=KindMeters)
+    frames: int = 0
+
+    def add(self, frame: FrameMaps) -> None:
+        self.ego_only.add(frame.ego_only, frame)
+        self.fused.add(frame.fused, frame)
+        self.frames += 1
+
+    def result(
+        self,
+        *,
+        variant: str,
+        res: float,
+        loc_noise: tuple[float, float],
+        seconds: dict[str, Any],
+    ) -> dict[str, Any]:
+        """The JSON layout of `gevbev eval` (IoU and AP in %, NaN as None)."""
+        fused = self.fused.result()
+        return {
+            "variant": variant,
+            "frames": self.frames,
+            "res": float(res),
+            "loc_noise": [float(loc_noise[0]), float(loc_noise[1])],
+            **fused,
+            "ego_only": self.ego_only.result(),
+            "seconds": seconds,
+        }

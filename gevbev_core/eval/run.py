@@ -1,0 +1,284 @@
+"""The evaluation loop behind `gevbev eval`: per-CAV inference, fusion, metrics, JSON, plots."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from gevbev_core.data.opv2v import Opv2vScenario, list_scenarios
+from gevbev_core.data.sample import CropRange, Sample, build_sample
+from gevbev_core.data.types import ScenarioFrame
+from gevbev_core.errors import ConfigError, DataFormatError
+from gevbev_core.eval.frame import FrameMaps, frame_context
+from gevbev_core.eval.metrics import Metrics
+from gevbev_core.model.gevbev import GevBEV, Prediction
+from gevbev_core.model.voxelize import PointBatch
+from gevbev_core.train.data import as_ego
+
+__all__ = [
+    "LOC_NOISE_ROTATIONS",
+    "LOC_NOISE_TRANSLATIONS",
+    "cav_samples",
+    "evaluate",
+    "loc_noise_sweep",
+    "predict_frame",
+    "scenario_folders",
+]
+
+#: The paper's localization-noise study: sigma 0..0.5 m and 0..1 deg, paired level by level.
+LOC_NOISE_TRANSLATIONS = (0.0, 0.1, 0.2, 0.3, 0.4, 0.5)
+LOC_NOISE_ROTATIONS = (0.0, 0.2, 0.4, 0.6, 0.8, 1.0)
+
+
+def _is_scenario(d: Path) -> bool:
+    return any(c.is_dir() and any(f.stem.isdigit() for f in c.glob("*.yaml")) for c in d.iterdir())
+
+
+def scenario_folders(data: Path) -> list[Path]:
+    """Scenario folders of `data`: one scenario folder (CAV folders holding <frame>.yaml) or a
+    split folder of them (sorted)."""
+    # Not train.data.find_scenarios: it takes a split folder for a scenario, as scenario
+    # folders hold data_protocol.yaml / hd_map.yaml next to the CAV folders.
+    data = Path(data)
+    if not data.is_dir():
+        raise DataFormatError(f"{data}: no such folder (give a split or a scenario folder)")
+    if _is_scenario(data):
+        return [data]
+    found = [p for p in list_scenarios(data) if _is_scenario(p)]
+    if not found:
+        raise DataFormatError(
+            f"{data}: no OPV2V scenario folders inside (<scenario>/<cav>/<frame>.yaml)"
+        )
+    return found
+
+
+def cav_samples(frame: ScenarioFrame, model: GevBEV) -> list[Sample]:
+    """Each CAV's own cloud as a single-CAV sample in its own sensor frame (frame.cavs order),
+    with free space as the model's config says and no geometric augmentation (as training
+    builds its samples: build_sample with that CAV as the ego, cropped to its own range)."""
+    fs = model.config.free_space
+    return [build_sample(as_ego(frame, c.cav_id), cavs=1, free_space=fs) for c in frame.cavs]
+
+
+def predict_frame(model: GevBEV, frame: ScenarioFrame) -> list[Prediction]:
+    """One Prediction per CAV of the frame (frame.cavs order), the CAVs batched in one
+    PointBatch; fields and boxes in each CAV's sensor frame."""
+    samples = cav_samples(frame, model)
+    device = next(model.parameters()).device
+    points = PointBatch(
+        torch.from_numpy(np.concatenate([s.points for s in samples])).to(device),
+        torch.from_numpy(np.concatenate([s.intensity for s in samples])).to(device),
+        torch.from_numpy(
+            np.concatenate([np.full(len(s), b, np.int64) for b, s in enumerate(samples)])
+        ).to(device),
+        len(samples),
+    )
+    return model.predict(points, [c.points.frame_id for c in frame.cavs])
+
+
+@contextmanager
+def _torch_threads(n: int | None) -> Iterator[None]:
+    if n is None:
+        yield
+        return
+    old = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(old)
+
+
+def _frame_list(data: Path, max_frames: int | None) -> list[tuple[int, Opv2vScenario, int]]:
+    out = []
+    for si, sdir in enumerate(scenario_folders(data)):
+        sc = Opv2vScenario(sdir)
+        out += [(si, sc, fi) for fi in sc.frame_indices]
+    return out if max_frames is None else out[:max_frames]
+
+
+def _run(
+    data: Path,
+    model: GevBEV,
+    levels: Sequence[tuple[float, float]],
+    *,
+    res: float,
+    max_frames: int | None,
+    plots_dir: Path | None,
+    progress: bool,
+    seed: int,
+    threads: int | None,
+) -> tuple[list[Metrics], dict[str, float], int]:
+    """Meters per noise level; each frame is predicted once and fused once per level (the
+    per-CAV predictions do not depend on the poses)."""
+    if res <= 0:
+        raise ConfigError(f"evaluate: res must be > 0, got {res}")
+    if max_frames is not None and max_frames < 1:
+        raise ConfigError(f"evaluate: max_frames must be >= 1 or None, got {max_frames}")
+    for t, r in levels:
+        if t < 0 or r < 0:
+            raise ConfigError(f"evaluate: loc_noise sigmas must be >= 0, got ({t}, {r})")
+    frames = _frame_list(data, max_frames)
+    meters = [Metrics() for _ in levels]
+    stages = dict.fromkeys(("load", "model", "maps", "metrics", "plots"), 0.0)
+    plotted: set[int] = set()
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(frames), unit="frame", desc="eval", dynamic_ncols=True)
+    try:
+        with _torch_threads(threads):
+            for si, scenario, fi in frames:
+                t0 = time.perf_counter()
+                frame = scenario.read_frame(fi)
+                t1 = time.perf_counter()
+                preds = predict_frame(model, frame)
+                t2 = time.perf_counter()
+                stages["load"] += t1 - t0
+                stages["model"] += t2 - t1
+                ctx = frame_context(frame, preds, res, CropRange())
+                for level, meter in zip(levels, meters, strict=True):
+                    t3 = time.perf_counter()
+                    rng = np.random.default_rng([seed, si, fi])
+                    maps = ctx.maps(level, rng)
+                    t4 = time.perf_counter()
+                    meter.add(maps)
+                    t5 = time.perf_counter()
+                    stages["maps"] += t4 - t3
+                    stages["metrics"] += t5 - t4
+                    if plots_dir is not None and len(levels) == 1 and si not in plotted:
+                        _plot_frame(maps, plots_dir)
+                        plotted.add(si)
+                        stages["plots"] += time.perf_counter() - t5
+                if bar is not None:
+                    bar.update(1)
+    finally:
+        if bar is not None:
+            bar.close()
+    return meters, stages, len(frames)
+
+
+def _plot_frame(maps: FrameMaps, plots_dir: Path) -> None:
+    from gevbev_core.eval.plots import plot_frame
+
+    plot_frame(maps, plots_dir)
+
+
+def _seconds(stages: dict[str, float], frames: int, total: float) -> dict[str, Any]:
+    return {
+        "total": total,
+        "per_frame": total / frames if frames else None,
+        "stages": dict(stages),
+    }
+
+
+def evaluate(
+    data: Path,
+    model: GevBEV,
+    *,
+    res: float = 0.4,
+    max_frames: int | None = None,
+    loc_noise: tuple[float, float] = (0.0, 0.0),
+    plots_dir: Path | None = None,
+    progress: bool = True,
+    seed: int = 0,
+    threads: int | None = None,
+) -> dict[str, Any]:
+    """Evaluate `model` on every frame of the scenarios under `data` (a split or a scenario
+    folder; at most max_frames frames in all): the JSON of `gevbev eval`.
+
+    Per frame: the model runs once per CAV on its own cloud (predict_frame); ego-only and
+    fused maps on GridSpec.centered(50, res) in the ego's sensor frame (frame_maps); metrics
+    accumulated over frames (Metrics: pooled IoU_all / IoU_obs in %, calibration, AP@0.3 /
+    0.5 / 0.7 in % of late-fused and of the ego's boxes, JIoU). loc_noise = (sigma m,
+    sigma deg) perturbs the cooperative CAVs' poses used by the fusion (noise seeded by
+    (seed, scenario, frame)). plots_dir: figures of the first frame of each scenario and the
+    calibration plot. threads: torch threads during the run (None: leave as is).
+
+    Top-level keys: variant, frames, res, loc_noise, road / object {iou_all, iou_obs,
+    calibration_offset}, detection {ap30, ap50, ap70}, calibration (curves), jiou,
+    iou_frame_mean, ego_only (the same per-map keys), seconds.
+    """
+    start = time.perf_counter()
+    meters, stages, n = _run(
+        data,
+        model,
+        [loc_noise],
+        res=res,
+        max_frames=max_frames,
+        plots_dir=plots_dir,
+        progress=progress,
+        seed=seed,
+        threads=threads,
+    )
+    if plots_dir is not None:
+        from gevbev_core.eval.plots import plot_calibration
+
+        t = time.perf_counter()
+        plot_calibration(meters[0], Path(plots_dir) / "calibration.png")
+        stages["plots"] += time.perf_counter() - t
+    total = time.perf_counter() - start
+    return meters[0].result(
+        variant=model.config.variant,
+        res=res,
+        loc_noise=loc_noise,
+        seconds=_seconds(stages, n, total),
+    )
+
+
+def loc_noise_sweep(
+    data: Path,
+    model: GevBEV,
+    translations: Sequence[float] = LOC_NOISE_TRANSLATIONS,
+    rotations: Sequence[float] = LOC_NOISE_ROTATIONS,
+    *,
+    res: float = 0.4,
+    max_frames: int | None = None,
+    plots_dir: Path | None = None,
+    progress: bool = True,
+    seed: int = 0,
+    threads: int | None = None,
+) -> list[dict[str, Any]]:
+    """evaluate() at the noise levels (translations[i] m, rotations[i] deg), paired level by
+    level as in the paper's localization-noise study; one result dict per level. Each frame is
+    predicted once for all levels. plots_dir: loc_noise.png (IoU_all per layer vs noise)."""
+    if len(translations) != len(rotations) or not translations:
+        raise ConfigError(
+            f"loc_noise_sweep: give as many translations ({len(translations)}) as rotations "
+            f"({len(rotations)}), at least one"
+        )
+    levels = [(float(t), float(r)) for t, r in zip(translations, rotations, strict=True)]
+    start = time.perf_counter()
+    meters, stages, n = _run(
+        data,
+        model,
+        levels,
+        res=res,
+        max_frames=max_frames,
+        plots_dir=None,
+        progress=progress,
+        seed=seed,
+        threads=threads,
+    )
+    total = time.perf_counter() - start
+    results = [
+        m.result(
+            variant=model.config.variant,
+            res=res,
+            loc_noise=level,
+            seconds=_seconds(stages, n, total),
+        )
+        for m, level in zip(meters, levels, strict=True)
+    ]
+    if plots_dir is not None:
+        from gevbev_core.eval.plots import plot_loc_noise
+
+        plot_loc_noise(results, Path(plots_dir) / "loc_noise.png")
+    return results
