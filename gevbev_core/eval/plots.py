@@ -68,7 +68,8 @@ def _image(
     ax.set_title(title, fontsize=10)
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
-    ax.figure.colorbar(im, ax=ax, fraction=0.046, pad=0.03)
+    if cmap != "binary":
+        ax.figure.colorbar(im, ax=ax, fraction=0.046, pad=0.03)
 
 
 def _corners(box: F64) -> F64:
@@ -90,17 +91,17 @@ def _boxes(ax: Axes, boxes: F64, color: str, label: str, style: str = "-") -> No
 def plot_frame(frame: FrameMaps, out_dir: Path, *, kind: str = "fused") -> list[Path]:
     """Two PNGs of one frame's `kind` maps ("fused" or "ego_only") into out_dir:
 
-    <scenario>_<frame>_maps.png: per layer the uncertainty u (light = certain, black =
+    <scenario>_<frame>_<kind>_maps.png: per layer the uncertainty u (light = certain, black =
     unobserved), the confidence p_fg (black = unobserved) and the GT (black = not evaluated);
-    <scenario>_<frame>_overlay.png: the points of all CAVs (ego frame), road cells with
+    <scenario>_<frame>_<kind>_overlay.png: the points of all CAVs (ego frame), road cells with
     p_fg > p_bg and u < ROAD_U_THRESHOLD, the object confidence p_fg at the cells inside
     predicted or GT boxes (cyan low, magenta high), predicted (red, dashed) and GT (green)
     boxes with heading bars.
     """
     maps = frame.maps(kind)
-    stem = f"{frame.scenario}_{frame.frame_index:06d}"
+    stem = f"{frame.scenario}_{frame.frame_index:06d}_{kind}"
     out_dir = Path(out_dir)
-    what = f"{kind.replace('_', '-')} ({len(frame.cav_ids)} CAVs)" if kind == "fused" else kind
+    what = f"fused ({len(frame.cav_ids)} CAVs)" if kind == "fused" else "ego-only"
     fig = Figure(figsize=(15, 9.6), dpi=90)
     axes = fig.subplots(2, 3)
     gts = {"road": (frame.road_gt, frame.road_valid), "object": (frame.object_gt, None)}

@@ -168,7 +168,8 @@ def _run(
 def _plot_frame(maps: FrameMaps, plots_dir: Path) -> None:
     from gevbev_core.eval.plots import plot_frame
 
-    plot_frame(maps, plots_dir)
+    for kind in ("fused", "ego_only"):
+        plot_frame(maps, plots_dir, kind=kind)
 
 
 def _seconds(stages: dict[str, float], frames: int, total: float) -> dict[str, Any]:
