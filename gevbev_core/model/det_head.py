@@ -474,28 +474,28 @@ class DetectionHead(nn.Module):
         """Per sample: decoded boxes with sigmoid(cls) > score_threshold (see DetHeadConfig),
         plausible sizes, the pre_nms_max best by rectified score, then rotated BEV NMS."""
         cfg = self.config
-        prob = torch.sigmoid(out.cls.detach()).to(torch.float64)
-        iou = out.iou.detach().to(torch.float64).clamp(0.0, 1.0)
+        a = out.cls.shape[1]
+        prob = torch.sigmoid(out.cls.detach()).to(torch.float64).reshape(-1)
+        iou = out.iou.detach().to(torch.float64).clamp(0.0, 1.0).reshape(-1)
         rect = prob * iou**cfg.iou_exponent
-        boxes = decode_boxes(out.deltas.detach().to(torch.float64), out.anchors.double())
+        # Only the candidates above the threshold are decoded: usually a few hundred of ~16k.
+        cand = torch.nonzero((rect if cfg.threshold_rectified else prob) > cfg.score_threshold)
+        cand = cand.reshape(-1)
+        deltas = out.deltas.detach().reshape(-1, 10)[cand].to(torch.float64)
+        boxes = decode_boxes(deltas, out.anchors.reshape(-1, 7)[cand].to(torch.float64))
         lo, hi = cfg.size_range
-        sizes = boxes[..., 3:6]
-        keep = ((rect if cfg.threshold_rectified else prob) > cfg.score_threshold) & (
-            (sizes > lo) & (sizes < hi)
-        ).all(dim=-1)
+        ok = ((boxes[:, 3:6] > lo) & (boxes[:, 3:6] < hi)).all(dim=1)
+        cand, boxes = cand[ok], boxes[ok]
         boxes_np = boxes.cpu().numpy()
-        prob_np, iou_np, rect_np, keep_np = (t.cpu().numpy() for t in (prob, iou, rect, keep))
+        prob_np, iou_np, rect_np = (t[cand].cpu().numpy() for t in (prob, iou, rect))
+        sample = torch.div(cand, a, rounding_mode="floor")
+        sample_np = out.batch.index_select(0, sample).cpu().numpy()
         result = []
         for b in range(out.batch_size):
-            rows = out.sample_rows(b)
-            k = keep_np[rows].reshape(-1)
-            bx = boxes_np[rows].reshape(-1, 7)[k]
-            sc = rect_np[rows].reshape(-1)[k]
-            pr = prob_np[rows].reshape(-1)[k]
-            io = iou_np[rows].reshape(-1)[k]
-            top = np.argsort(-sc, kind="stable")[: cfg.pre_nms_max]
-            sel = top[nms_bev(bx[top], sc[top], cfg.nms_iou)]
-            result.append(Detections(bx[sel], sc[sel], pr[sel], io[sel]))
+            k = np.flatnonzero(sample_np == b)
+            top = k[np.argsort(-rect_np[k], kind="stable")[: cfg.pre_nms_max]]
+            sel = top[nms_bev(boxes_np[top], rect_np[top], cfg.nms_iou)]
+            result.append(Detections(boxes_np[sel], rect_np[sel], prob_np[sel], iou_np[sel]))
         return result
 
 
