@@ -190,7 +190,7 @@ def evaluate(
     plots_dir: Path | None = None,
     progress: bool = True,
     seed: int = 0,
-    threads: int | None = None,
+    threads: int | None = 1,
 ) -> dict[str, Any]:
     """Evaluate `model` on every frame of the scenarios under `data` (a split or a scenario
     folder; at most max_frames frames in all): the JSON of `gevbev eval`.
@@ -201,7 +201,9 @@ def evaluate(
     0.5 / 0.7 in % of late-fused and of the ego's boxes, JIoU). loc_noise = (sigma m,
     sigma deg) perturbs the cooperative CAVs' poses used by the fusion (noise seeded by
     (seed, scenario, frame)). plots_dir: figures of the first frame of each scenario and the
-    calibration plot. threads: torch threads during the run (None: leave as is).
+    calibration plot. threads: torch threads during the run, restored afterwards (None: leave
+    torch's setting). 1 by default: on the shared 2-core machine 2 threads made the model
+    15x slower (16 s instead of 1 s per 64-beam 3-CAV frame).
 
     Top-level keys: variant, frames, res, loc_noise, road / object {iou_all, iou_obs,
     calibration_offset}, detection {ap30, ap50, ap70}, calibration (curves), jiou,
@@ -245,7 +247,7 @@ def loc_noise_sweep(
     plots_dir: Path | None = None,
     progress: bool = True,
     seed: int = 0,
-    threads: int | None = None,
+    threads: int | None = 1,
 ) -> list[dict[str, Any]]:
     """evaluate() at the noise levels (translations[i] m, rotations[i] deg), paired level by
     level as in the paper's localization-noise study; one result dict per level. Each frame is

@@ -7,8 +7,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 from PIL import Image
 
+from gevbev_core.data.opv2v import Opv2vScenario
 from gevbev_core.data.sample import CropRange, build_sample
 from gevbev_core.data.types import ScenarioFrame
 from gevbev_core.errors import ConfigError, DataFormatError
@@ -23,7 +25,8 @@ from gevbev_core.eval import (
 )
 from gevbev_core.eval.plots import plot_calibration, plot_frame, plot_loc_noise
 from gevbev_core.evidential import EvidenceField
-from gevbev_core.model.gevbev import GevBEV
+from gevbev_core.model.dist_head_fields import SoftmaxField
+from gevbev_core.model.gevbev import GevBEV, ModelConfig
 
 from .conftest import perfect_predictions
 
@@ -129,3 +132,15 @@ def test_plots_of_a_perfect_frame(frame: ScenarioFrame, tmp_path: Path):
     with pytest.raises(ValueError, match="kind"):
         plot_frame(maps, tmp_path, kind="coop")
     assert len(build_sample(frame).boxes) == len(maps.gt_boxes)
+
+
+def test_bev_variant_through_the_pipeline(split: Path):
+    torch.manual_seed(1)
+    model = GevBEV(ModelConfig(variant="bev"))
+    sc = Opv2vScenario(scenario_folders(split)[0])
+    preds = predict_frame(model, sc.read_frame(sc.frame_indices[0]))
+    assert all(isinstance(p.object, SoftmaxField) for p in preds)
+    r = evaluate(split, model, max_frames=1, progress=False)
+    assert r["variant"] == "bev" and r["jiou"]["weight"] == "p_fg"
+    assert sum(r["calibration"]["object"]["counts"]) > 10000
+    json.dumps(r, allow_nan=False)
