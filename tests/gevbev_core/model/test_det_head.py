@@ -316,6 +316,43 @@ def test_loss_finite_and_gradients_reach_all_heads() -> None:
         assert sum(float(g.abs().sum()) for g in grads if g is not None) > 0, name
 
 
+def test_loss_terms_match_hand_computation() -> None:
+    p4, gt0 = scene_cells()
+    head = DetectionHead()
+    with torch.no_grad():  # non-zero box deltas, so decoded boxes differ from the anchors
+        for h in (head.reg_head, head.dir_head):
+            last = h[-1]
+            assert isinstance(last, torch.nn.Linear)
+            last.weight.normal_(0.0, 0.05)
+    out = head(p4)
+    gts = [gt0, gt0[:1]]
+    _, terms = head.loss(out, gts, generator=torch.Generator().manual_seed(3))
+    tgt = head.targets(out, gts, generator=torch.Generator().manual_seed(3))
+    lab = tgt.labels.reshape(-1).tolist()
+    logits = out.cls.detach().double().reshape(-1).tolist()
+    bce = [
+        -math.log(1 / (1 + math.exp(-z))) if y == 1 else -math.log(1 - 1 / (1 + math.exp(-z)))
+        for z, y in zip(logits, lab, strict=True)
+        if y >= 0
+    ]
+    assert float(terms["cls"]) == pytest.approx(sum(bce) / len(bce), rel=1e-5)
+
+    def smooth_l1(x: float, beta: float = 1.0 / 9.0) -> float:
+        return 0.5 * x * x / beta if abs(x) < beta else abs(x) - 0.5 * beta
+
+    pos = tgt.labels == LABEL_POS
+    pred = decode_boxes(out.deltas[pos].detach().double(), out.anchors[pos].double()).numpy()
+    gt = tgt.gt_boxes[pos].double().numpy()
+    iou_ref = [slow_iou(pred[i : i + 1], gt[i : i + 1])[0, 0] for i in range(len(pred))]
+    iou_pred = out.iou[pos].detach().double().tolist()
+    ref = np.mean([smooth_l1(p - q) for p, q in zip(iou_pred, iou_ref, strict=True)])
+    assert float(terms["iou"]) == pytest.approx(ref, rel=1e-4)
+    for name, sl in (("reg", slice(0, 6)), ("dir", slice(6, 10))):
+        d = out.deltas[pos][:, sl].detach().double() - tgt.deltas[pos][:, sl].double()
+        ref = np.mean([smooth_l1(v) for v in d.reshape(-1).tolist()])
+        assert float(terms[name]) == pytest.approx(ref, rel=1e-4), name
+
+
 def test_training_raises_positive_scores_above_negatives() -> None:
     torch.manual_seed(0)
     p4, gt0 = scene_cells(seed=1)
