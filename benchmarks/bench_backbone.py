@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import time
 
@@ -89,9 +90,12 @@ def main() -> None:
     }
     times: dict[str, list[list[float]]] = {name: [] for name in models}
     sizes: dict[str, tuple[list[int], list[int]]] = {}
+    # With other jobs on the cores, OpenMP's default spin-waiting makes 2 threads several
+    # times slower than 1; OMP_WAIT_POLICY=PASSIVE avoids that.
     print(
         f"torch {torch.__version__}, {args.threads} threads, {points.xyz.shape[0]} points "
-        f"({args.beams} beams); CPU shared with other jobs: read medians"
+        f"({args.beams} beams), OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY', 'unset')}; "
+        f"CPU shared with other jobs: read medians"
     )
     with torch.inference_mode():
         # Warm-up: this VM backs fresh memory lazily, so the first runs are up to 20x slower.
