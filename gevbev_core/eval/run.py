@@ -144,6 +144,7 @@ def _run(
                 stages["load"] += t1 - t0
                 stages["model"] += t2 - t1
                 ctx = frame_context(frame, preds, res, CropRange())
+                stages["maps"] += time.perf_counter() - t2
                 for level, meter in zip(levels, meters, strict=True):
                     t3 = time.perf_counter()
                     rng = np.random.default_rng([seed, si, fi])
