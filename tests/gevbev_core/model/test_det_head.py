@@ -335,7 +335,7 @@ def test_loss_terms_match_hand_computation() -> None:
         for z, y in zip(logits, lab, strict=True)
         if y >= 0
     ]
-    assert float(terms["cls"]) == pytest.approx(sum(bce) / len(bce), rel=1e-5)
+    assert float(terms["cls"].detach()) == pytest.approx(sum(bce) / len(bce), rel=1e-5)
 
     def smooth_l1(x: float, beta: float = 1.0 / 9.0) -> float:
         return 0.5 * x * x / beta if abs(x) < beta else abs(x) - 0.5 * beta
@@ -346,11 +346,11 @@ def test_loss_terms_match_hand_computation() -> None:
     iou_ref = [slow_iou(pred[i : i + 1], gt[i : i + 1])[0, 0] for i in range(len(pred))]
     iou_pred = out.iou[pos].detach().double().tolist()
     ref = np.mean([smooth_l1(p - q) for p, q in zip(iou_pred, iou_ref, strict=True)])
-    assert float(terms["iou"]) == pytest.approx(ref, rel=1e-4)
+    assert float(terms["iou"].detach()) == pytest.approx(ref, rel=1e-4)
     for name, sl in (("reg", slice(0, 6)), ("dir", slice(6, 10))):
         d = out.deltas[pos][:, sl].detach().double() - tgt.deltas[pos][:, sl].double()
         ref = np.mean([smooth_l1(v) for v in d.reshape(-1).tolist()])
-        assert float(terms[name]) == pytest.approx(ref, rel=1e-4), name
+        assert float(terms[name].detach()) == pytest.approx(ref, rel=1e-4), name
 
 
 def test_training_raises_positive_scores_above_negatives() -> None:
@@ -497,7 +497,11 @@ def test_empty_cases() -> None:
     p4, _ = scene_cells()
     out = head(p4)
     total, terms = head.loss(out, [np.zeros((0, 7)), np.zeros((0, 7))])
-    assert torch.isfinite(total) and float(terms["cls"]) > 0 and float(terms["reg"]) == 0.0
+    assert (
+        torch.isfinite(total)
+        and float(terms["cls"].detach()) > 0
+        and float(terms["reg"].detach()) == 0.0
+    )
     total.backward()
     # late fusion of nothing
     assert len(late_fusion([], [], [])) == 0
