@@ -489,7 +489,7 @@ def test_empty_cases() -> None:
     out = head(empty)
     assert out.cls.shape == (0, 2) and out.anchors.shape == (0, 2, 7)
     total, terms = head.loss(out, [np.zeros((0, 7)), np.ones((1, 7))])
-    assert float(total) == 0.0
+    assert float(total.detach()) == 0.0
     total.backward()  # reaches no parameter, but must not fail
     assert [len(d) for d in head.eval().decode(out)] == [0, 0]
     # sites but no GT boxes: only sampled negatives, positive terms exactly 0
