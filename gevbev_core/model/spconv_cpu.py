@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import functools
 import math
+import weakref
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import torch
 from torch import Tensor, nn
@@ -329,24 +331,25 @@ def sparse_conv_features(
     w = weight.reshape(c_out, kv, c_in).permute(1, 2, 0)  # [kv, C_in, C_out]
     src_all, dst_all = (pairs.out_idx, pairs.in_idx) if inverse else (pairs.in_idx, pairs.out_idx)
     num_out = (pairs.in_coords if inverse else pairs.out_coords).shape[0]
+    if sum(int(t.numel()) for t in src_all) == 0:
+        # No pair at all (e.g. an empty batch): the output is zero, but keep it in the autograd
+        # graph (zero gradients) so that a loss over an empty batch can still run backward.
+        return features.new_zeros((num_out, c_in)) @ w[0] + features.sum() * 0.0
+    if torch.is_grad_enabled() and (features.requires_grad or weight.requires_grad):
+        # Training: one gather + one GEMM each way (_GatherConv), no scatter-add: CPU
+        # index_add_ of narrow rows was ~half of a training step.
+        tables = _neighbour_tables(pairs, inverse, features.shape[0], num_out)
+        out_t: Tensor = _GatherConv.apply(features, w, tables[0], tables[1])  # type: ignore[no-untyped-call]
+        return out_t
     if pairs.subm:
         # The centre offset is the identity map: one dense matmul, no gather.
         out = features @ w[kv // 2]
         skip = kv // 2
-    elif sum(int(t.numel()) for t in src_all) == 0:
-        # No pair at all (e.g. an empty batch): the output is zero, but keep it in the autograd
-        # graph (zero gradients) so that a loss over an empty batch can still run backward.
-        return features.new_zeros((num_out, c_in)) @ w[0] + features.sum() * 0.0
     else:
         out = features.new_zeros((num_out, c_out))
         skip = -1
     offsets = [k for k in range(kv) if k != skip and src_all[k].numel() > 0]
     if not offsets:
-        return out
-    if torch.is_grad_enabled() and (features.requires_grad or weight.requires_grad):
-        for k in offsets:
-            gathered = features.index_select(0, src_all[k])
-            out.index_add_(0, dst_all[k], gathered @ w[k])
         return out
     # Inference: the same ops into two reused buffers (fewer large allocations, which this
     # kind of VM backs lazily and slowly).
@@ -359,6 +362,72 @@ def sparse_conv_features(
         torch.mm(gather_buf[:n], w[k], out=mm_buf[:n])
         out.index_add_(0, dst_all[k], mm_buf[:n])
     return out
+
+
+_TABLES: weakref.WeakKeyDictionary[IndicePairs, dict[bool, tuple[Tensor, Tensor]]] = (
+    weakref.WeakKeyDictionary()
+)
+
+
+def _neighbour_tables(
+    pairs: IndicePairs, inverse: bool, num_src: int, num_dst: int
+) -> tuple[Tensor, Tensor]:
+    """Gather tables of a conv: fwd int64[num_dst, kv] = the source row feeding each output
+    row through offset k (num_src where none), bwd int64[num_src, kv] = the output row each
+    source row feeds through k (num_dst where none). Cached per pairs and direction.
+
+    Every conv here (submanifold, strided, inverse) pairs each output with at most one source
+    per offset and vice versa; a pair list that breaks this raises.
+    """
+    cached = _TABLES.setdefault(pairs, {})
+    if inverse in cached:
+        return cached[inverse]
+    src, dst = (pairs.out_idx, pairs.in_idx) if inverse else (pairs.in_idx, pairs.out_idx)
+    kv = pairs.kernel_volume
+    device = src[0].device if src else torch.device("cpu")
+    offset = [torch.full_like(s_k, k) for k, s_k in enumerate(src)]
+    s_all, d_all, k_all = torch.cat(list(src)), torch.cat(list(dst)), torch.cat(offset)
+    fwd = torch.full((num_dst * kv,), num_src, dtype=torch.int64, device=device)
+    bwd = torch.full((num_src * kv,), num_dst, dtype=torch.int64, device=device)
+    fwd[d_all * kv + k_all] = s_all
+    bwd[s_all * kv + k_all] = d_all
+    count = int(s_all.numel())
+    if int((fwd < num_src).sum()) != count or int((bwd < num_dst).sum()) != count:
+        raise RuntimeError("sparse conv pairs are not one-to-one per kernel offset")
+    cached[inverse] = (fwd.view(num_dst, kv), bwd.view(num_src, kv))
+    return cached[inverse]
+
+
+class _GatherConv(torch.autograd.Function):
+    """out = gather(features, fwd).reshape(N_out, kv * C_in) @ w.reshape(kv * C_in, C_out).
+
+    Backward: grad_in = gather(grad_out, bwd) @ w^T per offset (the transposed conv as a
+    gather), grad_w = gathered^T @ grad_out (the gather recomputed instead of stored).
+    """
+
+    @staticmethod
+    def forward(ctx: Any, features: Tensor, w: Tensor, fwd: Tensor, bwd: Tensor) -> Tensor:
+        kv, c_in, c_out = w.shape
+        padded = torch.cat([features, features.new_zeros((1, c_in))])
+        gathered = padded.index_select(0, fwd.reshape(-1)).reshape(fwd.shape[0], kv * c_in)
+        ctx.save_for_backward(features, w, fwd, bwd)
+        return gathered @ w.reshape(kv * c_in, c_out)
+
+    @staticmethod
+    def backward(ctx: Any, grad_out: Tensor) -> tuple[Tensor | None, Tensor | None, None, None]:
+        features, w, fwd, bwd = ctx.saved_tensors
+        kv, c_in, c_out = w.shape
+        grad_in = grad_w = None
+        grad_out = grad_out.contiguous()
+        if ctx.needs_input_grad[0]:
+            padded = torch.cat([grad_out, grad_out.new_zeros((1, c_out))])
+            g = padded.index_select(0, bwd.reshape(-1)).reshape(bwd.shape[0], kv * c_out)
+            grad_in = g @ w.permute(0, 2, 1).reshape(kv * c_out, c_in)
+        if ctx.needs_input_grad[1]:
+            padded = torch.cat([features, features.new_zeros((1, c_in))])
+            gathered = padded.index_select(0, fwd.reshape(-1)).reshape(fwd.shape[0], kv * c_in)
+            grad_w = (gathered.t() @ grad_out).reshape(kv, c_in, c_out)
+        return grad_in, grad_w, None, None
 
 
 class _SparseConvNd(nn.Module):

@@ -42,9 +42,9 @@ def find_scenarios(data: Path) -> list[Path]:
     data = Path(data)
     if not data.is_dir():
         raise DataFormatError(f"{data}: no such folder (give a split or a scenario folder)")
-    if any(p.is_dir() and any(p.glob("*.yaml")) for p in data.iterdir()):
-        return [data]  # CAV folders with frame YAMLs inside: a scenario folder
-    scenarios = [p for p in list_scenarios(data) if any(p.glob("*/*.yaml"))]
+    if any(p.is_dir() and any(p.glob("[0-9]*.yaml")) for p in data.iterdir()):
+        return [data]  # CAV folders with <frame>.yaml inside: a scenario folder
+    scenarios = [p for p in list_scenarios(data) if any(p.glob("*/[0-9]*.yaml"))]
     if not scenarios:
         raise DataFormatError(f"{data}: no OPV2V scenario folders (<scenario>/<cav>/<ts>.yaml)")
     return scenarios
