@@ -448,7 +448,7 @@ def plot_cpm_sweep(records: Sequence[dict[str, Any]], path: Path) -> Path:
                 ax.plot(u, np.where(y > 0, y, np.nan) / 1e3, style, color=c, marker="o", ms=3,
                         label=f"{name} {what}")  # fmt: skip
             iou_ax.plot(u, _series(records, layer, s, "iou_all"), "-", color=c, marker="s",
-                        ms=3, alpha=0.6, label=f"{name} IoU_all")  # fmt: skip
+                        ms=3, alpha=0.6, label=f"{name} IoU_all (right)")  # fmt: skip
         for key, style, what in (("bytes_share_all", "--", "paper"),
                                  ("bytes_share_all_compact", "-.", "compact")):  # fmt: skip
             ax.axhline(
@@ -456,7 +456,9 @@ def plot_cpm_sweep(records: Sequence[dict[str, Any]], path: Path) -> Path:
             )
         share_iou = rows[0]["iou_all_share_all"]
         if share_iou is not None:
-            iou_ax.axhline(share_iou, ls="--", color="black", lw=1, label="share-all IoU_all")
+            iou_ax.axhline(
+                share_iou, ls="--", color="black", lw=1, label="share-all IoU_all (right)"
+            )
         if np.any(np.isfinite(_series(records, layer, "all", "bytes_paper"))):
             ax.set_yscale("log")
         ax.set_ylabel("KB per frame (sum over coops)")
