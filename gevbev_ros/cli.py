@@ -6,6 +6,7 @@ import argparse
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import Any
 
 Handler = Callable[[argparse.Namespace], int]
 
@@ -142,7 +143,15 @@ def _add_convert(sub: argparse._SubParsersAction) -> None:
 def _cmd_demo(args: argparse.Namespace) -> int:
     from gevbev_ros.demo import DemoConfig, DemoError, print_table, run_demo
 
-    config = DemoConfig(bag=args.bag, rate=args.rate, json_out=args.json, echo=args.verbose)
+    config = DemoConfig(
+        bag=args.bag,
+        rate=args.rate,
+        checkpoint=args.checkpoint,
+        cavs=tuple(args.cavs) if args.cavs else None,
+        json_out=args.json,
+        deadline_ms=args.deadline_ms,
+        echo=args.verbose,
+    )
     print(f"gevbev demo: replaying {config.bag} over DDS (separate processes, loopback) ...")
     try:
         result = run_demo(config)
@@ -159,11 +168,25 @@ def _add_demo(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "demo",
         help="run the main job on a bag over DDS and print the byte table",
-        description="Starts bag_play and the cpm_meter as separate processes on their own DDS "
-        "domain (loopback only), replays the bag, stops everything and prints the bytes.",
+        description="Starts bag_play, one cav_node per CAV, the ego_node and the cpm_meter as "
+        "separate processes on their own DDS domain (loopback only), replays the bag, stops "
+        "everything and prints the CPM byte table, IoUs and latencies.",
     )
     p.add_argument("--bag", type=Path, default=SAMPLE_BAG, help="rosbag2 directory")
-    p.add_argument("--rate", type=float, default=1.0, help="replay speed factor")
+    p.add_argument(
+        "--rate",
+        type=float,
+        default=0.1,
+        help="replay speed (default 0.1: every CAV's model runs on one shared 2-core CPU here)",
+    )
+    p.add_argument("--cavs", nargs="+", default=None, help="CAV ids (first = ego)")
+    p.add_argument("--checkpoint", type=Path, default=None, help="model (default: shipped)")
+    p.add_argument(
+        "--deadline-ms",
+        type=float,
+        default=3000.0,
+        help="CPM response deadline (the nodes' default is 50 ms; all vehicles share this CPU)",
+    )
     p.add_argument("--json", type=Path, default=None, help="write the results as JSON")
     p.add_argument("--verbose", action="store_true", help="echo the processes' output")
     p.set_defaults(handler=_cmd_demo)
@@ -219,11 +242,118 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(handler=_cmd_train)
 
 
+def _parse_noise(text: str) -> tuple[float, float]:
+    try:
+        t, r = (float(v) for v in text.split(","))
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"--loc-noise wants T_STD,R_STD, got {text!r}") from exc
+    if t < 0 or r < 0:
+        raise argparse.ArgumentTypeError("--loc-noise sigmas must be >= 0")
+    return t, r
+
+
+def _cmd_eval(args: argparse.Namespace) -> int:
+    import json
+
+    from gevbev_core.errors import GevbevError
+    from gevbev_core.eval.run import evaluate, loc_noise_sweep
+    from gevbev_core.train.loop import load_checkpoint
+    from gevbev_ros.weights import DEFAULT_WEIGHTS
+
+    ckpt = args.ckpt or DEFAULT_WEIGHTS
+    try:
+        model, _ = load_checkpoint(ckpt)
+        if args.loc_noise_sweep:
+            result: object = loc_noise_sweep(
+                args.data,
+                model,
+                res=args.res,
+                max_frames=args.max_frames,
+                plots_dir=args.plots,
+                threads=args.threads,
+            )
+        else:
+            result = evaluate(
+                args.data,
+                model,
+                res=args.res,
+                max_frames=args.max_frames,
+                loc_noise=args.loc_noise,
+                plots_dir=args.plots,
+                threads=args.threads,
+            )
+    except GevbevError as exc:
+        print(f"gevbev eval: {exc}", file=sys.stderr)
+        return 1
+    text = json.dumps(result, indent=1, allow_nan=False)
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(text + "\n")
+    if isinstance(result, dict):
+        _print_eval(result)
+    else:
+        print(text)
+    return 0
+
+
+def _print_eval(r: dict[str, Any]) -> None:
+    def fmt(v: object) -> str:
+        return "  n/a" if v is None else f"{v:5.1f}" if isinstance(v, float) else str(v)
+
+    print(f"{r['variant']} on {r['frames']} frames at {r['res']} m:")
+    print(f"{'':18}{'fused':>22}{'ego only':>22}")
+    for layer in ("road", "object"):
+        for key in ("iou_all", "iou_obs"):
+            fused, ego = fmt(r[layer][key]), fmt(r["ego_only"][layer][key])
+            print(f"{layer + ' ' + key:18}{fused:>22}{ego:>22}")
+        off = r[layer]["calibration_offset"]
+        off_e = r["ego_only"][layer]["calibration_offset"]
+        print(f"{layer + ' calib. offset':18}{fmt_off(off):>22}{fmt_off(off_e):>22}")
+    for key in ("ap30", "ap50", "ap70"):
+        print(
+            f"{'AP ' + key[2:] + ' %':18}{fmt(r['detection'][key]):>22}"
+            f"{fmt(r['ego_only']['detection'][key]):>22}"
+        )
+
+
+def fmt_off(v: object) -> str:
+    return "  n/a" if v is None else f"{v:.3f}"
+
+
+def _add_eval(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "eval",
+        help="evaluate a checkpoint: IoU_all/IoU_obs, calibration, AP (ego-only and fused)",
+        description="DATA: a split folder of scenarios or one scenario folder.",
+    )
+    p.add_argument("--data", type=Path, required=True)
+    p.add_argument("--ckpt", type=Path, default=None, help="checkpoint (default: shipped weights)")
+    p.add_argument("--res", type=float, default=0.4, help="evaluation grid resolution (m)")
+    p.add_argument("--json", type=Path, default=None)
+    p.add_argument("--plots", type=Path, default=None, help="folder for PNG figures")
+    p.add_argument("--max-frames", type=int, default=None)
+    p.add_argument(
+        "--loc-noise",
+        type=_parse_noise,
+        default=(0.0, 0.0),
+        metavar="T_STD,R_STD",
+        help="localization noise on the cooperative poses (m, deg)",
+    )
+    p.add_argument(
+        "--loc-noise-sweep",
+        action="store_true",
+        help="sweep 0..0.5 m / 0..1 deg instead (plot loc_noise.png into --plots)",
+    )
+    p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    p.set_defaults(handler=_cmd_eval)
+
+
 SUBCOMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [
     _add_run,
     _add_synth,
     _add_convert,
     _add_train,
+    _add_eval,
     _add_demo,
 ]
 

@@ -1,37 +1,47 @@
-"""`gevbev demo`: the main job as separate OS processes over DDS on loopback, then the byte table.
+"""`gevbev demo`: the main job as separate OS processes over DDS on loopback, then the table.
 
-Today's slice: bag_play replays the sample bag (OPV2V-format synthetic scene -> MCAP) and the
-cpm_meter measures the exact bytes of every message on the topics. The perception nodes join
-this orchestration as they land (cav_node per CAV, ego fusion node).
+bag_play replays a bag (OPV2V-format scenes as MCAP), one cav_node per CAV turns its clouds into
+evidential maps and answers CPM requests, the ego_node requests (CPM_all, CPM_road, share-all),
+fuses and reports, and the cpm_meter measures the exact bytes of every CPM on the topics.
+All run on their own DDS domain over loopback and are stopped cleanly at the end.
 """
 
 from __future__ import annotations
 
 import json
 import random
+import re
 import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from gevbev_ros.procs import ProcessGroup
 from gevbev_ros.rosenv import REPO_ROOT, ros_environment
 
 SAMPLE_BAG = REPO_ROOT / "bags" / "sample"
+LAYERS = ("road", "object")
+MODES = ("share_all", "cpm_all", "cpm_road")
 
 
 class DemoError(RuntimeError):
-    """The demo could not run (missing bag, a process failed or timed out)."""
+    """The demo could not run (missing bag or weights, a process failed or timed out)."""
 
 
 @dataclass(frozen=True)
 class DemoConfig:
     bag: Path = SAMPLE_BAG
-    rate: float = 1.0
+    rate: float = 0.1
+    checkpoint: Path | None = None
+    cavs: tuple[str, ...] | None = None  # None: every CAV of the bag; the first is the ego
     json_out: Path | None = None
     domain_id: int | None = None
-    timeout_s: float = 300.0
+    deadline_ms: float = 3000.0
+    u_ego: float = 0.5
+    timeout_s: float = 480.0
     echo: bool = False
 
 
@@ -43,18 +53,37 @@ def bag_topics(bag: Path) -> dict[str, str]:
         return {c.topic: c.msgtype for c in reader.connections}
 
 
+def bag_frames(bag: Path, topic: str) -> int:
+    from rosbags.rosbag2 import Reader
+
+    with Reader(bag) as reader:
+        return sum(c.msgcount for c in reader.connections if c.topic == topic)
+
+
 def run_demo(config: DemoConfig) -> dict[str, Any]:
-    """Run the processes, return the meter summary; raise DemoError on any failure."""
+    """Run the processes; return the results (raises DemoError on any failure)."""
+    from gevbev_ros.weights import DEFAULT_WEIGHTS
+
     if not (config.bag / "metadata.yaml").is_file():
-        raise DemoError(
-            f"{config.bag}: no rosbag2 directory there; regenerate it with bags/make_sample.sh"
-        )
+        raise DemoError(f"{config.bag}: no rosbag2 directory; regenerate: bags/make_sample.sh")
+    ckpt = config.checkpoint or DEFAULT_WEIGHTS
+    if not ckpt.is_file():
+        raise DemoError(f"{ckpt}: no model checkpoint (train one: gevbev train, or --checkpoint)")
     topics = bag_topics(config.bag)
-    clouds = sorted(t for t, ty in topics.items() if ty == "sensor_msgs/msg/PointCloud2")
+    bag_cavs = sorted(
+        m.group(1) for t in topics if (m := re.fullmatch(r"/cav_(.+)/lidar/points", t))
+    )
+    cavs = list(config.cavs) if config.cavs else bag_cavs
+    missing = [c for c in cavs if c not in bag_cavs]
+    if missing or len(cavs) < 2:
+        raise DemoError(f"CAVs {cavs}: need >= 2 of the bag's CAVs {bag_cavs}")
+    ego = cavs[0]
+    frames = bag_frames(config.bag, f"/cav_{ego}/lidar/points")
     domain = config.domain_id if config.domain_id is not None else random.randint(1, 100)
     env = ros_environment(domain_id=domain)
     env["PYTHONUNBUFFERED"] = "1"
     group = ProcessGroup(env, echo=config.echo)
+    started = time.monotonic()
     with tempfile.TemporaryDirectory(prefix="gevbev-demo-") as tmp:
         meter_json = Path(tmp) / "meter.json"
         try:
@@ -63,17 +92,52 @@ def run_demo(config: DemoConfig) -> dict[str, Any]:
                 [
                     "-m",
                     "gevbev_ros.nodes.cpm_meter",
-                    "--topics",
-                    "/cav_*",
-                    "/gt/*",
                     "--json",
                     str(meter_json),
                     "--summary-period",
-                    "5",
+                    "1",
                 ],
             )
-            if not meter.wait_for_line("cpm_meter: ready", 30):
-                raise DemoError("cpm_meter did not start:\n" + "\n".join(meter.lines))
+            cav_list = "[" + ",".join(f"'{c}'" for c in cavs[1:]) + "]"
+            ego_node = group.start(
+                "ego_node",
+                [
+                    "-m",
+                    "gevbev_ros.nodes.ego_node",
+                    "--ros-args",
+                    "-p",
+                    f"ego_id:={ego}",
+                    "-p",
+                    f"cavs:={cav_list}",
+                    "-p",
+                    f"deadline_ms:={config.deadline_ms}",
+                    "-p",
+                    f"u_ego:={config.u_ego}",
+                ],
+            )
+            nodes = [
+                group.start(
+                    f"cav_{c}",
+                    [
+                        "-m",
+                        "gevbev_ros.nodes.cav_node",
+                        "--ros-args",
+                        "-p",
+                        f"cav_id:={c}",
+                        "-p",
+                        f"checkpoint:={ckpt}",
+                        "-p",
+                        "threads:=1",
+                    ],
+                )
+                for c in cavs
+            ]
+            for child, text in [(meter, "cpm_meter: ready"), (ego_node, "ego_node")] + [
+                (n, "cav_node") for n in nodes
+            ]:
+                if not child.wait_for_line(f"{text}" if "meter" in text else "ready", 120):
+                    raise DemoError(f"{child.name} did not start:\n" + "\n".join(child.lines))
+            clouds = [f"/cav_{c}/lidar/points" for c in cavs]
             player = group.start(
                 "bag_play",
                 [
@@ -83,51 +147,167 @@ def run_demo(config: DemoConfig) -> dict[str, Any]:
                     "--rate",
                     str(config.rate),
                     "--wait-subscribers",
-                    "20",
+                    "30",
                     "--wait-topics",
                     *clouds,
+                    "--quiet",
                 ],
             )
-            started = time.monotonic()
             while player.proc.poll() is None:
                 if time.monotonic() - started > config.timeout_s:
                     raise DemoError(f"bag_play did not finish within {config.timeout_s:.0f} s")
-                time.sleep(0.1)
+                time.sleep(0.2)
             if player.proc.returncode != 0:
                 raise DemoError("bag_play failed:\n" + "\n".join(player.lines))
-            time.sleep(1.0)  # the last messages reach the meter
+            _wait_idle(meter, config, started)
         finally:
             codes = group.stop_all()
         bad = {name: code for name, code in codes.items() if code != 0}
         if bad:
             raise DemoError(f"processes exited with errors: {bad}")
-        summary = json.loads(meter_json.read_text())["summary"]
-    stale = group.stale_shm()
-    result = {
-        "bag": str(config.bag),
-        "domain_id": domain,
-        "topics": summary,
-        "exit_codes": codes,
-        "stale_shm_files": stale,
-    }
+        meter_data = json.loads(meter_json.read_text())
+    finals = [_final(n.lines) for n in nodes]
+    result = summarize(meter_data["messages"], finals, frames=frames, cavs=cavs)
+    result.update(
+        {
+            "bag": str(config.bag),
+            "checkpoint": str(ckpt),
+            "domain_id": domain,
+            "rate": config.rate,
+            "deadline_ms": config.deadline_ms,
+            "exit_codes": codes,
+            "stale_shm_files": group.stale_shm(),
+            "seconds": round(time.monotonic() - started, 1),
+        }
+    )
     if config.json_out is not None:
         config.json_out.write_text(json.dumps(result, indent=1))
     return result
 
 
-def print_table(result: dict[str, Any]) -> None:
-    rows = result["topics"]
-    frames = max((r["frames"] for r in rows), default=0)
-    print(f"\nbytes on the wire per frame ({frames} frames replayed from {result['bag']}):")
-    print(f"{'topic':<34} {'type':<34} {'msgs':>5} {'bytes/frame':>12}")
-    for r in rows:
-        print(
-            f"{r['topic']:<34} {r['msgtype']:<34} {r['messages']:>5} "
-            f"{r['bytes_per_frame']:>12,.0f}"
-        )
-    total = sum(r["bytes_per_frame"] for r in rows if r["frames"] > 1)
-    print(f"{'all per-frame topics':<34} {'':<34} {'':>5} {total:>12,.0f}")
+def _wait_idle(meter: Any, config: DemoConfig, started: float) -> None:
+    """After the bag: wait until the meter saw no new CPM message for deadline + 3 s."""
+    quiet_s = config.deadline_ms / 1000.0 + 3.0
+    last_change, last_count = time.monotonic(), -1
+    while time.monotonic() - started < config.timeout_s:
+        counts = [m.group(1) for line in list(meter.lines) if (m := _METER_LINE.match(line))]
+        count = int(counts[-1]) if counts else 0
+        if count != last_count:
+            last_change, last_count = time.monotonic(), count
+        if time.monotonic() - last_change > quiet_s:
+            return
+        time.sleep(0.2)
+
+
+_METER_LINE = re.compile(r"cpm_meter: (\d+) msgs")
+
+
+def _final(lines: Any) -> dict[str, Any]:
+    for line in reversed(list(lines)):
+        if "cav_node final: " in line:
+            data: dict[str, Any] = json.loads(line.split("cav_node final: ", 1)[1])
+            return data
+    return {}
+
+
+def summarize(
+    messages: list[dict[str, Any]], finals: list[dict[str, Any]], *, frames: int, cavs: list[str]
+) -> dict[str, Any]:
+    """The demo's figures from the meter's records and the nodes' final counters."""
+    responses = [m for m in messages if m["msgtype"].endswith("/CpmResponse")]
+    stats = [m for m in messages if m["msgtype"].endswith("/FusionStats")]
+    requests = [m for m in messages if m["msgtype"].endswith("/CpmRequest")]
+    bytes_per_frame: dict[str, dict[str, float]] = {layer: {} for layer in LAYERS}
+    paper_per_frame: dict[str, dict[str, float]] = {layer: {} for layer in LAYERS}
+    for mode in MODES:
+        rs = [m for m in responses if m["mode"] == mode]
+        for layer in LAYERS:
+            bytes_per_frame[layer][mode] = sum(m["layer_bytes"][layer] for m in rs) / frames
+            paper_per_frame[layer][mode] = 8 * sum(m["layer_cells"][layer] for m in rs) / frames
+    iou: dict[str, dict[str, float | None]] = {layer: {} for layer in LAYERS}
+    iou_ego: dict[str, float | None] = {}
+    for layer in LAYERS:
+        for mode in MODES:
+            vals = [s["extra"][f"iou_{layer}"] for s in stats if s["mode"] == mode]
+            iou[layer][mode] = _mean(vals)
+        ego_vals = [s["extra"][f"iou_{layer}_ego_only"] for s in stats if s["mode"] == MODES[1]]
+        iou_ego[layer] = _mean(ego_vals)
+    latency = [s["extra"]["latency_ms"] for s in stats]
+    drops = sum(f.get("counters", {}).get("dropped_stale", 0) for f in finals)
+    processing = [t for f in finals for t in f.get("processing_ms", [])]
+    return {
+        "frames": frames,
+        "cavs": cavs,
+        "ego": cavs[0],
+        "bytes_per_frame": bytes_per_frame,
+        "paper_bytes_per_frame": paper_per_frame,
+        "request_bytes_per_frame": sum(m["bytes"] for m in requests) / frames,
+        "iou_fused": {layer: iou[layer]["cpm_all"] for layer in LAYERS},
+        "iou_fused_by_mode": iou,
+        "iou_ego_only": iou_ego,
+        "latency_ms": _percentiles(latency),
+        "inference_ms": _percentiles(processing),
+        "drops": drops,
+        "responses": len(responses),
+        "fused_frames": len([s for s in stats if s["mode"] == MODES[1]]),
+        "late": sum(s["extra"]["late"] for s in stats),
+        "missing": sum(len(s["extra"]["missing"]) for s in stats),
+        "node_counters": {f.get("cav_id", "?"): f.get("counters", {}) for f in finals},
+    }
+
+
+def _mean(values: list[float]) -> float | None:
+    good = [v for v in values if v is not None and np.isfinite(v)]
+    return float(np.mean(good)) if good else None
+
+
+def _percentiles(values: list[float]) -> dict[str, float | None]:
+    if not values:
+        return {"p50": None, "p90": None, "max": None}
+    a = np.asarray(values, np.float64)
+    return {
+        "p50": float(np.percentile(a, 50)),
+        "p90": float(np.percentile(a, 90)),
+        "max": float(a.max()),
+    }
+
+
+def print_table(r: dict[str, Any]) -> None:
+    def num(v: float | None, f: str = ",.0f") -> str:
+        return "n/a" if v is None else format(v, f)
+
     print(
-        f"processes: {result['exit_codes']} (0 = clean exit); stale shm files: "
-        f"{len(result['stale_shm_files'])}"
+        f"\nCPM bytes per frame on the wire (meter), {r['frames']} frames, ego {r['ego']}, "
+        f"cooperative CAVs {', '.join(r['cavs'][1:])} (summed):"
+    )
+    print(
+        f"{'layer':<8}{'share-all':>14}{'CPM_all':>14}{'CPM_road':>14}   paper count "
+        "(8 B/cell) share-all / CPM_all / CPM_road"
+    )
+    for layer in LAYERS:
+        b, p = r["bytes_per_frame"][layer], r["paper_bytes_per_frame"][layer]
+        print(
+            f"{layer:<8}{num(b['share_all']):>14}{num(b['cpm_all']):>14}"
+            f"{num(b['cpm_road']):>14}   {num(p['share_all'])} / {num(p['cpm_all'])} / "
+            f"{num(p['cpm_road'])}"
+        )
+    print("\nIoU_all (%) vs ground truth, mean over frames:")
+    print(f"{'layer':<8}{'ego only':>10}{'share-all':>11}{'CPM_all':>10}{'CPM_road':>10}")
+    for layer in LAYERS:
+        m = r["iou_fused_by_mode"][layer]
+        print(
+            f"{layer:<8}{num(r['iou_ego_only'][layer], '.1f'):>10}"
+            f"{num(m['share_all'], '.1f'):>11}{num(m['cpm_all'], '.1f'):>10}"
+            f"{num(m['cpm_road'], '.1f'):>10}"
+        )
+    lat, inf = r["latency_ms"], r["inference_ms"]
+    print(
+        f"\nlatency request -> fused map (ms): p50 {num(lat['p50'], '.1f')}, p90 "
+        f"{num(lat['p90'], '.1f')}, max {num(lat['max'], '.1f')}; model inference per CAV "
+        f"frame (ms): p50 {num(inf['p50'])}, p90 {num(inf['p90'])}"
+    )
+    print(
+        f"frames fused {r['fused_frames']}/{r['frames']}, responses {r['responses']}, late "
+        f"{r['late']}, missing {r['missing']}, dropped clouds {r['drops']}; processes "
+        f"{r['exit_codes']}; stale shm files {len(r['stale_shm_files'])}; {r['seconds']} s"
     )

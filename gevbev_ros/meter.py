@@ -13,6 +13,7 @@ from typing import Any
 
 CPM_REQUEST = "gevbev_msgs/msg/CpmRequest"
 CPM_RESPONSE = "gevbev_msgs/msg/CpmResponse"
+FUSION_STATS = "gevbev_msgs/msg/FusionStats"
 LAYERS = ("road", "object")
 
 
@@ -27,6 +28,8 @@ class MeterRecord:
     sender: str = ""
     layer_bytes: dict[str, int] = field(default_factory=dict)
     layer_cells: dict[str, int] = field(default_factory=dict)
+    mode: str = ""  # CPM request mode: cpm_all, cpm_road, share_all
+    extra: dict[str, Any] = field(default_factory=dict)  # decoded FusionStats fields
 
     @property
     def paper_bytes(self) -> dict[str, int]:
@@ -49,7 +52,20 @@ def starts_with_header(msg_class: Any) -> bool:
     return first is not None and first[1] == "std_msgs/Header"
 
 
-def measure(topic: str, msgtype: str, raw: bytes, msg_class: Any = None) -> MeterRecord:
+def request_mode(strategy: int, u_threshold: float) -> str:
+    """The ego node's request modes: share_all asks for every cell (u >= 0 everywhere)."""
+    if strategy == 1:
+        return "cpm_road"
+    return "share_all" if u_threshold <= 0.0 else "cpm_all"
+
+
+def measure(
+    topic: str,
+    msgtype: str,
+    raw: bytes,
+    msg_class: Any = None,
+    modes: dict[tuple[str, int], str] | None = None,
+) -> MeterRecord:
     """Record of one raw message; CPM messages are decoded for their per-layer breakdown.
 
     Layer bytes are the standalone CDR size of the layer's part (CellEvidence of a response,
@@ -57,21 +73,39 @@ def measure(topic: str, msgtype: str, raw: bytes, msg_class: Any = None) -> Mete
     """
     stamped = msg_class is not None and starts_with_header(msg_class)
     record = MeterRecord(topic, msgtype, header_stamp_ns(raw) if stamped else -1, len(raw))
-    if msgtype not in (CPM_REQUEST, CPM_RESPONSE) or msg_class is None:
+    if msgtype not in (CPM_REQUEST, CPM_RESPONSE, FUSION_STATS) or msg_class is None:
         return record
     from rclpy.serialization import deserialize_message, serialize_message
 
     msg = deserialize_message(raw, msg_class)
+    modes = {} if modes is None else modes
     if msgtype == CPM_RESPONSE:
         record.sender = msg.sender_id
+        record.mode = modes.get((msg.ego_id, int(msg.request_seq)), "")
         for layer in LAYERS:
             part = getattr(msg, layer)
             record.layer_bytes[layer] = len(serialize_message(part)) - 4
             record.layer_cells[layer] = int(part.num_cells)
-    else:
+    elif msgtype == CPM_REQUEST:
         record.sender = msg.ego_id
+        record.mode = request_mode(int(msg.strategy), float(msg.u_threshold))
+        modes[(msg.ego_id, int(msg.seq))] = record.mode
         record.layer_bytes = {"road": len(msg.road_mask), "object": len(msg.object_mask)}
         record.layer_cells = {"road": int(msg.road_count), "object": int(msg.object_count)}
+    else:
+        record.sender = msg.ego_id
+        record.mode = msg.mode
+        record.extra = {
+            "latency_ms": float(msg.latency_ms),
+            "iou_road": float(msg.iou_road),
+            "iou_object": float(msg.iou_object),
+            "iou_road_ego_only": float(msg.iou_road_ego_only),
+            "iou_object_ego_only": float(msg.iou_object_ego_only),
+            "late": int(msg.responses_late),
+            "invalid": int(msg.responses_invalid),
+            "missing": list(msg.missing),
+            "senders": list(msg.senders),
+        }
     return record
 
 

@@ -15,6 +15,7 @@ set(msg_files
   "msg/CpmRequest.msg"
   "msg/CpmResponse.msg"
   "msg/BoxArray.msg"
+  "msg/FusionStats.msg"
 )
 
 rosidl_generate_interfaces(${PROJECT_NAME}

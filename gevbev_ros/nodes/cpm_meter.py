@@ -27,7 +27,7 @@ from gevbev_ros.meter import (
 )
 from gevbev_ros.rosenv import apply_ros_environment
 
-DEFAULT_TOPICS = ["/cpm/request", "/cav_*/cpm/response"]
+DEFAULT_TOPICS = ["/cpm/request", "/cav_*/cpm/response", "/ego/stats"]
 
 
 def parse_args(argv: Sequence[str]) -> argparse.Namespace:
@@ -54,6 +54,7 @@ class Meter:
         self.classes: dict[str, Any] = {}
         self.last_message = 0.0
         self.errors = 0
+        self.modes: dict[tuple[str, int], str] = {}  # (ego_id, seq) -> request mode
         node.create_timer(0.5, self.discover)
         self.discover()
 
@@ -79,7 +80,8 @@ class Meter:
         def cb(raw: bytes) -> None:
             self.last_message = time.monotonic()
             try:
-                self.records.append(measure(topic, msgtype, raw, self.classes[topic]))
+                rec = measure(topic, msgtype, raw, self.classes[topic], self.modes)
+                self.records.append(rec)
             except Exception as exc:
                 self.errors += 1
                 self.node.get_logger().error(f"{topic}: cannot measure a message: {exc}")

@@ -16,6 +16,7 @@ MSG_TYPES = (
     "CpmRequest",
     "CpmResponse",
     "BoxArray",
+    "FusionStats",
 )
 
 
@@ -121,6 +122,31 @@ def sample(name: str) -> Any:
             ids=to_seq(np.arange(9) - 1, np.int32),
             labels=to_seq(np.array([0, 1, 2, 3, 255, 0, 0, 1, 2]), np.uint8),
         )
+    if name == "FusionStats":
+        return m.FusionStats(
+            header=header,
+            ego_id="641",
+            request_seq=42,
+            mode="cpm_all",
+            strategy=0,
+            u_threshold=0.5,
+            road_requested=1200,
+            object_requested=300,
+            senders=["650", "659"],
+            response_bytes=to_seq(np.array([5100, 4300]), np.uint32),
+            road_bytes=to_seq(np.array([3000, 2500]), np.uint32),
+            object_bytes=to_seq(np.array([1900, 1600]), np.uint32),
+            road_cells=to_seq(np.array([800, 700]), np.uint32),
+            object_cells=to_seq(np.array([200, 150]), np.uint32),
+            responses_late=1,
+            responses_invalid=0,
+            missing=["663"],
+            latency_ms=12.5,
+            iou_road=81.5,
+            iou_object=float("nan"),
+            iou_road_ego_only=74.0,
+            iou_object_ego_only=float("nan"),
+        )
     raise KeyError(name)
 
 
@@ -139,5 +165,6 @@ def fields_equal(a: Any, b: Any) -> bool:
     if isinstance(a, np.ndarray | list | tuple | bytes | bytearray) or hasattr(a, "tolist"):
         return bool(np.array_equal(np.asarray(a), np.asarray(b)))
     if isinstance(a, float) or isinstance(b, float):
-        return bool(np.float32(a) == np.float32(b))  # float32 fields hold rounded values
+        fa, fb = np.float32(a), np.float32(b)  # float32 fields hold rounded values
+        return bool(fa == fb or (np.isnan(fa) and np.isnan(fb)))
     return bool(a == b)

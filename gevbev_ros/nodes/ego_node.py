@@ -1,0 +1,470 @@
+"""ego_node: requests CPMs where the ego is uncertain, fuses the answers, publishes the result.
+
+Per ego map (/cav_<ego>/evidential_map from the ego's own cav_node) and per request mode
+(cpm_all: cared area = the whole grid, u >= u_ego; cpm_road: only HD-map road cells (from the
+latched /gt/road map); share_all: every cell, the baseline), it publishes a CpmRequest on
+/cpm/request, collects the /cav_*/cpm/response answers until the deadline (default 50 ms after
+the request), fuses the evidence by summation and publishes /ego/fused_map (EvidentialMap,
+raster part) for the primary mode, /ego/fused_boxes (late fusion of all stage-one proposals)
+and /ego/stats (gevbev_msgs/FusionStats per mode: bytes per sender and layer, late / missing,
+latency, and IoU against the ground-truth topics when they are published). Late, duplicate or
+malformed responses are counted and dropped; the node goes on.
+"""
+
+from __future__ import annotations
+
+import sys
+import threading
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from gevbev_ros.params import Counters, param
+from gevbev_ros.rosenv import apply_ros_environment
+
+MODES = ("cpm_all", "cpm_road", "share_all")
+
+
+@dataclass(frozen=True)
+class EgoNodeParams:
+    ego_id: str = param("", "the ego CAV id (its cav_node publishes /cav_<id>/evidential_map)")
+    cavs: list[str] = param([""], "cooperative CAV ids expected to answer (for 'missing')")  # noqa: RUF009
+    modes: list[str] = param(list(MODES), "request modes; the first is the fused output")  # noqa: RUF009
+    u_ego: float = param(0.5, "request cells where the ego's u >= u_ego", lo=0.0, hi=1.0)
+    deadline_ms: float = param(
+        50.0, "responses later than this after the request are dropped", lo=1.0, hi=10000.0
+    )
+    grid_extent: float = param(50.0, "half size (m) of the request grid", lo=5.0, hi=200.0)
+    grid_resolution: float = param(0.4, "cell size (m) of the request grid", lo=0.1, hi=2.0)
+    summary_period: float = param(5.0, "seconds between summary log lines", lo=0.5, hi=3600.0)
+
+
+@dataclass
+class Pending:
+    """One request waiting for its answers."""
+
+    mode: str
+    request: Any  # CpmRequestData
+    published: float  # monotonic
+    deadline: float  # monotonic
+    ego_road: Any
+    ego_object: Any
+    stamp_ns: int
+    responses: list[tuple[Any, int, float]] = field(default_factory=list)  # (msg, bytes, t)
+
+
+class EgoNode:
+    def __init__(self, node: Any, params: EgoNodeParams) -> None:
+        from gevbev_msgs.msg import (
+            BoxArray,
+            CpmRequest,
+            CpmResponse,
+            EvidentialMap,
+            FusionStats,
+        )
+        from nav_msgs.msg import OccupancyGrid
+
+        from gevbev_core.data.types import GridSpec
+        from gevbev_ros.bridge.msgtypes import default_qos
+
+        if not params.ego_id:
+            raise ValueError("ego_node: parameter ego_id is required (e.g. -p ego_id:=641)")
+        bad = [m for m in params.modes if m not in MODES]
+        if bad or not params.modes:
+            raise ValueError(f"ego_node: modes must be among {MODES}, got {params.modes}")
+        self.node, self.params = node, params
+        self.log = node.get_logger()
+        self.grid = GridSpec.centered(params.grid_extent, params.grid_resolution)
+        self.expected = [c for c in params.cavs if c and c != params.ego_id]
+        self.counters = Counters()
+        self.lock = threading.Lock()
+        self.seq = 0
+        self.pending: dict[int, Pending] = {}
+        self.hd_map: Any = None
+        self.gt_boxes: dict[int, Any] = {}
+        self.proposals: dict[str, tuple[int, Any, np.ndarray]] = {}
+        self.latencies: list[float] = []
+        self.classes = {"response": CpmResponse}
+        reliable = default_qos("gevbev_msgs/msg/CpmRequest", "")
+        self.pub_request = node.create_publisher(CpmRequest, "/cpm/request", reliable)
+        self.pub_fused = node.create_publisher(EvidentialMap, "/ego/fused_map", reliable)
+        self.pub_boxes = node.create_publisher(BoxArray, "/ego/fused_boxes", reliable)
+        self.pub_stats = node.create_publisher(FusionStats, "/ego/stats", reliable)
+        ego_ns = f"/cav_{params.ego_id}"
+        node.create_subscription(EvidentialMap, f"{ego_ns}/evidential_map", self.on_map, reliable)
+        latched = default_qos("nav_msgs/msg/OccupancyGrid", "/gt/road")
+        node.create_subscription(OccupancyGrid, "/gt/road", self.on_road, latched)
+        node.create_subscription(BoxArray, "/gt/objects", self.on_gt_objects, reliable)
+        self.response_subs: dict[str, Any] = {}
+        for cav in [*self.expected, params.ego_id]:
+            self.subscribe_cav(cav)
+        node.create_timer(0.005, self.check_deadlines)
+        node.create_timer(params.summary_period, self.summary)
+        node.create_timer(1.0, self.discover)
+
+    # ------------------------------------------------------------------ subscriptions
+    def subscribe_cav(self, cav: str) -> None:
+        from gevbev_msgs.msg import BoxArray, CpmResponse
+
+        from gevbev_ros.bridge.msgtypes import default_qos
+
+        if cav in self.response_subs:
+            return
+        qos = default_qos("gevbev_msgs/msg/CpmResponse", "")
+        topic = f"/cav_{cav}/cpm/response"
+        self.response_subs[cav] = (
+            self.node.create_subscription(CpmResponse, topic, self.on_response, qos, raw=True),
+            self.node.create_subscription(
+                BoxArray, f"/cav_{cav}/proposals", self._on_proposals(cav), qos
+            ),
+        )
+
+    def discover(self) -> None:
+        """Also listen to CAVs that were not listed in `cavs` (their responses still count)."""
+        for topic, _ in self.node.get_topic_names_and_types():
+            if topic.startswith("/cav_") and topic.endswith("/cpm/response"):
+                self.subscribe_cav(topic[len("/cav_") : -len("/cpm/response")])
+
+    def on_road(self, msg: Any) -> None:
+        from gevbev_ros.bridge.grid import occupancy_grid_to_raster
+
+        try:
+            self.hd_map = occupancy_grid_to_raster(msg)
+        except ValueError as exc:
+            self.counters.add("bad_hd_map")
+            self.log.error(f"/gt/road: {exc}")
+
+    def on_gt_objects(self, msg: Any) -> None:
+        from gevbev_ros.bridge.boxes import from_box_array
+        from gevbev_ros.bridge.geometry import ns_from_time
+
+        try:
+            boxes, _ = from_box_array(msg)
+        except ValueError as exc:
+            self.counters.add("bad_gt_objects")
+            self.log.error(f"/gt/objects: {exc}")
+            return
+        with self.lock:
+            self.gt_boxes[ns_from_time(msg.header.stamp)] = boxes
+            while len(self.gt_boxes) > 50:
+                self.gt_boxes.pop(min(self.gt_boxes))
+
+    def _on_proposals(self, cav: str) -> Any:
+        def cb(msg: Any) -> None:
+            from gevbev_ros.bridge.boxes import from_box_array
+            from gevbev_ros.bridge.geometry import ns_from_time
+
+            try:
+                boxes, scores = from_box_array(msg)
+            except ValueError as exc:
+                self.counters.add("bad_proposals")
+                self.log.error(f"/cav_{cav}/proposals: {exc}")
+                return
+            self.proposals[cav] = (ns_from_time(msg.header.stamp), boxes, scores)
+
+        return cb
+
+    # ------------------------------------------------------------------ requests
+    def on_map(self, msg: Any) -> None:
+        try:
+            self.request_for(msg)
+        except Exception as exc:
+            self.counters.add("failed_maps")
+            self.log.error(f"ego map {msg.header.stamp.sec}.{msg.header.stamp.nanosec}: {exc}")
+
+    def request_for(self, msg: Any) -> None:
+        from gevbev_core.cpm.fusion import GridEvidence
+        from gevbev_core.cpm.select import (
+            CpmRequestData,
+            Strategy,
+            make_request,
+            road_cells_in_frame,
+        )
+        from gevbev_ros.bridge.cpm import request_to_msg
+        from gevbev_ros.bridge.evidential import map_from_msg
+        from gevbev_ros.bridge.geometry import ns_from_time
+        from gevbev_ros.bridge.wire import wire_bytes
+
+        data = map_from_msg(msg)
+        stamp = ns_from_time(msg.header.stamp)
+        self.counters.add("maps")
+        road = GridEvidence.from_source(data.road, self.grid)
+        obj = GridEvidence.from_source(data.object, self.grid)
+        for mode in self.params.modes:
+            if mode == "share_all":
+                cared, u_thr, strategy = None, 0.0, Strategy.ALL
+            elif mode == "cpm_road":
+                if self.hd_map is None:
+                    self.counters.add("no_hd_map_for_cpm_road")
+                    continue
+                cared = road_cells_in_frame(self.hd_map, self.grid, data.t_map_from_sensor)
+                u_thr, strategy = self.params.u_ego, Strategy.ROAD
+            else:
+                cared, u_thr, strategy = None, self.params.u_ego, Strategy.ALL
+            now = time.monotonic()
+            deadline_ns = self.node.get_clock().now().nanoseconds + int(
+                self.params.deadline_ms * 1e6
+            )
+            with self.lock:
+                self.seq += 1
+                seq = self.seq
+            request = CpmRequestData(
+                ego_id=self.params.ego_id,
+                seq=seq,
+                stamp_ns=stamp,
+                t_map_from_ego=data.t_map_from_sensor,
+                grid=self.grid,
+                u_threshold=u_thr,
+                strategy=strategy,
+                road_mask=make_request(road.uncertainty(), cared, u_thr),
+                object_mask=make_request(obj.uncertainty(), cared, u_thr),
+                deadline_ns=deadline_ns,
+            )
+            pending = Pending(
+                mode, request, now, now + self.params.deadline_ms / 1000, road, obj, stamp
+            )
+            with self.lock:
+                self.pending[seq] = pending
+            self.pub_request.publish(wire_bytes(request_to_msg(request, data.frame_id)))
+            self.counters.add(f"requests_{mode}")
+
+    # ------------------------------------------------------------------ responses
+    def on_response(self, raw: bytes) -> None:
+        from rclpy.serialization import deserialize_message
+
+        now = time.monotonic()
+        try:
+            msg = deserialize_message(raw, self.classes["response"])
+        except Exception as exc:
+            self.counters.add("undecodable_responses")
+            self.log.error(f"undecodable CpmResponse ({len(raw)} bytes): {exc}")
+            return
+        if msg.ego_id != self.params.ego_id:
+            return
+        with self.lock:
+            pending = self.pending.get(int(msg.request_seq))
+            if pending is None:
+                self.counters.add("responses_unmatched")
+                return
+            pending.responses.append((msg, len(raw), now))
+
+    def check_deadlines(self) -> None:
+        now = time.monotonic()
+        with self.lock:
+            due = [s for s, p in self.pending.items() if now >= p.deadline or self._complete(p)]
+            jobs = [self.pending.pop(s) for s in due]
+        for job in jobs:
+            try:
+                self.finish(job, now)
+            except Exception as exc:
+                self.counters.add("failed_fusions")
+                self.log.error(f"fusion of request {job.request.seq}: {exc}")
+
+    def _complete(self, p: Pending) -> bool:
+        senders = {m.sender_id for m, _, _ in p.responses}
+        return bool(self.expected) and set(self.expected) <= senders
+
+    def finish(self, job: Pending, now: float) -> None:
+        from gevbev_msgs.msg import FusionStats
+        from rclpy.serialization import serialize_message
+
+        from gevbev_core.cpm.fusion import fuse
+        from gevbev_core.errors import CpmDecodeError
+        from gevbev_ros.bridge.arrays import to_seq
+        from gevbev_ros.bridge.cpm import response_from_msg
+        from gevbev_ros.bridge.geometry import header
+        from gevbev_ros.bridge.wire import wire_bytes
+
+        decoded, arrivals, sizes, invalid, late = [], [], [], 0, 0
+        for msg, nbytes, t in job.responses:
+            if t > job.deadline:
+                late += 1
+                continue
+            try:
+                decoded.append(response_from_msg(msg, job.request))
+            except CpmDecodeError as exc:
+                invalid += 1
+                self.log.warning(f"response from {msg.sender_id!r}: {exc}")
+                continue
+            arrivals.append(0)
+            sizes.append((msg, nbytes))
+        result = fuse(
+            job.request,
+            job.ego_road,
+            job.ego_object,
+            decoded,
+            arrival_ns=arrivals,
+            expected_senders=self.expected,
+        )
+        self.counters.add("responses_late", late + result.stats.late)
+        self.counters.add("responses_invalid", invalid + result.stats.invalid)
+        self.counters.add("responses_fused", result.stats.used)
+        used = {s for s in result.stats.cells_by_sender}
+        rows = [(m, b) for m, b in sizes if m.sender_id in used]
+        primary = job.mode == self.params.modes[0]
+        if primary:
+            self.publish_fused(job, result)
+        latency_ms = 1000 * (time.monotonic() - job.published)
+        self.latencies.append(latency_ms)
+        iou = self.ious(job, result)
+        stats = FusionStats(
+            header=header(job.stamp_ns, f"cav_{self.params.ego_id}/lidar"),
+            ego_id=self.params.ego_id,
+            request_seq=job.request.seq,
+            mode=job.mode,
+            strategy=int(job.request.strategy),
+            u_threshold=float(job.request.u_threshold),
+            road_requested=int(job.request.road_mask.sum()),
+            object_requested=int(job.request.object_mask.sum()),
+            senders=[m.sender_id for m, _ in rows],
+            response_bytes=to_seq(np.array([b for _, b in rows]), np.uint32),
+            road_bytes=to_seq(
+                np.array([len(serialize_message(m.road)) - 4 for m, _ in rows]), np.uint32
+            ),
+            object_bytes=to_seq(
+                np.array([len(serialize_message(m.object)) - 4 for m, _ in rows]), np.uint32
+            ),
+            road_cells=to_seq(np.array([m.road.num_cells for m, _ in rows]), np.uint32),
+            object_cells=to_seq(np.array([m.object.num_cells for m, _ in rows]), np.uint32),
+            responses_late=late + result.stats.late,
+            responses_invalid=invalid + result.stats.invalid,
+            missing=list(result.stats.missing),
+            latency_ms=latency_ms,
+            **iou,
+        )
+        self.pub_stats.publish(wire_bytes(stats))
+
+    def publish_fused(self, job: Pending, result: Any) -> None:
+        from gevbev_msgs.msg import EvidentialMap
+
+        from gevbev_core.data.types import Boxes3D
+        from gevbev_core.model.det_head import late_fusion
+        from gevbev_ros.bridge.arrays import to_seq
+        from gevbev_ros.bridge.boxes import to_box_array
+        from gevbev_ros.bridge.evidential import grid_to_msg
+        from gevbev_ros.bridge.geometry import header, pose_from_matrix
+        from gevbev_ros.bridge.wire import wire_bytes
+
+        frame = f"cav_{self.params.ego_id}/lidar"
+        msg = EvidentialMap(
+            header=header(job.stamp_ns, frame),
+            cav_id="fused",
+            sensor_pose=pose_from_matrix(job.request.t_map_from_ego),
+            grid=grid_to_msg(self.grid),
+        )
+        for name, layer in (("road", result.road), ("object", result.object)):
+            part = getattr(msg, name)
+            part.layer = 0 if name == "road" else 1
+            part.nu = 2.0
+            cells = np.flatnonzero(layer.observed).astype(np.uint32)
+            part.cell_index = to_seq(cells, np.uint32)
+            part.cell_evidence = to_seq(layer.evidence[cells].ravel(), np.float32)
+        self.pub_fused.publish(wire_bytes(msg))
+        # late fusion of every CAV's newest stage-one boxes at this frame
+        boxes, scores, transforms = [], [], []
+        t_ego_inv = np.linalg.inv(job.request.t_map_from_ego)
+        for cav, (stamp, b, s) in list(self.proposals.items()):
+            if stamp != job.stamp_ns:
+                continue
+            pose = self._sender_pose(cav, job)
+            if pose is None:
+                continue
+            boxes.append(b.data)
+            scores.append(s)
+            transforms.append(t_ego_inv @ pose)
+        fused = late_fusion(boxes, scores, transforms) if boxes else None
+        if fused is not None:
+            out = Boxes3D(fused.boxes, frame)
+            self.pub_boxes.publish(wire_bytes(to_box_array(out, job.stamp_ns, fused.scores)))
+
+    def _sender_pose(self, cav: str, job: Pending) -> np.ndarray | None:
+        if cav == self.params.ego_id:
+            return np.asarray(job.request.t_map_from_ego)
+        for msg, _, _ in job.responses:
+            if msg.sender_id == cav:
+                from gevbev_ros.bridge.geometry import matrix_from_pose
+
+                return matrix_from_pose(msg.sender_pose)
+        return None
+
+    def ious(self, job: Pending, result: Any) -> dict[str, float]:
+        """Fused and ego-only IoU_all (%) per layer against /gt/road and /gt/objects."""
+        from gevbev_core.boxes.ops import points_in_any_box
+        from gevbev_core.cpm.select import road_cells_in_frame
+
+        nan = float("nan")
+        out = {
+            "iou_road": nan,
+            "iou_object": nan,
+            "iou_road_ego_only": nan,
+            "iou_object_ego_only": nan,
+        }
+        gts: dict[str, np.ndarray] = {}
+        if self.hd_map is not None:
+            gts["road"] = road_cells_in_frame(self.hd_map, self.grid, job.request.t_map_from_ego)
+        with self.lock:
+            boxes = self.gt_boxes.get(job.stamp_ns)
+        if boxes is not None:
+            ego_boxes = boxes.transformed(np.linalg.inv(job.request.t_map_from_ego), "ego")
+            keep = np.linalg.norm(ego_boxes.data[:, :2], axis=1) > 1.0  # the ego's own box
+            gts["object"] = points_in_any_box(self.grid.cell_centers(), ego_boxes.data[keep])
+        for name, gt in gts.items():
+            fused = getattr(result, name)
+            ego = job.ego_road if name == "road" else job.ego_object
+            pos_f = fused.observed & (fused.p[:, 0] > fused.p[:, 1])
+            e = ego.evidence
+            pos_e = ego.observed & (e[:, 0] > e[:, 1])
+            out[f"iou_{name}"] = _iou(pos_f, gt)
+            out[f"iou_{name}_ego_only"] = _iou(pos_e, gt)
+        return out
+
+    def summary(self) -> None:
+        from diagnostic_msgs.msg import DiagnosticStatus
+
+        lat = self.latencies[-200:]
+        p50 = float(np.median(lat)) if lat else float("nan")
+        self.log.info(
+            f"ego {self.params.ego_id}: median latency {p50:.1f} ms, counters "
+            f"{dict(self.counters.values)}"
+        )
+        del DiagnosticStatus
+
+
+def _iou(pred: np.ndarray, gt: np.ndarray) -> float:
+    union = int((pred | gt).sum())
+    return float("nan") if union == 0 else 100.0 * int((pred & gt).sum()) / union
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    apply_ros_environment()
+    import rclpy
+    from rclpy.executors import ExternalShutdownException
+
+    from gevbev_ros.params import declare
+
+    rclpy.init(args=list(argv) if argv is not None else sys.argv)
+    node = rclpy.create_node("ego_node")
+    try:
+        ego = EgoNode(node, declare(node, EgoNodeParams))
+    except Exception as exc:
+        node.get_logger().fatal(f"cannot start: {exc}")
+        node.destroy_node()
+        rclpy.try_shutdown()
+        return 2
+    print(f"ego_node {ego.params.ego_id}: ready", flush=True)
+    try:
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        ego.summary()
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,25 @@
+# Per-frame statistics of the ego fusion node for one CPM request mode.
+# header.stamp: the ego's LiDAR frame time; header.frame_id: the ego's sensor frame.
+
+std_msgs/Header header
+string ego_id
+uint32 request_seq
+string mode                      # "cpm_all", "cpm_road" or "share_all"
+uint8 strategy                   # CpmRequest.STRATEGY_*
+float32 u_threshold
+uint32 road_requested            # requested cells per layer
+uint32 object_requested
+string[] senders                 # cooperative CAVs whose response was fused
+uint32[] response_bytes          # [len(senders)] exact received bytes of each response
+uint32[] road_bytes              # [len(senders)] bytes of its road CellEvidence
+uint32[] object_bytes            # [len(senders)] bytes of its object CellEvidence
+uint32[] road_cells              # [len(senders)] answered cells per layer
+uint32[] object_cells
+uint32 responses_late            # arrived after the deadline (not fused)
+uint32 responses_invalid         # undecodable / not matching the request (not fused)
+string[] missing                 # expected CAVs that did not answer
+float32 latency_ms               # request published -> fused map published (wall clock)
+float32 iou_road                 # fused IoU_all (%) vs ground truth topics; NaN without GT
+float32 iou_object
+float32 iou_road_ego_only        # the ego's own map alone, same grid and GT
+float32 iou_object_ego_only
