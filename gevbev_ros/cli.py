@@ -348,12 +348,94 @@ def _add_eval(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(handler=_cmd_eval)
 
 
+def _cmd_cpm_sweep(args: argparse.Namespace) -> int:
+    import json
+
+    from gevbev_core.errors import GevbevError
+    from gevbev_core.eval.cpm_sweep import cpm_sweep, plot_cpm_sweep
+    from gevbev_core.train.loop import load_checkpoint
+    from gevbev_ros.weights import DEFAULT_WEIGHTS
+
+    try:
+        model, _ = load_checkpoint(args.ckpt or DEFAULT_WEIGHTS)
+        records = cpm_sweep(
+            args.data,
+            model,
+            max_frames=args.max_frames,
+            u_coop=args.u_coop,
+            threads=args.threads,
+        )
+    except GevbevError as exc:
+        print(f"gevbev cpm-sweep: {exc}", file=sys.stderr)
+        return 1
+    args.json.parent.mkdir(parents=True, exist_ok=True)
+    args.json.write_text(json.dumps(records, indent=1) + "\n")
+    if args.plot:
+        plot_cpm_sweep(records, args.plot)
+    print(
+        f"{'layer':<7}{'strategy':<9}{'u_ego':>6}{'paper B':>11}{'compact B':>11}"
+        f"{'share-all B':>13}{'IoU_all':>9}{'share-all IoU':>15}"
+    )
+    for r in records:
+        iou = "n/a" if r["iou_all"] is None else f"{r['iou_all']:.1f}"
+        iou_sa = "n/a" if r["iou_all_share_all"] is None else f"{r['iou_all_share_all']:.1f}"
+        print(
+            f"{r['layer']:<7}{r['strategy']:<9}{r['u_ego']:>6.1f}{r['bytes_paper']:>11,.0f}"
+            f"{r['bytes_compact']:>11,.0f}{r['bytes_share_all']:>13,.0f}{iou:>9}{iou_sa:>15}"
+        )
+    return 0
+
+
+def _add_cpm_sweep(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "cpm-sweep",
+        help="CPM bytes and fused IoU against the ego's uncertainty threshold (paper figure)",
+    )
+    p.add_argument("--data", type=Path, required=True)
+    p.add_argument("--ckpt", type=Path, default=None, help="checkpoint (default: shipped weights)")
+    p.add_argument("--json", type=Path, required=True)
+    p.add_argument("--plot", type=Path, default=None, help="PNG of the sweep")
+    p.add_argument("--max-frames", type=int, default=None)
+    p.add_argument("--u-coop", type=float, default=1.0)
+    p.add_argument("--threads", type=int, default=1)
+    p.set_defaults(handler=_cmd_cpm_sweep)
+
+
+def _cmd_bench(args: argparse.Namespace) -> int:
+    from gevbev_ros.rosenv import REPO_ROOT
+
+    if not (REPO_ROOT / "benchmarks" / "bench_model.py").is_file():
+        print(
+            "gevbev bench: needs the source tree (benchmarks/ is not installed)", file=sys.stderr
+        )
+        return 2
+    sys.path.insert(0, str(REPO_ROOT))
+    from benchmarks.bench_model import main as bench_main
+
+    rest = list(args.args)
+    if args.json:
+        rest += ["--json", str(args.json)]
+    return bench_main(rest)
+
+
+def _add_bench(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "bench",
+        help="per-frame latency of one CAV's forward pass by stage (benchmarks/bench_model.py)",
+    )
+    p.add_argument("--json", type=Path, default=None)
+    p.add_argument("args", nargs=argparse.REMAINDER, help="--ckpt, --beams, --runs, --threads")
+    p.set_defaults(handler=_cmd_bench)
+
+
 SUBCOMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [
     _add_run,
     _add_synth,
     _add_convert,
     _add_train,
     _add_eval,
+    _add_cpm_sweep,
+    _add_bench,
     _add_demo,
 ]
 

@@ -1,0 +1,1 @@
+"""Benchmarks (not tests): `make bench`; each writes its record to docs/benchmarks/."""

@@ -1,0 +1,134 @@
+"""Per-frame latency of one CAV's full GevBEV forward pass on a 64-beam cloud, by stage.
+
+Stages: prepare (finite filter, free space, crop), voxelize, encoder, decoder, height
+compression, road head, object head, detection head + decode, fields (numpy) and the
+evidence map at 0.4 m over +-50 m (EvidenceField.rasterize of both layers). Median and p90 of
+interleaved repeated runs after warm-up; torch threads as given (default 2).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+
+def _cloud(beams: int, seed: int) -> Any:
+    from gevbev_core.data.synth.generate import make_scenario, render_frame
+
+    scenario = make_scenario(seed, frames=1, cavs=2, beams=beams)
+    return render_frame(scenario, 0)[0].points
+
+
+def run(ckpt: Path | None, *, beams: int, runs: int, threads: int, seed: int) -> dict[str, Any]:
+    from gevbev_core.data.types import GridSpec
+    from gevbev_core.model.gevbev import GevBEV, ModelConfig
+    from gevbev_core.model.runtime import Perception
+    from gevbev_core.model.voxelize import PointBatch
+    from gevbev_core.train.loop import load_checkpoint
+
+    torch.set_num_threads(threads)
+    model = load_checkpoint(ckpt)[0] if ckpt else GevBEV(ModelConfig()).eval()
+    perception = Perception(model)
+    cloud = _cloud(beams, seed)
+    grid = GridSpec.centered(50.0, 0.4)
+    times: dict[str, list[float]] = {}
+
+    def lap(name: str, t0: float) -> float:
+        t1 = time.perf_counter()
+        times.setdefault(name, []).append(1000 * (t1 - t0))
+        return t1
+
+    n_points = 0
+    for run_index in range(runs + 3):
+        with torch.no_grad():
+            t = time.perf_counter()
+            t_start = t
+            xyz, inten, _ = perception.prepare(cloud)
+            n_points = len(xyz)
+            points = PointBatch(
+                torch.from_numpy(xyz),
+                torch.from_numpy(inten),
+                torch.zeros(len(xyz), dtype=torch.int64),
+                1,
+            )
+            t = lap("prepare", t)
+            bb = model.backbone
+            vox = bb.voxelize(points)
+            t = lap("voxelize", t)
+            del vox
+            feats = bb(points)
+            t = lap("backbone (all)", t)
+            road = model.road_head(feats.p2)
+            t = lap("road head", t)
+            obj = model.object_head(feats.p2)
+            t = lap("object head", t)
+            det = model.det_head(feats.p4)
+            dets = model.det_head.decode(det)
+            t = lap("detection head + decode", t)
+            fields_r = model.road_head.to_fields(road, [cloud.frame_id])
+            fields_o = model.object_head.to_fields(obj, [cloud.frame_id])
+            t = lap("fields", t)
+            fields_r[0].rasterize(grid)
+            fields_o[0].rasterize(grid)
+            t = lap("evidence map 0.4 m", t)
+            times.setdefault("total", []).append(1000 * (t - t_start))
+            del dets
+        if run_index < 3:  # warm-up
+            for v in times.values():
+                v.pop()
+    stages = {
+        name: {
+            "median_ms": round(statistics.median(v), 1),
+            "p90_ms": round(float(np.percentile(v, 90)), 1),
+        }
+        for name, v in times.items()
+    }
+    return {
+        "beams": beams,
+        "points_in": len(cloud),
+        "points_model": n_points,
+        "threads": threads,
+        "runs": runs,
+        "variant": model.config.variant,
+        "stages": stages,
+        "target_total_ms": 100,
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="gevbev bench", description=__doc__)
+    p.add_argument("--ckpt", type=Path, default=None, help="checkpoint (default: random init)")
+    p.add_argument("--beams", type=int, default=64, choices=(32, 64))
+    p.add_argument("--runs", type=int, default=15)
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--seed", type=int, default=4242)
+    p.add_argument("--json", type=Path, default=None)
+    p.add_argument("--no-write", action="store_true", help="leave docs/benchmarks alone")
+    args = p.parse_args(argv)
+    result = run(args.ckpt, beams=args.beams, runs=args.runs, threads=args.threads, seed=args.seed)
+    print(json.dumps(result, indent=1))
+    if args.json:
+        args.json.write_text(json.dumps(result, indent=1) + "\n")
+    if not args.no_write:
+        from benchmarks.record import write_record
+
+        rows = [{"stage": k, **v} for k, v in result["stages"].items()]
+        notes = (
+            f"{result['beams']}-beam synthetic cloud, {result['points_in']} points in, "
+            f"{result['points_model']} to the model (with free-space points, cropped), "
+            f"{result['threads']} torch threads, {result['runs']} runs after 3 warm-ups; "
+            f"target: total <= 100 ms. 'backbone (all)' includes voxelize."
+        )
+        print(write_record("bench_model", "GevBEV forward latency per CAV frame", rows, notes))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
