@@ -11,6 +11,8 @@ MSG_FILES := $(wildcard msg_schemas/msg/*.msg) $(wildcard msg_schemas/cmake/*) m
   msg_schemas/package.xml
 PKG_FILES := setup.py setup.cfg package.xml $(wildcard scripts/*) $(wildcard config/*) $(wildcard launch/*)
 export ROS_AUTOMATIC_DISCOVERY_RANGE ?= LOCALHOST
+# OpenMP busy-waiting makes 2-thread torch many times slower when the cores are shared
+export OMP_WAIT_POLICY ?= PASSIVE
 
 .PHONY: env demo test lint typecheck pytest bench clean help
 help:

@@ -452,6 +452,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    import os
+
+    # before torch loads OpenMP: busy-waiting threads are many times slower on shared cores
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     args = build_parser().parse_args(argv)
     handler: Handler = args.handler
     return handler(args)

@@ -53,6 +53,8 @@ def ros_environment(
     env.setdefault("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp")
     env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     env.setdefault("FASTRTPS_DEFAULT_PROFILES_FILE", str(REPO_ROOT / "config" / PROFILE_NAME))
+    # Busy-waiting OpenMP threads make 2-thread torch many times slower on shared cores.
+    env.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     if domain_id is not None:
         env["ROS_DOMAIN_ID"] = str(domain_id)
     return env

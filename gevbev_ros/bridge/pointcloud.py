@@ -72,6 +72,10 @@ def from_pointcloud2(msg: Any) -> PointCloud:
         raise CloudFormatError(
             f"PointCloud2 data has {raw.size} bytes, expected width*height*point_step = {n * step}"
         )
+    if n == 0:
+        return PointCloud(
+            np.zeros((0, 3), np.float32), np.zeros(0, np.float32), msg.header.frame_id
+        )
     names = [name for name in FIELDS if name in fields]
     for name in names:
         f = fields[name]
@@ -82,10 +86,10 @@ def from_pointcloud2(msg: Any) -> PointCloud:
             "names": names,
             "formats": ["<" + _DTYPES[fields[name].datatype] for name in names],
             "offsets": [fields[name].offset for name in names],
-            "itemsize": step if n else 1,
+            "itemsize": step,
         }
     )
-    rec = np.frombuffer(raw[: n * step].tobytes() if n else b"", dtype, count=n)
+    rec = np.frombuffer(raw[: n * step].tobytes(), dtype, count=n)
     xyz = np.stack([rec["x"], rec["y"], rec["z"]], axis=1).astype(np.float32)
     intensity = (
         rec["intensity"].astype(np.float32) if "intensity" in names else np.zeros(n, np.float32)

@@ -307,7 +307,7 @@ class CavNode:
         self.counters.add("responses")
 
     # ------------------------------------------------------------------ diagnostics
-    def summary(self) -> None:
+    def summary(self, publish: bool = True) -> None:
         from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 
         times = self.processing_ms[-100:]
@@ -326,7 +326,8 @@ class CavNode:
             values=[KeyValue(key="median_ms", value=f"{median:.1f}")]
             + [KeyValue(key=k, value=str(v)) for k, v in sorted(values.items())],
         )
-        self.pub_diag.publish(DiagnosticArray(status=[status]))
+        if publish:
+            self.pub_diag.publish(DiagnosticArray(status=[status]))
 
     def close(self) -> None:
         self.stopping = True
@@ -358,8 +359,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
-        cav.summary()
         cav.close()
+        cav.summary(publish=False)  # the context may already be shut down (Ctrl-C)
         final = {
             "cav_id": params.cav_id,
             "counters": dict(cav.counters.values),

@@ -1,0 +1,63 @@
+"""A cav_node survives bad clouds and bad CPM requests: logged, counted, good ones still served."""
+
+from __future__ import annotations
+
+import json
+import signal
+from pathlib import Path
+
+import pytest
+import torch
+
+from gevbev_core.model.gevbev import GevBEV, ModelConfig
+from gevbev_core.train.loop import save_checkpoint
+
+DRIVER = str(Path(__file__).with_name("fault_driver.py"))
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    torch.manual_seed(0)
+    model = GevBEV(ModelConfig())
+    path = tmp_path_factory.mktemp("ckpt") / "random.pt"
+    save_checkpoint(path, {"model_config": model.config.to_dict(), "model": model.state_dict()})
+    return path
+
+
+def _final(out: str) -> dict:
+    line = next(x for x in out.splitlines() if x.startswith("cav_node final: "))
+    return json.loads(line.removeprefix("cav_node final: "))
+
+
+@pytest.mark.ros
+def test_cav_node_counts_bad_input_and_keeps_serving(spawn, tmp_path, checkpoint) -> None:
+    node = spawn(
+        "-m",
+        "gevbev_ros.nodes.cav_node",
+        "--ros-args",
+        "-p",
+        "cav_id:=77",
+        "-p",
+        f"checkpoint:={checkpoint}",
+        "-p",
+        "threads:=1",
+        "-p",
+        "grid_extent:=20.0",
+    )
+    driver = spawn(DRIVER, str(tmp_path / "got.json"), "77", "150")
+    drv_out, _ = driver.communicate(timeout=200)
+    assert driver.returncode == 0, drv_out
+    node.send_signal(signal.SIGINT)
+    out, _ = node.communicate(timeout=60)
+    assert node.returncode == 0, out
+    got = json.loads((tmp_path / "got.json").read_text())
+    counters = _final(out)["counters"]
+    assert counters["non_finite_points"] == 500  # the NaN cloud: dropped points, counted
+    assert counters["empty_clouds"] == 2  # the NaN cloud and the empty cloud
+    assert counters.get("failed_frames", 0) == 0
+    assert counters["bad_cloud"] == 1  # the cloud without x, y, z
+    assert counters["bad_request"] == 2  # invalid grid, mask claiming more cells
+    assert counters["requests_not_for_me"] == 1
+    assert got["responses"] == [4]  # only the valid request was answered
+    assert got["maps"] == [1_700_000_000_000_000_000 + k * 100_000_000 for k in (0, 1, 3)]
+    assert "lacks fields" in out and "CpmRequest from 'ego'" in out  # logged with the reason
