@@ -151,6 +151,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         json_out=args.json,
         deadline_ms=args.deadline_ms,
         echo=args.verbose,
+        kill=(args.kill_cav, args.kill_after) if args.kill_cav else None,
     )
     print(f"gevbev demo: replaying {config.bag} over DDS (separate processes, loopback) ...")
     try:
@@ -188,6 +189,8 @@ def _add_demo(sub: argparse._SubParsersAction) -> None:
         help="CPM response deadline (the nodes' default is 50 ms; all vehicles share this CPU)",
     )
     p.add_argument("--json", type=Path, default=None, help="write the results as JSON")
+    p.add_argument("--kill-cav", default=None, help="fault injection: SIGKILL this cav_node")
+    p.add_argument("--kill-after", type=float, default=3.0, help="... this many s into the bag")
     p.add_argument("--verbose", action="store_true", help="echo the processes' output")
     p.set_defaults(handler=_cmd_demo)
 

@@ -43,6 +43,7 @@ class DemoConfig:
     u_ego: float = 0.5
     timeout_s: float = 480.0
     echo: bool = False
+    kill: tuple[str, float] | None = None  # fault injection: SIGKILL cav_node ID after S s
 
 
 def bag_topics(bag: Path) -> dict[str, str]:
@@ -153,7 +154,14 @@ def run_demo(config: DemoConfig) -> dict[str, Any]:
                     "--quiet",
                 ],
             )
+            play_started = time.monotonic()
+            killed = None
             while player.proc.poll() is None:
+                if config.kill and killed is None:
+                    victim, after = config.kill
+                    if time.monotonic() - play_started >= after:
+                        killed = next(n for n in nodes if n.name == f"cav_{victim}")
+                        killed.proc.kill()
                 if time.monotonic() - started > config.timeout_s:
                     raise DemoError(f"bag_play did not finish within {config.timeout_s:.0f} s")
                 time.sleep(0.2)
@@ -162,11 +170,16 @@ def run_demo(config: DemoConfig) -> dict[str, Any]:
             _wait_idle(meter, config, started)
         finally:
             codes = group.stop_all()
-        bad = {name: code for name, code in codes.items() if code != 0}
+        bad = {
+            name: code
+            for name, code in codes.items()
+            if code != 0 and not (config.kill and name == f"cav_{config.kill[0]}")
+        }
         if bad:
             raise DemoError(f"processes exited with errors: {bad}")
         meter_data = json.loads(meter_json.read_text())
     finals = [_final(n.lines) for n in nodes]
+    finals = [f for f in finals if f]  # a killed node leaves none
     result = summarize(meter_data["messages"], finals, frames=frames, cavs=cavs)
     result.update(
         {
@@ -177,6 +190,13 @@ def run_demo(config: DemoConfig) -> dict[str, Any]:
             "deadline_ms": config.deadline_ms,
             "exit_codes": codes,
             "stale_shm_files": group.stale_shm(),
+            "killed": config.kill[0] if config.kill else None,
+            "published_responses": {f["cav_id"]: f["published_responses"] for f in finals},
+            "metered_responses": [
+                [m["sender"], m["topic"], m["bytes"], _seq_of(m)]
+                for m in meter_data["messages"]
+                if m["msgtype"].endswith("/CpmResponse")
+            ],
             "seconds": round(time.monotonic() - started, 1),
         }
     )
@@ -254,6 +274,10 @@ def summarize(
         "missing": sum(len(s["extra"]["missing"]) for s in stats),
         "node_counters": {f.get("cav_id", "?"): f.get("counters", {}) for f in finals},
     }
+
+
+def _seq_of(record: dict[str, Any]) -> int:
+    return int(record.get("extra", {}).get("request_seq", -1))
 
 
 def _mean(values: list[float]) -> float | None:

@@ -82,6 +82,7 @@ def measure(
     if msgtype == CPM_RESPONSE:
         record.sender = msg.sender_id
         record.mode = modes.get((msg.ego_id, int(msg.request_seq)), "")
+        record.extra = {"request_seq": int(msg.request_seq), "ego_id": msg.ego_id}
         for layer in LAYERS:
             part = getattr(msg, layer)
             record.layer_bytes[layer] = len(serialize_message(part)) - 4

@@ -85,6 +85,7 @@ class CavNode:
         self.results: OrderedDict[int, FrameResult] = OrderedDict()
         self.requests: list[Any] = []
         self.processing_ms: list[float] = []
+        self.published: list[tuple[str, int, int]] = []  # (ego id, request seq, bytes)
         self.stopping = False
         ns = f"/cav_{params.cav_id}"
         self.frame_id = f"cav_{params.cav_id}/lidar"
@@ -303,7 +304,9 @@ class CavNode:
             encoding=self.params.cpm_encoding,  # type: ignore[arg-type]
             proposals=(det.boxes, det.scores),
         )
-        self.pub_resp.publish(wire_bytes(msg))
+        data = wire_bytes(msg)
+        self.pub_resp.publish(data)
+        self.published.append((request.ego_id, request.seq, len(data)))
         self.counters.add("responses")
 
     # ------------------------------------------------------------------ diagnostics

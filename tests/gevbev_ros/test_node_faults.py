@@ -13,6 +13,7 @@ from gevbev_core.model.gevbev import GevBEV, ModelConfig
 from gevbev_core.train.loop import save_checkpoint
 
 DRIVER = str(Path(__file__).with_name("fault_driver.py"))
+REPO = Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture(scope="module")

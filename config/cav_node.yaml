@@ -1,0 +1,16 @@
+# Parameters of cav_node (gevbev_ros/nodes/cav_node.py, CavNodeParams: descriptions and ranges).
+# ros2 run gevbev_ros cav_node --ros-args --params-file config/cav_node.yaml -p cav_id:=641
+/**:
+  ros__parameters:
+    cav_id: ""                 # required: topics live under /cav_<id>/
+    checkpoint: ""             # empty: the shipped weights gevbev_core/weights/gevbev.pt
+    device: "cpu"              # or "cuda"
+    threads: 2                 # torch CPU threads
+    grid_extent: 50.0          # m, half size of the map's raster grid
+    grid_resolution: 0.4       # m
+    u_coop: 1.0                # answer requested cells where u < u_coop (paper: 1.0)
+    cpm_encoding: "compact"    # compact | float32
+    keep_frames: 10            # recent predictions kept to answer requests
+    publish_cells: true        # observed-cell raster in the EvidentialMap
+    publish_viewer_layers: true
+    summary_period: 5.0        # s

@@ -1,0 +1,12 @@
+# Parameters of ego_node (gevbev_ros/nodes/ego_node.py, EgoNodeParams).
+# ros2 run gevbev_ros ego_node --ros-args --params-file config/ego_node.yaml -p ego_id:=641
+/**:
+  ros__parameters:
+    ego_id: ""                 # required
+    cavs: [""]                 # cooperative CAV ids expected to answer (for "missing")
+    modes: ["cpm_all", "cpm_road", "share_all"]   # the first is published as the fused map
+    u_ego: 0.5                 # request cells where the ego's u >= u_ego
+    deadline_ms: 50.0          # responses later than this after the request are dropped
+    grid_extent: 50.0
+    grid_resolution: 0.4
+    summary_period: 5.0
