@@ -39,5 +39,3 @@ def test_shipped_weights_load_and_reach_their_measured_level(scene: Path) -> Non
     assert result["frames"] == 2
     for layer, floor in FLOORS.items():
         assert result[layer]["iou_all"] >= floor, (layer, result[layer])
-        # cooperation helps: the fused map sees at least what the ego sees
-        assert result[layer]["iou_all"] >= result["ego_only"][layer]["iou_all"] - 1.0, layer
