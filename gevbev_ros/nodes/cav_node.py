@@ -368,6 +368,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             "cav_id": params.cav_id,
             "counters": dict(cav.counters.values),
             "processing_ms": cav.processing_ms,
+            "published_responses": cav.published,
         }
         print(f"cav_node final: {json.dumps(final)}", flush=True)
         node.destroy_node()
