@@ -7,7 +7,7 @@ import math
 import weakref
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, ClassVar
 
 import torch
 from torch import Tensor, nn
@@ -431,11 +431,18 @@ class _GatherConv(torch.autograd.Function):
 
 
 class _SparseConvNd(nn.Module):
-    """Shared implementation of the sparse convs below; weight float[C_out, *kernel, C_in]."""
+    """Shared implementation of the sparse convs below; weight float[C_out, *kernel, C_in].
+
+    A subclass is its NDIM (2 or 3) and kind: SUBM (submanifold), INVERSE (back onto the sites
+    of the conv stored under indice_key) or neither (regular, strided or expanding).
+    """
+
+    NDIM: ClassVar[int] = 3
+    SUBM: ClassVar[bool] = False
+    INVERSE: ClassVar[bool] = False
 
     def __init__(
         self,
-        ndim: int,
         in_channels: int,
         out_channels: int,
         kernel_size: int | Sequence[int],
@@ -444,11 +451,10 @@ class _SparseConvNd(nn.Module):
         padding: int | Sequence[int] = 0,
         dilation: int | Sequence[int] = 1,
         bias: bool = False,
-        subm: bool = False,
-        inverse: bool = False,
         indice_key: str | None = None,
     ) -> None:
         super().__init__()
+        ndim, subm, inverse = self.NDIM, self.SUBM, self.INVERSE
         self.ndim = ndim
         self.in_channels = in_channels
         self.out_channels = out_channels
@@ -554,61 +560,14 @@ class _SparseConvNd(nn.Module):
 class SubMConv3d(_SparseConvNd):
     """Submanifold 3D conv: outputs on the input sites only, kernel centred (padding ignored)."""
 
-    def __init__(
-        self,
-        in_channels: int,
-        out_channels: int,
-        kernel_size: int | Sequence[int],
-        *,
-        stride: int | Sequence[int] = 1,
-        padding: int | Sequence[int] = 0,
-        dilation: int | Sequence[int] = 1,
-        bias: bool = False,
-        indice_key: str | None = None,
-    ) -> None:
-        super().__init__(
-            3,
-            in_channels,
-            out_channels,
-            kernel_size,
-            stride=stride,
-            padding=padding,
-            dilation=dilation,
-            bias=bias,
-            subm=True,
-            inverse=False,
-            indice_key=indice_key,
-        )
+    NDIM = 3
+    SUBM = True
 
 
 class SparseConv3d(_SparseConvNd):
     """Regular 3D conv (strided downsampling, height compression); see conv_output_shape."""
 
-    def __init__(
-        self,
-        in_channels: int,
-        out_channels: int,
-        kernel_size: int | Sequence[int],
-        *,
-        stride: int | Sequence[int] = 1,
-        padding: int | Sequence[int] = 0,
-        dilation: int | Sequence[int] = 1,
-        bias: bool = False,
-        indice_key: str | None = None,
-    ) -> None:
-        super().__init__(
-            3,
-            in_channels,
-            out_channels,
-            kernel_size,
-            stride=stride,
-            padding=padding,
-            dilation=dilation,
-            bias=bias,
-            subm=False,
-            inverse=False,
-            indice_key=indice_key,
-        )
+    NDIM = 3
 
 
 class SparseInverseConv3d(_SparseConvNd):
@@ -618,61 +577,15 @@ class SparseInverseConv3d(_SparseConvNd):
     Equivalent to a dense conv_transpose3d gathered at the original sites.
     """
 
-    def __init__(
-        self,
-        in_channels: int,
-        out_channels: int,
-        kernel_size: int | Sequence[int],
-        *,
-        stride: int | Sequence[int] = 1,
-        padding: int | Sequence[int] = 0,
-        dilation: int | Sequence[int] = 1,
-        bias: bool = False,
-        indice_key: str | None = None,
-    ) -> None:
-        super().__init__(
-            3,
-            in_channels,
-            out_channels,
-            kernel_size,
-            stride=stride,
-            padding=padding,
-            dilation=dilation,
-            bias=bias,
-            subm=False,
-            inverse=True,
-            indice_key=indice_key,
-        )
+    NDIM = 3
+    INVERSE = True
 
 
 class SubMConv2d(_SparseConvNd):
     """Submanifold 2D conv on (b, y, x) sites (padding ignored)."""
 
-    def __init__(
-        self,
-        in_channels: int,
-        out_channels: int,
-        kernel_size: int | Sequence[int],
-        *,
-        stride: int | Sequence[int] = 1,
-        padding: int | Sequence[int] = 0,
-        dilation: int | Sequence[int] = 1,
-        bias: bool = False,
-        indice_key: str | None = None,
-    ) -> None:
-        super().__init__(
-            2,
-            in_channels,
-            out_channels,
-            kernel_size,
-            stride=stride,
-            padding=padding,
-            dilation=dilation,
-            bias=bias,
-            subm=True,
-            inverse=False,
-            indice_key=indice_key,
-        )
+    NDIM = 2
+    SUBM = True
 
 
 class SparseConv2d(_SparseConvNd):
@@ -680,58 +593,11 @@ class SparseConv2d(_SparseConvNd):
     cells around every site (coordinate expansion of the distribution head), clipped to the grid.
     """
 
-    def __init__(
-        self,
-        in_channels: int,
-        out_channels: int,
-        kernel_size: int | Sequence[int],
-        *,
-        stride: int | Sequence[int] = 1,
-        padding: int | Sequence[int] = 0,
-        dilation: int | Sequence[int] = 1,
-        bias: bool = False,
-        indice_key: str | None = None,
-    ) -> None:
-        super().__init__(
-            2,
-            in_channels,
-            out_channels,
-            kernel_size,
-            stride=stride,
-            padding=padding,
-            dilation=dilation,
-            bias=bias,
-            subm=False,
-            inverse=False,
-            indice_key=indice_key,
-        )
+    NDIM = 2
 
 
 class SparseInverseConv2d(_SparseConvNd):
     """Inverse of the SparseConv2d stored under `indice_key`."""
 
-    def __init__(
-        self,
-        in_channels: int,
-        out_channels: int,
-        kernel_size: int | Sequence[int],
-        *,
-        stride: int | Sequence[int] = 1,
-        padding: int | Sequence[int] = 0,
-        dilation: int | Sequence[int] = 1,
-        bias: bool = False,
-        indice_key: str | None = None,
-    ) -> None:
-        super().__init__(
-            2,
-            in_channels,
-            out_channels,
-            kernel_size,
-            stride=stride,
-            padding=padding,
-            dilation=dilation,
-            bias=bias,
-            subm=False,
-            inverse=True,
-            indice_key=indice_key,
-        )
+    NDIM = 2
+    INVERSE = True
