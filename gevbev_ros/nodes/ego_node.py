@@ -65,6 +65,7 @@ class EgoNode:
             EvidentialMap,
             FusionStats,
         )
+        from diagnostic_msgs.msg import DiagnosticArray
         from nav_msgs.msg import OccupancyGrid
 
         from gevbev_core.data.types import GridSpec
@@ -93,6 +94,7 @@ class EgoNode:
         self.pub_fused = node.create_publisher(EvidentialMap, "/ego/fused_map", reliable)
         self.pub_boxes = node.create_publisher(BoxArray, "/ego/fused_boxes", reliable)
         self.pub_stats = node.create_publisher(FusionStats, "/ego/stats", reliable)
+        self.pub_diag = node.create_publisher(DiagnosticArray, "/diagnostics", 10)
         ego_ns = f"/cav_{params.ego_id}"
         node.create_subscription(EvidentialMap, f"{ego_ns}/evidential_map", self.on_map, reliable)
         latched = default_qos("nav_msgs/msg/OccupancyGrid", "/gt/road")
@@ -421,16 +423,24 @@ class EgoNode:
             out[f"iou_{name}_ego_only"] = _iou(pos_e, gt)
         return out
 
-    def summary(self) -> None:
-        from diagnostic_msgs.msg import DiagnosticStatus
+    def summary(self, publish: bool = True) -> None:
+        from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 
         lat = self.latencies[-200:]
         p50 = float(np.median(lat)) if lat else float("nan")
-        self.log.info(
-            f"ego {self.params.ego_id}: median latency {p50:.1f} ms, counters "
-            f"{dict(self.counters.values)}"
+        values = dict(self.counters.values)
+        self.log.info(f"ego {self.params.ego_id}: median latency {p50:.1f} ms, counters {values}")
+        if not publish:
+            return
+        status = DiagnosticStatus(
+            level=DiagnosticStatus.OK,
+            name=f"gevbev/ego_node/{self.params.ego_id}",
+            message=f"median request -> fused latency {p50:.1f} ms",
+            hardware_id=self.params.ego_id,
+            values=[KeyValue(key="median_latency_ms", value=f"{p50:.1f}")]
+            + [KeyValue(key=k, value=str(v)) for k, v in sorted(values.items())],
         )
-        del DiagnosticStatus
+        self.pub_diag.publish(DiagnosticArray(status=[status]))
 
 
 def _iou(pred: np.ndarray, gt: np.ndarray) -> float:
@@ -460,7 +470,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
-        ego.summary()
+        ego.summary(publish=False)  # the context may already be shut down (Ctrl-C)
         node.destroy_node()
         rclpy.try_shutdown()
     return 0
