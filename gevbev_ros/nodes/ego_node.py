@@ -58,6 +58,7 @@ class Pending:
 
 class EgoNode:
     def __init__(self, node: Any, params: EgoNodeParams) -> None:
+        from diagnostic_msgs.msg import DiagnosticArray
         from gevbev_msgs.msg import (
             BoxArray,
             CpmRequest,
@@ -65,7 +66,6 @@ class EgoNode:
             EvidentialMap,
             FusionStats,
         )
-        from diagnostic_msgs.msg import DiagnosticArray
         from nav_msgs.msg import OccupancyGrid
 
         from gevbev_core.data.types import GridSpec
