@@ -10,8 +10,15 @@ from datetime import UTC, datetime
 
 from benchmarks.record import DOCS, git_commit, machine
 
-BENCHMARKS = ["bench_synth", "bench_convert", "bench_backbone", "bench_model", "bench_cpm"]
-WRITE_OWN_RECORD = {"bench_convert", "bench_model"}
+BENCHMARKS = [
+    "bench_synth",
+    "bench_convert",
+    "bench_backbone",
+    "bench_model",
+    "bench_cpm",
+    "bench_cpm_latency",
+]
+WRITE_OWN_RECORD = {"bench_convert", "bench_model", "bench_cpm_latency"}
 
 
 def main() -> int:
