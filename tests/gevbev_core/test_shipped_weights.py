@@ -15,10 +15,10 @@ from gevbev_core.eval.run import evaluate
 from gevbev_core.train.loop import load_checkpoint
 
 WEIGHTS = Path(__file__).resolve().parents[2] / "gevbev_core" / "weights" / "gevbev.pt"
-FLOORS = {  # fused IoU_all (%) the shipped model must reach on the fresh scene
-    "road": 0.0,
-    "object": 0.0,
-}
+# Fused IoU_all (%) on this scene with the shipped step-1400 weights: road 30.8, object 40.0
+# (measured 2026-12-13); the floors are 80 % of that. The targets (road 80, objects 75)
+# are NOT reached: docs/RESULTS.md.
+FLOORS = {"road": 25.0, "object": 32.0}
 
 
 @pytest.fixture(scope="module")
