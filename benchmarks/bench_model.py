@@ -34,6 +34,9 @@ def run(ckpt: Path | None, *, beams: int, runs: int, threads: int, seed: int) ->
     from gevbev_core.train.loop import load_checkpoint
 
     torch.set_num_threads(threads)
+    if ckpt is None:
+        shipped = Path(__file__).resolve().parent.parent / "gevbev_core" / "weights" / "gevbev.pt"
+        ckpt = shipped if shipped.is_file() else None
     model = load_checkpoint(ckpt)[0] if ckpt else GevBEV(ModelConfig()).eval()
     perception = Perception(model)
     cloud = _cloud(beams, seed)
@@ -78,7 +81,8 @@ def run(ckpt: Path | None, *, beams: int, runs: int, threads: int, seed: int) ->
             fields_r[0].rasterize(grid)
             fields_o[0].rasterize(grid)
             t = lap("evidence map 0.4 m", t)
-            times.setdefault("total", []).append(1000 * (t - t_start))
+            # the standalone voxelize pass only splits the stages; the backbone repeats it
+            times.setdefault("total", []).append(1000 * (t - t_start) - times["voxelize"][-1])
             del dets
         if run_index < 3:  # warm-up
             for v in times.values():
@@ -104,7 +108,9 @@ def run(ckpt: Path | None, *, beams: int, runs: int, threads: int, seed: int) ->
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="gevbev bench", description=__doc__)
-    p.add_argument("--ckpt", type=Path, default=None, help="checkpoint (default: random init)")
+    p.add_argument(
+        "--ckpt", type=Path, default=None, help="checkpoint (default: the shipped weights)"
+    )
     p.add_argument("--beams", type=int, default=64, choices=(32, 64))
     p.add_argument("--runs", type=int, default=15)
     p.add_argument("--threads", type=int, default=2)
@@ -124,7 +130,8 @@ def main(argv: list[str] | None = None) -> int:
             f"{result['beams']}-beam synthetic cloud, {result['points_in']} points in, "
             f"{result['points_model']} to the model (with free-space points, cropped), "
             f"{result['threads']} torch threads, {result['runs']} runs after 3 warm-ups; "
-            f"target: total <= 100 ms. 'backbone (all)' includes voxelize."
+            f"target: total <= 100 ms. 'backbone (all)' includes voxelize (timed alone too; the "
+            "total counts it once)."
         )
         print(write_record("bench_model", "GevBEV forward latency per CAV frame", rows, notes))
     return 0
