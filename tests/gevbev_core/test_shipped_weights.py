@@ -24,8 +24,15 @@ FLOORS = {"road": 25.0, "object": 32.0}
 @pytest.fixture(scope="module")
 def scene(tmp_path_factory: pytest.TempPathFactory) -> Path:
     (scenario,) = generate(
-        tmp_path_factory.mktemp("fresh"), scenarios=1, frames=2, cavs=3, seed=777_001,
-        beams=64, split="test", points_format="bin", progress=False,
+        tmp_path_factory.mktemp("fresh"),
+        scenarios=1,
+        frames=2,
+        cavs=3,
+        seed=777_001,
+        beams=64,
+        split="test",
+        points_format="bin",
+        progress=False,
     )
     return scenario
 
