@@ -177,15 +177,15 @@ def _add_demo(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--rate",
         type=float,
-        default=0.1,
-        help="replay speed (default 0.1: every CAV's model runs on one shared 2-core CPU here)",
+        default=0.05,
+        help="replay speed (default 0.05: every CAV's model runs on one shared 2-core CPU here)",
     )
     p.add_argument("--cavs", nargs="+", default=None, help="CAV ids (first = ego)")
     p.add_argument("--checkpoint", type=Path, default=None, help="model (default: shipped)")
     p.add_argument(
         "--deadline-ms",
         type=float,
-        default=3000.0,
+        default=5000.0,
         help="CPM response deadline (the nodes' default is 50 ms; all vehicles share this CPU)",
     )
     p.add_argument("--json", type=Path, default=None, help="write the results as JSON")

@@ -34,12 +34,12 @@ class DemoError(RuntimeError):
 @dataclass(frozen=True)
 class DemoConfig:
     bag: Path = SAMPLE_BAG
-    rate: float = 0.1
+    rate: float = 0.05
     checkpoint: Path | None = None
     cavs: tuple[str, ...] | None = None  # None: every CAV of the bag; the first is the ego
     json_out: Path | None = None
     domain_id: int | None = None
-    deadline_ms: float = 3000.0
+    deadline_ms: float = 5000.0
     u_ego: float = 0.5
     timeout_s: float = 480.0
     echo: bool = False

@@ -86,6 +86,7 @@ class CavNode:
         self.requests: list[Any] = []
         self.processing_ms: list[float] = []
         self.published: list[tuple[str, int, int]] = []  # (ego id, request seq, bytes)
+        self.answer_ms: list[float] = []  # request received -> response published
         self.stopping = False
         ns = f"/cav_{params.cav_id}"
         self.frame_id = f"cav_{params.cav_id}/lidar"
@@ -147,7 +148,7 @@ class CavNode:
             return
         self.counters.add("requests")
         with self.lock:
-            self.requests.append((request, msg.header.frame_id))
+            self.requests.append((request, msg.header.frame_id, time.monotonic()))
         self.answer_ready()
 
     # ------------------------------------------------------------------ inference thread
@@ -255,11 +256,11 @@ class CavNode:
             queue, self.requests = self.requests, []
             results = dict(self.results)
         keep = []
-        for request, frame_id in queue:
+        for request, frame_id, received in queue:
             result = results.get(request.stamp_ns)
             newest = max(results) if results else None
             if result is None and (newest is None or newest < request.stamp_ns):
-                keep.append((request, frame_id))  # our frame for that stamp is still coming
+                keep.append((request, frame_id, received))  # our frame is still coming
                 continue
             if result is None:
                 older = [s for s in results if s <= request.stamp_ns]
@@ -270,6 +271,7 @@ class CavNode:
                 self.counters.add("answered_with_older_frame")
             try:
                 self.respond(request, frame_id, result)
+                self.answer_ms.append(1000 * (time.monotonic() - received))
             except Exception as exc:
                 self.counters.add("failed_responses")
                 self.log.error(f"response to {request.ego_id}/{request.seq}: {exc}")
@@ -369,6 +371,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             "counters": dict(cav.counters.values),
             "processing_ms": cav.processing_ms,
             "published_responses": cav.published,
+            "answer_ms": cav.answer_ms,
         }
         print(f"cav_node final: {json.dumps(final)}", flush=True)
         node.destroy_node()

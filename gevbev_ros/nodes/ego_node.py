@@ -84,6 +84,7 @@ class EgoNode:
         self.lock = threading.Lock()
         self.seq = 0
         self.pending: dict[int, Pending] = {}
+        self.sent_at: dict[int, float] = {}
         self.hd_map: Any = None
         self.gt_boxes: dict[int, Any] = {}
         self.proposals: dict[str, tuple[int, Any, np.ndarray]] = {}
@@ -230,6 +231,7 @@ class EgoNode:
             )
             with self.lock:
                 self.pending[seq] = pending
+                self.sent_at[seq] = now
             self.pub_request.publish(wire_bytes(request_to_msg(request, data.frame_id)))
             self.counters.add(f"requests_{mode}")
 
@@ -250,6 +252,12 @@ class EgoNode:
             pending = self.pending.get(int(msg.request_seq))
             if pending is None:
                 self.counters.add("responses_unmatched")
+                sent = self.sent_at.get(int(msg.request_seq))
+                age = f"{1000 * (now - sent):.0f} ms after its request" if sent else "unknown seq"
+                self.log.warning(
+                    f"response from {msg.sender_id!r} to seq {msg.request_seq} arrived {age}, "
+                    "after the request was closed"
+                )
                 return
             pending.responses.append((msg, len(raw), now))
 
