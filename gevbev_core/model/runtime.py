@@ -73,6 +73,12 @@ class Perception:
 
     def infer(self, clouds: Sequence[PointCloud]) -> list[Prediction]:
         """One Prediction per cloud, each in its cloud's frame (batched in one forward pass)."""
+        return self.infer_with_stats(clouds)[0]
+
+    def infer_with_stats(
+        self, clouds: Sequence[PointCloud]
+    ) -> tuple[list[Prediction], list[CloudStats]]:
+        """infer() and, per cloud, what preparing it dropped (for a node's counters)."""
         prepared = [self.prepare(c) for c in clouds]
         xyz = (
             np.concatenate([p[0] for p in prepared]) if prepared else np.zeros((0, 3), np.float32)
@@ -85,4 +91,5 @@ class Perception:
             torch.from_numpy(batch).to(self.device),
             max(1, len(clouds)),
         )
-        return self.model.predict(points, [c.frame_id for c in clouds])
+        predictions = self.model.predict(points, [c.frame_id for c in clouds])
+        return predictions, [p[2] for p in prepared]

@@ -179,12 +179,11 @@ class CavNode:
             return
         if cloud.frame_id != self.frame_id:
             self.counters.add("foreign_frame")
-        xyz_ok = np.isfinite(cloud.xyz).all(axis=1)
-        if not xyz_ok.all():
-            self.counters.add("non_finite_points", int((~xyz_ok).sum()))
-        if len(cloud) == 0 or not xyz_ok.any():
+        (prediction,), (stats,) = self.perception.infer_with_stats([cloud])
+        if stats.non_finite:
+            self.counters.add("non_finite_points", stats.non_finite)
+        if stats.points_in == stats.non_finite:
             self.counters.add("empty_clouds")
-        prediction = self.perception.infer([cloud])[0]
         pose = self.pose_at(stamp_ns)
         with self.lock:
             self.results[stamp_ns] = FrameResult(stamp_ns, pose, prediction)
@@ -229,8 +228,13 @@ class CavNode:
         boxes = Boxes3D(det.boxes, self.frame_id)
         self.pub_props.publish(wire_bytes(to_box_array(boxes, stamp_ns, det.scores)))
         if self.params.publish_viewer_layers:
-            self.publish_viewer(stamp_ns, pred)
-            self.pub_boxes.publish(box_markers(boxes, stamp_ns, "detections", (1, 0.2, 0.2, 0.6)))
+            # drawing the road field on the viewer grid costs ~50 ms: only for a viewer
+            if self.pub_conf.get_subscription_count() or self.pub_unc.get_subscription_count():
+                self.publish_viewer(stamp_ns, pred)
+            if self.pub_boxes.get_subscription_count():
+                self.pub_boxes.publish(
+                    box_markers(boxes, stamp_ns, "detections", (1, 0.2, 0.2, 0.6))
+                )
 
     def publish_viewer(self, stamp_ns: int, pred: Any) -> None:
         from gevbev_core.evidential.dirichlet import probs_uncertainty
