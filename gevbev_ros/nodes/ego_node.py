@@ -53,7 +53,7 @@ class Pending:
     ego_road: Any
     ego_object: Any
     stamp_ns: int
-    responses: list[tuple[Any, int, float]] = field(default_factory=list)  # (msg, bytes, t)
+    responses: list[tuple[Any, int, int]] = field(default_factory=list)  # (msg, bytes, ns)
 
 
 class EgoNode:
@@ -79,6 +79,8 @@ class EgoNode:
         self.node, self.params = node, params
         self.log = node.get_logger()
         self.grid = GridSpec.centered(params.grid_extent, params.grid_resolution)
+        self.cell_centers = self.grid.cell_centers()
+        self.gt_cache: dict[int, dict[str, np.ndarray]] = {}  # stamp -> GT masks on the grid
         self.expected = [c for c in params.cavs if c and c != params.ego_id]
         self.counters = Counters()
         self.lock = threading.Lock()
@@ -259,7 +261,8 @@ class EgoNode:
                     "after the request was closed"
                 )
                 return
-            pending.responses.append((msg, len(raw), now))
+            # arrival on the node clock, the clock of the request's deadline_ns (fuse checks it)
+            pending.responses.append((msg, len(raw), self.node.get_clock().now().nanoseconds))
 
     def check_deadlines(self) -> None:
         now = time.monotonic()
@@ -288,18 +291,15 @@ class EgoNode:
         from gevbev_ros.bridge.geometry import header
         from gevbev_ros.bridge.wire import wire_bytes
 
-        decoded, arrivals, sizes, invalid, late = [], [], [], 0, 0
-        for msg, nbytes, t in job.responses:
-            if t > job.deadline:
-                late += 1
-                continue
+        decoded, arrivals, sizes, invalid = [], [], [], 0
+        for msg, nbytes, arrival_ns in job.responses:
             try:
                 decoded.append(response_from_msg(msg, job.request))
             except CpmDecodeError as exc:
                 invalid += 1
                 self.log.warning(f"response from {msg.sender_id!r}: {exc}")
                 continue
-            arrivals.append(0)
+            arrivals.append(arrival_ns)
             sizes.append((msg, nbytes))
         result = fuse(
             job.request,
@@ -309,7 +309,7 @@ class EgoNode:
             arrival_ns=arrivals,
             expected_senders=self.expected,
         )
-        self.counters.add("responses_late", late + result.stats.late)
+        self.counters.add("responses_late", result.stats.late)
         self.counters.add("responses_invalid", invalid + result.stats.invalid)
         self.counters.add("responses_fused", result.stats.used)
         used = {s for s in result.stats.cells_by_sender}
@@ -339,7 +339,7 @@ class EgoNode:
             ),
             road_cells=to_seq(np.array([m.road.num_cells for m, _ in rows]), np.uint32),
             object_cells=to_seq(np.array([m.object.num_cells for m, _ in rows]), np.uint32),
-            responses_late=late + result.stats.late,
+            responses_late=result.stats.late,
             responses_invalid=invalid + result.stats.invalid,
             missing=list(result.stats.missing),
             latency_ms=latency_ms,
@@ -402,9 +402,6 @@ class EgoNode:
 
     def ious(self, job: Pending, result: Any) -> dict[str, float]:
         """Fused and ego-only IoU_all (%) per layer against /gt/road and /gt/objects."""
-        from gevbev_core.boxes.ops import points_in_any_box
-        from gevbev_core.cpm.select import road_cells_in_frame
-
         nan = float("nan")
         out = {
             "iou_road": nan,
@@ -412,15 +409,7 @@ class EgoNode:
             "iou_road_ego_only": nan,
             "iou_object_ego_only": nan,
         }
-        gts: dict[str, np.ndarray] = {}
-        if self.hd_map is not None:
-            gts["road"] = road_cells_in_frame(self.hd_map, self.grid, job.request.t_map_from_ego)
-        with self.lock:
-            boxes = self.gt_boxes.get(job.stamp_ns)
-        if boxes is not None:
-            ego_boxes = boxes.transformed(np.linalg.inv(job.request.t_map_from_ego), "ego")
-            keep = np.linalg.norm(ego_boxes.data[:, :2], axis=1) > 1.0  # the ego's own box
-            gts["object"] = points_in_any_box(self.grid.cell_centers(), ego_boxes.data[keep])
+        gts = self.ground_truth(job)
         for name, gt in gts.items():
             fused = getattr(result, name)
             ego = job.ego_road if name == "road" else job.ego_object
@@ -430,6 +419,27 @@ class EgoNode:
             out[f"iou_{name}"] = _iou(pos_f, gt)
             out[f"iou_{name}_ego_only"] = _iou(pos_e, gt)
         return out
+
+    def ground_truth(self, job: Pending) -> dict[str, np.ndarray]:
+        """GT masks on the grid for the job's frame, computed once for all request modes."""
+        from gevbev_core.boxes.ops import points_in_any_box
+        from gevbev_core.cpm.select import road_cells_in_frame
+
+        cached = self.gt_cache.get(job.stamp_ns)
+        if cached is not None:
+            return cached
+        gts: dict[str, np.ndarray] = {}
+        if self.hd_map is not None:
+            gts["road"] = road_cells_in_frame(self.hd_map, self.grid, job.request.t_map_from_ego)
+        with self.lock:
+            boxes = self.gt_boxes.get(job.stamp_ns)
+        if boxes is not None:
+            ego_boxes = boxes.transformed(np.linalg.inv(job.request.t_map_from_ego), "ego")
+            keep = np.linalg.norm(ego_boxes.data[:, :2], axis=1) > 1.0  # the ego's own box
+            gts["object"] = points_in_any_box(self.cell_centers, ego_boxes.data[keep])
+        if len(gts) == 2:  # complete: keep for the other modes of this frame
+            self.gt_cache = {job.stamp_ns: gts}
+        return gts
 
     def summary(self, publish: bool = True) -> None:
         from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
