@@ -17,6 +17,7 @@ folder's date (OPV2V names like 2021_08_18_19_48_05) or at 2021-01-01 otherwise.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import os
 import shutil
 import time
@@ -134,22 +135,28 @@ class _BagSink:
 
 
 _WORKER_SCENARIO: Opv2vScenario | None = None
+_WORKER_CROP: float | None = None
 
 
-def _worker_init(path: Path, fmt: Format) -> None:
-    global _WORKER_SCENARIO  # noqa: PLW0603 - one scenario reader per worker process
-    _WORKER_SCENARIO = open_scenario(path, fmt)
+def _worker_init(path: Path, fmt: Format, crop: float | None) -> None:
+    global _WORKER_SCENARIO, _WORKER_CROP
+    _WORKER_SCENARIO, _WORKER_CROP = open_scenario(path, fmt), crop
 
 
 def _worker_read(index: int) -> ScenarioFrame:
     assert _WORKER_SCENARIO is not None
-    return _WORKER_SCENARIO.read_frame(index)
+    frame = _WORKER_SCENARIO.read_frame(index)
+    if _WORKER_CROP is None:
+        return frame
+    cavs = [dataclasses.replace(c, points=crop_points(c.points, _WORKER_CROP)) for c in frame.cavs]
+    return dataclasses.replace(frame, cavs=tuple(cavs))
 
 
 def read_ahead(
-    path: Path, fmt: Format, indices: list[int], lookahead: int = 2
+    path: Path, fmt: Format, indices: list[int], crop: float | None = None, lookahead: int = 2
 ) -> Iterator[tuple[int, ScenarioFrame | DataFormatError]]:
-    """Frames read in a worker process, `lookahead` ahead of the consumer (bounded memory).
+    """Frames read (and cropped to |x|, |y| <= crop) in a worker process, `lookahead` ahead of
+    the consumer (bounded memory).
 
     Parsing the files (YAML, PCD) and writing the bag then run on two cores at once. A frame
     that cannot be read comes back as its DataFormatError, in order.
@@ -158,7 +165,7 @@ def read_ahead(
     from concurrent.futures import Future, ProcessPoolExecutor
 
     ctx = multiprocessing.get_context("fork")
-    with ProcessPoolExecutor(1, ctx, initializer=_worker_init, initargs=(path, fmt)) as pool:
+    with ProcessPoolExecutor(1, ctx, initializer=_worker_init, initargs=(path, fmt, crop)) as pool:
         pending: list[tuple[int, Future[ScenarioFrame]]] = []
         queue = iter(indices)
         for index in queue:
@@ -182,9 +189,7 @@ def crop_points(cloud: PointCloud, half_size: float) -> PointCloud:
     return PointCloud(cloud.xyz[keep], cloud.intensity[keep], cloud.frame_id)
 
 
-def _frame_messages(
-    frame: ScenarioFrame, stamp_ns: int, crop: float | None
-) -> Iterator[tuple[str, Any]]:
+def _frame_messages(frame: ScenarioFrame, stamp_ns: int) -> Iterator[tuple[str, Any]]:
     from geometry_msgs.msg import PoseStamped
     from tf2_msgs.msg import TFMessage
 
@@ -195,8 +200,7 @@ def _frame_messages(
     transforms = []
     for cav in frame.cavs:
         lidar_frame = cav.points.frame_id
-        cloud = cav.points if crop is None else crop_points(cav.points, crop)
-        yield cav_topic(cav.cav_id, "lidar/points"), to_pointcloud2(cloud, stamp_ns)
+        yield cav_topic(cav.cav_id, "lidar/points"), to_pointcloud2(cav.points, stamp_ns)
         yield (
             cav_topic(cav.cav_id, "pose"),
             PoseStamped(header=header(stamp_ns, "map"), pose=pose_from_matrix(cav.lidar_pose)),
@@ -253,7 +257,7 @@ def convert(
     try:
         hd_map = scenario.hd_map()
         loop_started = time.monotonic()
-        frames = read_ahead(scenario_dir, fmt, indices)
+        frames = read_ahead(scenario_dir, fmt, indices, crop)
         for index, frame in _progress(frames, len(indices), f"convert {scenario.name}", progress):
             if isinstance(frame, DataFormatError):
                 if not skip_bad:
@@ -264,11 +268,10 @@ def convert(
             sink.write("/clock", Clock(clock=time_from_ns(stamp)), stamp)
             if hd_map is not None and report.frames == 0:
                 sink.write("/gt/road", raster_to_occupancy_grid(hd_map, stamp), stamp)
-            for topic, msg in _frame_messages(frame, stamp, crop):
+            for topic, msg in _frame_messages(frame, stamp):
                 sink.write(topic, msg, stamp)
             for cav in frame.cavs:
-                n_points = len(cav.points if crop is None else crop_points(cav.points, crop))
-                report.points[cav.cav_id] = report.points.get(cav.cav_id, 0) + n_points
+                report.points[cav.cav_id] = report.points.get(cav.cav_id, 0) + len(cav.points)
             report.frames += 1
         report.frame_seconds = time.monotonic() - loop_started
         sink.close()
