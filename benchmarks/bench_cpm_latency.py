@@ -29,6 +29,7 @@ def main() -> int:
     sys.path.insert(0, str(REPO))
     from rosbags.rosbag2 import Reader
 
+    from gevbev_ros.demo import start_cav_node, start_ego_node, wait_ready
     from gevbev_ros.procs import ProcessGroup
     from gevbev_ros.rosenv import apply_ros_environment, ros_environment
     from gevbev_ros.weights import DEFAULT_WEIGHTS
@@ -46,42 +47,9 @@ def main() -> int:
     ego, coops = cavs[0], cavs[1:]
     group = ProcessGroup(env, echo=False)
     try:
-        nodes = [
-            group.start(
-                f"cav_{c}",
-                [
-                    "-m",
-                    "gevbev_ros.nodes.cav_node",
-                    "--ros-args",
-                    "-p",
-                    f"cav_id:={c}",
-                    "-p",
-                    f"checkpoint:={DEFAULT_WEIGHTS}",
-                    "-p",
-                    "threads:=1",
-                ],
-            )
-            for c in cavs
-        ]
-        ego_node = group.start(
-            "ego_node",
-            [
-                "-m",
-                "gevbev_ros.nodes.ego_node",
-                "--ros-args",
-                "-p",
-                f"ego_id:={ego}",
-                "-p",
-                "cavs:=[" + ",".join(f"'{c}'" for c in coops) + "]",
-                "-p",
-                "modes:=['cpm_all']",
-                "-p",
-                "deadline_ms:=1000.0",
-            ],
-        )
-        for child in [*nodes, ego_node]:
-            if not child.wait_for_line("ready", 120):
-                raise SystemExit(f"{child.name} did not start")
+        nodes = [start_cav_node(group, c, DEFAULT_WEIGHTS) for c in cavs]
+        ego_node = start_ego_node(group, ego, coops, modes="['cpm_all']", deadline_ms=1000.0)
+        wait_ready([*nodes, ego_node])
         os.environ.update(env)
         apply_ros_environment()
         latencies = _drive(frames, ego, coops)

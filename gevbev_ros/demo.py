@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from gevbev_ros.procs import ProcessGroup
+from gevbev_ros.procs import Child, ProcessGroup
 from gevbev_ros.rosenv import REPO_ROOT, ros_environment
 
 SAMPLE_BAG = REPO_ROOT / "bags" / "sample"
@@ -99,45 +99,11 @@ def run_demo(config: DemoConfig) -> dict[str, Any]:
                     "1",
                 ],
             )
-            cav_list = "[" + ",".join(f"'{c}'" for c in cavs[1:]) + "]"
-            ego_node = group.start(
-                "ego_node",
-                [
-                    "-m",
-                    "gevbev_ros.nodes.ego_node",
-                    "--ros-args",
-                    "-p",
-                    f"ego_id:={ego}",
-                    "-p",
-                    f"cavs:={cav_list}",
-                    "-p",
-                    f"deadline_ms:={config.deadline_ms}",
-                    "-p",
-                    f"u_ego:={config.u_ego}",
-                ],
+            ego_node = start_ego_node(
+                group, ego, cavs[1:], deadline_ms=config.deadline_ms, u_ego=config.u_ego
             )
-            nodes = [
-                group.start(
-                    f"cav_{c}",
-                    [
-                        "-m",
-                        "gevbev_ros.nodes.cav_node",
-                        "--ros-args",
-                        "-p",
-                        f"cav_id:={c}",
-                        "-p",
-                        f"checkpoint:={ckpt}",
-                        "-p",
-                        "threads:=1",
-                    ],
-                )
-                for c in cavs
-            ]
-            for child, text in [(meter, "cpm_meter: ready"), (ego_node, "ego_node")] + [
-                (n, "cav_node") for n in nodes
-            ]:
-                if not child.wait_for_line(f"{text}" if "meter" in text else "ready", 120):
-                    raise DemoError(f"{child.name} did not start:\n" + "\n".join(child.lines))
+            nodes = [start_cav_node(group, c, ckpt) for c in cavs]
+            wait_ready([meter, ego_node, *nodes])
             clouds = [f"/cav_{c}/lidar/points" for c in cavs]
             player = group.start(
                 "bag_play",
@@ -203,6 +169,30 @@ def run_demo(config: DemoConfig) -> dict[str, Any]:
     if config.json_out is not None:
         config.json_out.write_text(json.dumps(result, indent=1))
     return result
+
+
+def start_cav_node(group: ProcessGroup, cav: str, checkpoint: Path) -> Child:
+    """A cav_node process with one torch thread (the vehicles share this machine's cores)."""
+    args = ["-m", "gevbev_ros.nodes.cav_node", "--ros-args", "-p", f"cav_id:={cav}"]
+    args += ["-p", f"checkpoint:={checkpoint}", "-p", "threads:=1"]
+    return group.start(f"cav_{cav}", args)
+
+
+def start_ego_node(group: ProcessGroup, ego: str, coops: list[str], **params: object) -> Child:
+    """The ego_node process; params are further ROS parameters (deadline_ms, u_ego, modes)."""
+    cav_list = "[" + ",".join(f"'{c}'" for c in coops) + "]"
+    args = ["-m", "gevbev_ros.nodes.ego_node", "--ros-args", "-p", f"ego_id:={ego}"]
+    args += ["-p", f"cavs:={cav_list}"]
+    for key, value in params.items():
+        args += ["-p", f"{key}:={value}"]
+    return group.start("ego_node", args)
+
+
+def wait_ready(children: list[Child], timeout_s: float = 120.0) -> None:
+    """Every child printed its "... ready" line (nodes load torch and the model first)."""
+    for child in children:
+        if not child.wait_for_line("ready", timeout_s):
+            raise DemoError(f"{child.name} did not start:\n" + "\n".join(child.lines))
 
 
 def _wait_idle(meter: Any, config: DemoConfig, started: float) -> None:
