@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -65,6 +66,12 @@ def list_items(data: Path, *, every_cav: bool = True) -> list[Item]:
     return items
 
 
+@functools.lru_cache(maxsize=64)
+def _scenario(path: Path) -> Opv2vScenario:
+    """The scenario's file index, listed once per process instead of once per item."""
+    return Opv2vScenario(path)
+
+
 def as_ego(frame: ScenarioFrame, cav_id: str) -> ScenarioFrame:
     """The same frame with `cav_id` first (the ego of build_sample)."""
     first = [c for c in frame.cavs if c.cav_id == cav_id]
@@ -85,8 +92,7 @@ def load_item(
     """The single-CAV sample of `item` (free space per the config), augmented when training,
     with its road and object targets. GT boxes are every vehicle any CAV sees (the ego's own
     vehicle removed)."""
-    scenario = Opv2vScenario(item.scenario_dir)
-    frame = as_ego(scenario.read_frame(item.frame_index), item.cav_id)
+    frame = as_ego(_scenario(item.scenario_dir).read_frame(item.frame_index), item.cav_id)
     full = build_sample(frame, free_space=config.free_space)
     own = full.cav_index == 0
     real = own & (full.intensity >= 0)  # the <= 3 points rule counts this CAV's real points
