@@ -20,6 +20,8 @@ from gevbev_core.model.config import BackboneConfig
 from gevbev_core.model.det_head import DetectionHead, Detections, DetHeadConfig, DetOutput
 from gevbev_core.model.dist_head import DistHeadConfig, DistOutput, DistributionHead
 from gevbev_core.model.dist_head_fields import SoftmaxField
+from gevbev_core.model.keypoints import Keypoints, keypoint_rows
+from gevbev_core.model.roi_head import RoiHead, RoiHeadConfig
 from gevbev_core.model.voxelize import PointBatch
 
 __all__ = ["VARIANTS", "GevBEV", "ModelConfig", "ModelOutput", "Prediction", "TargetBatch"]
@@ -33,7 +35,8 @@ LAYERS = ("road", "object")
 class ModelConfig:
     """The whole model. variant picks the heads' variant and free space (paper ablations):
     gevbev (full), evibev (no Gaussian spread), bev (softmax + cross-entropy), gevbev-nofs
-    (gevbev without free-space augmentation). Head configs' `variant` is set from it."""
+    (gevbev without free-space augmentation). Head configs' `variant` is set from it.
+    roi_head: stage two (keypoints + RoI refinement), None for a stage-one-only model."""
 
     variant: Variant = "gevbev"
     backbone: BackboneConfig = field(default_factory=BackboneConfig.fast)
@@ -42,6 +45,7 @@ class ModelConfig:
     det_head: DetHeadConfig = field(default_factory=DetHeadConfig)
     free_space: FreeSpaceConfig | None = field(default_factory=FreeSpaceConfig)
     weights: tuple[float, float, float] = (1.0, 1.0, 1.0)  # road, object, detection
+    roi_head: RoiHeadConfig | None = None
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
@@ -69,6 +73,7 @@ class ModelConfig:
 
         try:
             fs = data.get("free_space")
+            roi = data.get("roi_head")
             return ModelConfig(
                 variant=data["variant"],
                 backbone=BackboneConfig.from_dict(data["backbone"], source=source),
@@ -77,6 +82,7 @@ class ModelConfig:
                 det_head=DetHeadConfig.from_dict(data["det_head"], source=source),
                 free_space=FreeSpaceConfig(**tuples(fs)) if fs is not None else None,
                 weights=tuple(data.get("weights", (1.0, 1.0, 1.0))),
+                roi_head=RoiHeadConfig.from_dict(roi, source=source) if roi else None,
             )
         except (KeyError, TypeError) as exc:
             raise ConfigError(f"{source}: bad model configuration ({exc})") from exc
@@ -110,12 +116,14 @@ class TargetBatch:
 
 @dataclass(frozen=True)
 class Prediction:
-    """What one CAV's model gives for one frame, in its sensor frame `frame_id`."""
+    """What one CAV's model gives for one frame, in its sensor frame `frame_id`; keypoints:
+    what it shares for stage two (None when the model has no RoI head)."""
 
     frame_id: str
     road: EvidenceField | SoftmaxField
     object: EvidenceField | SoftmaxField
     detections: Detections
+    keypoints: Keypoints | None = None
 
 
 class GevBEV(nn.Module):
@@ -128,6 +136,7 @@ class GevBEV(nn.Module):
         self.road_head = DistributionHead(config.road_head)
         self.object_head = DistributionHead(config.object_head)
         self.det_head = DetectionHead(config.det_head)
+        self.roi_head = RoiHead(config.roi_head) if config.roi_head is not None else None
 
     def forward(self, points: PointBatch) -> ModelOutput:
         feats = self.backbone(points)
@@ -197,9 +206,55 @@ class GevBEV(nn.Module):
                 out.object, frame_ids
             )
             dets = self.det_head.decode(out.det)
+            kpts: list[Keypoints | None] = [None] * len(dets)
+            if self.roi_head is not None:
+                kpts = list(self.keypoints(out.backbone, points, dets, frame_ids))
         finally:
             self.train(was_training)
         return [
-            Prediction(fid, r, o, d)
-            for fid, r, o, d in zip(frame_ids, road, obj, dets, strict=True)
+            Prediction(fid, r, o, d, k)
+            for fid, r, o, d, k in zip(frame_ids, road, obj, dets, kpts, strict=True)
         ]
+
+    def keypoint_candidates(
+        self, feats: BackboneOutput, points: PointBatch, b: int
+    ) -> tuple[Tensor, Tensor, NDArray[np.bool_]]:
+        """Sample b's points inside the grid: xyz float[M_b, 3], P0 float[M_b, 64] and
+        real bool[M_b] (LiDAR returns, not free-space points)."""
+        rows = torch.nonzero(feats.point_batch == b).reshape(-1)
+        real = points.intensity.index_select(0, feats.point_index.index_select(0, rows)) >= 0
+        return (
+            feats.point_xyz.index_select(0, rows),
+            feats.p0_points.index_select(0, rows),
+            real.cpu().numpy(),
+        )
+
+    @torch.no_grad()
+    def keypoints(
+        self,
+        feats: BackboneOutput,
+        points: PointBatch,
+        detections: Sequence[Detections],
+        frame_ids: Sequence[str],
+    ) -> list[Keypoints]:
+        """Per sample: the keypoints it shares for stage two (keypoint_rows inside its own
+        proposals) with their learned features."""
+        if self.roi_head is None:
+            raise ConfigError("GevBEV.keypoints: this model has no RoI head (stage two)")
+        cfg = self.roi_head.config
+        out = []
+        for b, (det, fid) in enumerate(zip(detections, frame_ids, strict=True)):
+            xyz, p0, real = self.keypoint_candidates(feats, points, b)
+            rows = keypoint_rows(
+                xyz.cpu().numpy(),
+                real,
+                det.boxes,
+                margin=cfg.keypoint_margin,
+                max_keypoints=cfg.max_keypoints,
+            )
+            idx = torch.from_numpy(rows).to(xyz.device)
+            f = self.roi_head.keypoint_features(p0.index_select(0, idx))
+            out.append(
+                Keypoints(xyz.index_select(0, idx).cpu().numpy(), f.float().cpu().numpy(), fid)
+            )
+        return out
