@@ -200,6 +200,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
     from gevbev_core.model.gevbev import ModelConfig
     from gevbev_core.train.loop import TrainConfig, train
 
+    if args.stage == "two":
+        return _train_stage_two(args)
     model = ModelConfig.for_variant(args.variant, paper_backbone=args.paper_backbone)
     config = TrainConfig(
         epochs=args.epochs,
@@ -219,6 +221,29 @@ def _cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _train_stage_two(args: argparse.Namespace) -> int:
+    from gevbev_core.errors import GevbevError
+    from gevbev_core.train.stage_two import StageTwoConfig, train_stage_two
+
+    if args.init is None:
+        print("gevbev train: --stage two needs --init STAGE_ONE_CKPT", file=sys.stderr)
+        return 2
+    config = StageTwoConfig(
+        steps=args.max_steps or 2000,
+        batch_size=args.batch_size,
+        lr=args.lr,
+        seed=args.seed,
+        threads=args.threads,
+        every=args.every,
+    )
+    try:
+        train_stage_two(args.data, args.init, args.out, config)
+    except GevbevError as exc:
+        print(f"gevbev train: {exc}", file=sys.stderr)
+        return 1
+    return 0
+
+
 def _add_train(sub: argparse._SubParsersAction) -> None:
     from gevbev_core.model.gevbev import VARIANTS
 
@@ -226,8 +251,13 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
         "train",
         help="train a GevBEV model on OPV2V-format scenarios",
         description="Trains on every (frame, CAV) of the scenarios under --data (a split or a "
-        "scenario folder); checkpoints to --out every 200 steps and resumes from it.",
+        "scenario folder); checkpoints to --out every 200 steps and resumes from it. "
+        "--stage two trains the stage-two RoI head on the frozen stage one of --init "
+        "(--max-steps steps, default 2000) and writes the whole model to --out.",
     )
+    p.add_argument("--stage", default="one", choices=("one", "two"))
+    p.add_argument("--init", type=Path, help="stage two: the trained stage-one checkpoint")
+    p.add_argument("--every", type=int, default=1, help="stage two: every k-th frame")
     p.add_argument("--data", type=Path, required=True)
     p.add_argument("--variant", default="gevbev", choices=VARIANTS)
     p.add_argument("--out", type=Path, required=True, help="checkpoint file (.pt)")

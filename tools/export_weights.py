@@ -18,7 +18,8 @@ def main() -> None:
         "train_config": state.get("train_config"),
         "step": state.get("step"),
         "items": state.get("items"),
-        "history": state.get("history", [])[-50:],
+        "history": (state.get("history") or [])[-50:],
+        "stage_two": state.get("stage_two"),
     }
     dst.parent.mkdir(parents=True, exist_ok=True)
     torch.save(shipped, dst)

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -14,6 +14,12 @@ from gevbev_core.eval.fuse import CavDraw, LayerMap, draw_cav, fuse_draws
 from gevbev_core.eval.grids import eval_grid, object_gt, road_gt
 from gevbev_core.model.det_head import late_fusion
 from gevbev_core.model.gevbev import Prediction
+from gevbev_core.model.keypoints import Keypoints
+from gevbev_core.model.roi_head import RefinedBoxes
+
+#: Stage two as the evaluation calls it: (boxes float64[R, 7], scores float64[R], keypoints
+#: of all contributing CAVs in the same frame) -> refined boxes (RoiHead.refine).
+Refiner = Callable[[NDArray[np.float64], NDArray[np.float64], Keypoints], RefinedBoxes]
 
 __all__ = ["FrameContext", "FrameMaps", "MapSet", "frame_context", "frame_maps"]
 
@@ -28,13 +34,17 @@ class MapSet:
     """The maps and boxes of one way of perceiving (ego-only or fused), ego frame.
 
     road / object: LayerMap over the grid's cells (row-major); boxes float64[K, 7] and
-    scores float64[K] (highest first) inside the evaluation range.
+    scores float64[K] (highest first) inside the evaluation range: the stage-two boxes when
+    the model has stage two, and then stage_one_boxes / stage_one_scores are its input
+    (the stage-one boxes, late-fused for the fused map), else None.
     """
 
     road: LayerMap
     object: LayerMap
     boxes: F64
     scores: F64
+    stage_one_boxes: F64 | None = None
+    stage_one_scores: F64 | None = None
 
     def layer(self, name: str) -> LayerMap:
         if name not in LAYERS:
@@ -91,6 +101,7 @@ class FrameContext:
     ego_draws: dict[str, CavDraw]
     ego_only: MapSet
     crop: CropRange
+    refine: Refiner | None = None
 
     def maps(self, loc_noise: tuple[float, float], rng: np.random.Generator | None) -> FrameMaps:
         """The frame's FrameMaps with the cooperative poses perturbed by loc_noise (m, deg)."""
@@ -113,6 +124,11 @@ class FrameContext:
         fused = late_fusion(
             [p.detections.boxes for p in preds], [p.detections.scores for p in preds], list(tfs)
         )
+        kpts = [
+            p.keypoints.transformed(t, truth.frame_id)
+            for p, t in zip(preds, tfs, strict=True)
+            if p.keypoints is not None
+        ]
         return FrameMaps(
             scenario=frame.scenario,
             frame_index=frame.frame_index,
@@ -124,14 +140,42 @@ class FrameContext:
             object_gt=object_gt(truth.boxes.data, self.grid),
             gt_boxes=truth.boxes.data,
             ego_only=self.ego_only,
-            fused=MapSet(
-                layers["road"], layers["object"], *_in_range(self.crop, fused.boxes, fused.scores)
+            fused=_box_stages(
+                layers["road"],
+                layers["object"],
+                fused.boxes,
+                fused.scores,
+                keypoints=kpts,
+                refine=self.refine,
+                crop=self.crop,
+                frame_id=truth.frame_id,
             ),
             points=truth.points,
             cav_index=truth.cav_index,
             t_ego_from_cav=tfs,
             loc_noise=(float(loc_noise[0]), float(loc_noise[1])),
         )
+
+
+def _box_stages(
+    road: LayerMap,
+    obj: LayerMap,
+    boxes: F64,
+    scores: F64,
+    *,
+    keypoints: Sequence[Keypoints],
+    refine: Refiner | None,
+    crop: CropRange,
+    frame_id: str,
+) -> MapSet:
+    """MapSet of the stage-one boxes, refined by stage two when there is a refiner (keypoints:
+    the contributing CAVs', already in frame_id)."""
+    s1 = _in_range(crop, boxes, scores)
+    if refine is None or not keypoints:
+        return MapSet(road, obj, *s1)
+    kp = Keypoints.concat(keypoints, frame_id, keypoints[0].channels)
+    refined = refine(boxes, scores, kp)
+    return MapSet(road, obj, *_in_range(crop, refined.boxes, refined.scores), *s1)
 
 
 def _in_range(crop: CropRange, boxes: F64, scores: F64) -> tuple[F64, F64]:
@@ -144,9 +188,14 @@ def _in_range(crop: CropRange, boxes: F64, scores: F64) -> tuple[F64, F64]:
 
 
 def frame_context(
-    frame: ScenarioFrame, predictions: Sequence[Prediction], res: float, crop: CropRange
+    frame: ScenarioFrame,
+    predictions: Sequence[Prediction],
+    res: float,
+    crop: CropRange,
+    refine: Refiner | None = None,
 ) -> FrameContext:
-    """FrameContext of one frame and one Prediction per CAV (see frame_maps)."""
+    """FrameContext of one frame and one Prediction per CAV (see frame_maps); refine: stage
+    two (RoiHead.refine) applied to the ego's and to the late-fused boxes."""
     cav_fids = [c.points.frame_id for c in frame.cavs]
     pred_fids = [p.frame_id for p in predictions]
     if pred_fids != cav_fids:
@@ -160,12 +209,19 @@ def frame_context(
     ego = predictions[0]
     eye = np.eye(4)
     draws = {name: draw_cav(getattr(ego, name), cells, eye) for name in LAYERS}
-    ego_only = MapSet(
+    ego_only = _box_stages(
         fuse_draws([draws["road"]]),
         fuse_draws([draws["object"]]),
-        *_in_range(crop, ego.detections.boxes, ego.detections.scores),
+        ego.detections.boxes,
+        ego.detections.scores,
+        keypoints=[ego.keypoints] if ego.keypoints is not None else [],
+        refine=refine,
+        crop=crop,
+        frame_id=ego.frame_id,
     )
-    return FrameContext(frame, tuple(predictions), grid, cells, gt, valid, draws, ego_only, crop)
+    return FrameContext(
+        frame, tuple(predictions), grid, cells, gt, valid, draws, ego_only, crop, refine
+    )
 
 
 def frame_maps(

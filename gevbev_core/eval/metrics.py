@@ -76,6 +76,7 @@ class KindMeters:
         default_factory=lambda: {k: CalibrationMeter() for k in LAYERS}
     )
     ap: DetectionApMeter = field(default_factory=DetectionApMeter)
+    ap_stage_one: DetectionApMeter | None = None
     jiou: list[F64] = field(default_factory=list)
     jiou_box_iou: list[F64] = field(default_factory=list)
     softmax: bool = False
@@ -92,6 +93,10 @@ class KindMeters:
             o = v & lm.observed
             self.calibration[name].add(lm.positive[o], lm.unc[o], gt[name][o])
         self.ap.add(maps.boxes, maps.scores, frame.gt_boxes)
+        if maps.stage_one_boxes is not None and maps.stage_one_scores is not None:
+            if self.ap_stage_one is None:
+                self.ap_stage_one = DetectionApMeter()
+            self.ap_stage_one.add(maps.stage_one_boxes, maps.stage_one_scores, frame.gt_boxes)
         pi, gi = jiou_pairs(maps.boxes, maps.scores, frame.gt_boxes)
         if len(pi):
             cells = frame.grid.cell_centers()
@@ -111,6 +116,11 @@ class KindMeters:
             }
         ap = self.ap.ap()
         out["detection"] = {AP_KEYS[t]: _pct(ap[t]) for t in self.ap.iou_thresholds}
+        if self.ap_stage_one is not None:
+            # Stage two is the model's output (the keys above); stage one is its input.
+            ap1 = self.ap_stage_one.ap()
+            out["detection"]["stage_one"] = {AP_KEYS[t]: _pct(ap1[t]) for t in ap1}
+            out["detection"]["stage_two"] = {AP_KEYS[t]: _pct(ap[t]) for t in ap}
         out["calibration"] = {
             k: {
                 "u": [float(x) for x in curves[k].bin_centers],

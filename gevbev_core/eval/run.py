@@ -143,7 +143,8 @@ def _run(
                 t2 = time.perf_counter()
                 stages["load"] += t1 - t0
                 stages["model"] += t2 - t1
-                ctx = frame_context(frame, preds, res, CropRange())
+                refine = model.roi_head.refine if model.roi_head is not None else None
+                ctx = frame_context(frame, preds, res, CropRange(), refine)
                 stages["maps"] += time.perf_counter() - t2
                 for level, meter in zip(levels, meters, strict=True):
                     t3 = time.perf_counter()

@@ -157,14 +157,14 @@ def _batch(
     return rois, gts, xyzs, p0s
 
 
-def _stage_one_model(init: Path, roi: RoiHeadConfig) -> GevBEV:
-    stage_one, _ = load_checkpoint(init)
+def _stage_one_model(init: Path, roi: RoiHeadConfig) -> tuple[GevBEV, dict[str, Any]]:
+    stage_one, state = load_checkpoint(init)
     config = dataclasses.replace(stage_one.config, roi_head=roi)
     model = GevBEV(config)
     missing, unexpected = model.load_state_dict(stage_one.state_dict(), strict=False)
     if unexpected or any(not k.startswith("roi_head.") for k in missing):
         raise ConfigError(f"{init}: does not match the stage-one model ({unexpected, missing})")
-    return model
+    return model, state
 
 
 def _frames(data: Path, every: int) -> list[tuple[Opv2vScenario, int]]:
@@ -193,7 +193,7 @@ def train_stage_two(
     """
     torch.set_num_threads(config.threads)
     torch.manual_seed(config.seed)
-    model = _stage_one_model(init, roi or RoiHeadConfig())
+    model, init_state = _stage_one_model(init, roi or RoiHeadConfig())
     head = model.roi_head
     assert head is not None
     model.eval()
@@ -263,6 +263,8 @@ def train_stage_two(
         {
             "model_config": model.config.to_dict(),
             "model": model.state_dict(),
+            # Stage one's record, so the file tells how its frozen part was trained.
+            **{k: init_state.get(k) for k in ("train_config", "step", "items", "history")},
             "stage_two": {
                 "init": str(init),
                 "config": dataclasses.asdict(config),

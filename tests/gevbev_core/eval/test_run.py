@@ -144,3 +144,27 @@ def test_bev_variant_through_the_pipeline(split: Path):
     assert r["variant"] == "bev" and r["jiou"]["weight"] == "p_fg"
     assert sum(r["calibration"]["object"]["counts"]) > 10000
     json.dumps(r, allow_nan=False)
+
+
+def test_stage_two_is_evaluated_beside_its_stage_one_input(split: Path):
+    from gevbev_core.model.det_head import DetHeadConfig
+    from gevbev_core.model.roi_head import RoiHeadConfig
+
+    torch.manual_seed(2)
+    det = DetHeadConfig(score_threshold=0.0, pre_nms_max=40)  # untrained: boxes everywhere
+    two = GevBEV(ModelConfig(det_head=det, roi_head=RoiHeadConfig()))
+    one = GevBEV(ModelConfig(det_head=det))
+    one.load_state_dict({k: v for k, v in two.state_dict().items() if not k.startswith("roi_")})
+    sc = Opv2vScenario(scenario_folders(split)[0])
+    preds = predict_frame(two, sc.read_frame(sc.frame_indices[0]))
+    assert all(p.keypoints is not None and len(p.keypoints) > 0 for p in preds)
+    r2 = evaluate(split, two, max_frames=1, progress=False)
+    r1 = evaluate(split, one, max_frames=1, progress=False)
+    for part in ("detection", "ego_only"):
+        d2 = r2[part] if part == "detection" else r2[part]["detection"]
+        d1 = r1[part] if part == "detection" else r1[part]["detection"]
+        assert set(d2) == {"ap30", "ap50", "ap70", "stage_one", "stage_two"}
+        # Stage one of the two-stage model is exactly the stage-one-only model's output.
+        assert d2["stage_one"] == d1
+        assert d2["stage_two"] == {k: d2[k] for k in ("ap30", "ap50", "ap70")}
+    assert r2["road"] == r1["road"] and r2["object"] == r1["object"]
