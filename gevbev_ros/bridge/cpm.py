@@ -217,4 +217,6 @@ def keypoints_from_msg(msg: Any) -> tuple[np.ndarray, np.ndarray]:
             f"CpmResponse keypoints: {xyz.size} coordinates, {feats.size} feature values, "
             f"feature_dim {c}"
         )
+    if not (np.isfinite(xyz).all() and np.isfinite(feats).all()):
+        raise CpmDecodeError("CpmResponse keypoints: non-finite values")
     return xyz.reshape(q, 3).copy(), feats.reshape(q, c).copy()
