@@ -15,6 +15,23 @@ CPM_REQUEST = "gevbev_msgs/msg/CpmRequest"
 CPM_RESPONSE = "gevbev_msgs/msg/CpmResponse"
 FUSION_STATS = "gevbev_msgs/msg/FusionStats"
 LAYERS = ("road", "object")
+#: The response's stage-two part: proposals and keypoints (no paper count: the paper gives none).
+STAGE_TWO = "stage_two"
+_STAGE_TWO_ARRAYS = (
+    "proposal_centers",
+    "proposal_sizes",
+    "proposal_yaws",
+    "proposal_scores",
+    "keypoint_xyz",
+    "keypoint_features",
+)
+
+
+def stage_two_bytes(msg: Any) -> int:
+    """CDR bytes of a CpmResponse's proposal and keypoint fields: per float32 array a 4-byte
+    length and 4 bytes per value, plus the uint16 keypoint_feature_dim (alignment padding
+    between fields, at most 3 bytes each, is not counted)."""
+    return 2 + sum(4 + 4 * len(getattr(msg, name)) for name in _STAGE_TWO_ARRAYS)
 
 
 @dataclass
@@ -87,6 +104,7 @@ def measure(
             part = getattr(msg, layer)
             record.layer_bytes[layer] = len(serialize_message(part)) - 4
             record.layer_cells[layer] = int(part.num_cells)
+        record.layer_bytes[STAGE_TWO] = stage_two_bytes(msg)
     elif msgtype == CPM_REQUEST:
         record.sender = msg.ego_id
         record.mode = request_mode(int(msg.strategy), float(msg.u_threshold))
@@ -165,7 +183,8 @@ def format_table(summaries: list[TopicSummary]) -> str:
     lines = [head, "-" * len(head)]
     for s in summaries:
         layers = "  ".join(
-            f"{k} {v:,.0f} (paper {s.paper_bytes_per_frame[k]:,.0f})"
+            f"{k} {v:,.0f}"
+            + (f" (paper {s.paper_bytes_per_frame[k]:,.0f})" if k in LAYERS else "")
             for k, v in s.layer_bytes_per_frame.items()
         )
         lines.append(
@@ -181,6 +200,7 @@ def write_csv(records: list[MeterRecord], path: Path) -> None:
         writer.writerow(
             ["topic", "msgtype", "stamp_ns", "sender", "bytes"]
             + [f"{kind}_{layer}" for kind in ("bytes", "cells", "paper") for layer in LAYERS]
+            + [f"bytes_{STAGE_TWO}"]
         )
         for r in records:
             writer.writerow(
@@ -188,6 +208,7 @@ def write_csv(records: list[MeterRecord], path: Path) -> None:
                 + [r.layer_bytes.get(layer, "") for layer in LAYERS]
                 + [r.layer_cells.get(layer, "") for layer in LAYERS]
                 + [r.paper_bytes.get(layer, "") for layer in LAYERS]
+                + [r.layer_bytes.get(STAGE_TWO, "")]
             )
 
 
