@@ -174,7 +174,11 @@ def _quantise(evidence: F32, bits: int) -> tuple[NDArray[np.uint16], float]:
 
 
 def _dequantise(codes: NDArray[np.uint16], e_max: float, bits: int) -> F32:
-    out = e_max * np.exp((codes.astype(np.float64) - _LEVELS[bits]) * _step(bits))
+    levels = _LEVELS[bits]
+    if codes.size > levels + 1:
+        # More codes than code values: decode every value once, then look the codes up.
+        return _dequantise(np.arange(levels + 1, dtype=np.uint16), e_max, bits)[codes]
+    out = e_max * np.exp((codes.astype(np.float64) - levels) * _step(bits))
     return np.where(codes > 0, out, 0.0).astype(np.float32)
 
 

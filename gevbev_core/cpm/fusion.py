@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Collection, Sequence
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 from numpy.typing import NDArray
@@ -60,8 +61,16 @@ class GridEvidence:
 
     def uncertainty(self) -> F32:
         """u float32[H*W] = 2 / (2 + e_fg + e_bg), 1.0 where unobserved: make_request's input."""
-        u = _probs_uncertainty(self.evidence)[1]
-        return np.where(self.observed, u, np.float32(1.0)).astype(np.float32)
+        return np.where(self.observed, self.probs_uncertainty[1], np.float32(1.0))
+
+    @cached_property
+    def probs_uncertainty(self) -> tuple[F32, F32]:
+        """(p float32[H*W, 2], u float32[H*W]) of the evidence alone (observed or not), once:
+        fusion only recomputes the cells that responses touch. Read-only."""
+        p, u = _probs_uncertainty(self.evidence)
+        p.flags.writeable = False
+        u.flags.writeable = False
+        return p, u
 
     @staticmethod
     def from_source(source: EvidenceSource, grid: GridSpec) -> GridEvidence:
@@ -110,14 +119,22 @@ def fuse_layer(ego: GridEvidence, answers: Sequence[LayerEvidence]) -> FusedLaye
     """Evidence summation e = e_ego + sum of the answers' e at their cells (alpha = e + 1).
 
     The answers must already be valid for this grid (see fuse); the sum runs in float64.
+    Only the answered cells are recomputed; the others keep the ego's own values.
     """
-    acc = ego.evidence.astype(np.float64)
     observed = ego.observed.copy()
     for a in answers:
-        acc[a.cells] += a.evidence  # cells of one answer are unique: no lost updates
         observed[a.cells] = True
-    evidence = acc.astype(np.float32)
-    p, u = _probs_uncertainty(evidence)
+    p0, u0 = ego.probs_uncertainty
+    evidence, p, u = ego.evidence.copy(), p0.copy(), u0.copy()
+    if not any(len(a) for a in answers):
+        return FusedLayer(evidence, p, u, observed)
+    # touched: sorted union of the answered cells; each answer's cells are unique and sorted
+    touched = np.unique(np.concatenate([a.cells for a in answers]))
+    acc = ego.evidence[touched].astype(np.float64)
+    for a in answers:
+        acc[np.searchsorted(touched, a.cells)] += a.evidence
+    evidence[touched] = acc
+    p[touched], u[touched] = _probs_uncertainty(evidence[touched])
     return FusedLayer(evidence, p, u, observed)
 
 

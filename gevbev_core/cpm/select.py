@@ -84,6 +84,15 @@ def draw_observed(source: EvidenceSource, query_xy: F32) -> tuple[F32, BoolA]:
     return np.asarray(ev, np.float32).reshape(-1, 2), np.asarray(obs, bool)
 
 
+def _cell_centers(grid: GridSpec, cells: NDArray[np.intp]) -> F64:
+    """Float64[K, 2] centres of the row-major cells [K] of grid, as grid.cell_centers()[cells]
+    (the same arithmetic) without computing the whole grid."""
+    row, col = np.divmod(cells, grid.width)
+    xs = grid.origin_x + (col + 0.5) * grid.resolution
+    ys = grid.origin_y + (row + 0.5) * grid.resolution
+    return np.stack([xs, ys], axis=1)
+
+
 def make_request(u_ego: F32, cared: BoolA | None, u_threshold: float) -> BoolA:
     """Request mask bool[H*W] of one layer: u_ego >= u_threshold within the cared area.
 
@@ -223,7 +232,7 @@ def answer_layer(
     if req.size == 0:
         return LayerEvidence()
     rot, shift = planar(t_coop_from_ego)
-    q = (grid.cell_centers()[req] @ rot.T + shift).astype(np.float32)
+    q = (_cell_centers(grid, req) @ rot.T + shift).astype(np.float32)
     ev, obs = draw_observed(source, q)
     keep = obs & (ev.astype(np.float64).sum(axis=1) > 2.0 / u_coop - 2.0)
     return LayerEvidence(req[keep].astype(np.uint32), np.ascontiguousarray(ev[keep]))

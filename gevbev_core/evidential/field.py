@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 from numpy.typing import NDArray
 
 from gevbev_core.data.types import GridSpec
-from gevbev_core.evidential.neighbours import pair_blocks
+from gevbev_core.evidential.neighbours import CentreTable, QueryPairs, pair_blocks
 
 __all__ = ["EvidenceField", "draw_in_frame"]
 
@@ -86,6 +87,17 @@ class EvidenceField:
         sig = np.zeros((0, 4), np.float32) if gaussian else None
         return EvidenceField(z2, z2.copy(), sig, frame_id, nu)
 
+    def prepare(self) -> EvidenceField:
+        """Build the per-field search structures now (done lazily by the first query anyway):
+        a node calls this when its prediction is made so that answering a request later only
+        evaluates the field. Returns self."""
+        _ = self._fast
+        return self
+
+    @cached_property
+    def _fast(self) -> _FastField | None:
+        return _FastField.build(self)
+
     def draw(self, query_xy: NDArray[np.floating]) -> F32:
         """Float32[M, 2] evidence (e_fg, e_bg) at query points float[M, 2] of this frame."""
         return self._evaluate(query_xy, want_evidence=True)[0]
@@ -116,6 +128,18 @@ class EvidenceField:
         if m == 0 or len(self) == 0:
             return ev[:m], obs[:m]
         gauss = want_evidence and self.sigmas is not None
+        fast = self._fast
+        if fast is not None:
+            ev, obs = ev[:m], obs[:m]
+            for qp in fast.table.pairs(q):
+                obs[qp.query] = np.logical_or.reduceat(qp.hit, qp.start)
+                if gauss:
+                    dx2, dy2 = qp.dx * qp.dx, qp.dy * qp.dy
+                    for k in (0, 1):
+                        ev[qp.query, k] = fast.class_sums(k, qp, dx2, dy2)
+            if want_evidence and self.sigmas is None:
+                ev[:] = self._cell_evidence(q)
+            return ev, obs
         cols: list[F32] = []
         if gauss:
             assert self.sigmas is not None
@@ -127,7 +151,7 @@ class EvidenceField:
             o[:-1] = self.evidence
             cols = [np.ascontiguousarray(x) for x in (inv[:, 0], inv[:, 1], o[:, 0])]
             cols += [np.ascontiguousarray(x) for x in (inv[:, 2], inv[:, 3], o[:, 1])]
-        acc = (np.zeros(m + 1, np.float32), np.zeros(m + 1, np.float32))
+        acc = [np.zeros(m + 1, np.float32), np.zeros(m + 1, np.float32)]
         cached_ia: object = None
         per_c: list[F32] = []
         reach = self.nu * (1.0 - BOUNDARY_TOL)
@@ -177,6 +201,36 @@ class EvidenceField:
         found = sk[pos] == qk
         out = np.where(found[:, None], sums[pos], 0.0)
         return out.astype(np.float32)
+
+
+@dataclass(frozen=True)
+class _FastField:
+    """A field's centre table whose payload per centre is, per class k, the Gaussian terms
+    nhx_k, nhy_k = -0.5 / sigma^2 along x / y and the evidence o_k (columns 3k .. 3k + 2)."""
+
+    table: CentreTable
+
+    @staticmethod
+    def build(f: EvidenceField) -> _FastField | None:
+        sig = np.ones((len(f), 4)) if f.sigmas is None else f.sigmas.astype(np.float64)
+        # As the block path: 0.5 / sigma^2 in float64, stored float32, negated exactly.
+        nh = -(0.5 / sig**2).astype(np.float32)
+        payload = np.stack(
+            [nh[:, 0], nh[:, 1], f.evidence[:, 0], nh[:, 2], nh[:, 3], f.evidence[:, 1]], axis=1
+        )
+        table = CentreTable.build(f.centers, f.nu * (1.0 - BOUNDARY_TOL), payload)
+        return None if table is None else _FastField(table)
+
+    @staticmethod
+    def class_sums(k: int, qp: QueryPairs, dx2: F32, dy2: F32) -> F32:
+        """Float32[Q] evidence of class k at the chunk's queries: sum over hit pairs."""
+        p = qp.payload
+        w = p[:, 3 * k] * dx2
+        w += p[:, 3 * k + 1] * dy2
+        np.exp(w, out=w)
+        w *= p[:, 3 * k + 2]
+        w *= qp.hit
+        return np.add.reduceat(w, qp.start)
 
 
 def draw_in_frame(

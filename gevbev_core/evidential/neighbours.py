@@ -227,3 +227,166 @@ def neighbour_pairs(
         ias.append(blk.ia[sel])
         ibs.append(blk.ib[sel])
     return np.concatenate(ias), np.concatenate(ibs)
+
+
+@dataclass(frozen=True)
+class QueryPairs:
+    """Candidate pairs of a run of queries against a CentreTable, grouped by query.
+
+    query: intp[Q] query indices (increasing), each with at least one candidate; start:
+    intp[Q] index of each query's first candidate (start[0] == 0). Per candidate R: dx, dy:
+    float32[R] centre - query offset (m, differences taken in float64); hit: bool[R],
+    dx^2 + dy^2 < radius^2; payload: float32[R, P] the centre's row of the table's payload.
+    """
+
+    query: Ip
+    start: Ip
+    dx: F32
+    dy: F32
+    hit: NDArray[np.bool_]
+    payload: F32
+
+
+# Candidates per QueryPairs chunk: the chunk's arrays stay in the L2 cache.
+_CHUNK = 1 << 15
+
+
+class CentreTable:
+    """Fixed point set hashed once for many fixed-radius queries (build it once per field).
+
+    The centres are binned on cells of radius / 5 and sorted by cell; a dense prefix table
+    gives, for every cell, where its centres start, so the candidates of a query in one
+    stencil row of cells are one contiguous run of sorted centres. A candidate costs two
+    gathers: the centre's float64 position (one complex128) and its float32 payload row (e.g.
+    its Gaussian terms, one opaque item). `build` gives None when the dense table would be
+    too large (widely spread points): use pair_blocks then.
+    """
+
+    def __init__(
+        self,
+        *,
+        xy: NDArray[np.complex128],
+        payload: F32,
+        first: NDArray[np.int64],
+        near: NDArray[np.bool_],
+        origin: tuple[int, int],
+        shape: tuple[int, int],
+        radius: float,
+        cell: float,
+    ) -> None:
+        self.xy, self.first, self.near = xy, first, near
+        # Rows viewed as one opaque item each: gathering a row is one copy, not P.
+        self.payload = payload
+        self._rows = payload.view(np.dtype((np.void, payload.shape[1] * 4))).ravel()
+        self.origin, self.shape = origin, shape
+        self.radius, self.cell = radius, cell
+        offsets = stencil(radius, cell)
+        self.reach = int(np.ceil(radius / cell))
+        self.rows = np.arange(-self.reach, self.reach + 1)
+        #: Half width m_i of stencil row i (cells (i, -m_i .. m_i)); the stencil is a disc.
+        self.half = np.array([np.abs(offsets[offsets[:, 0] == i, 1]).max() for i in self.rows])
+
+    def __len__(self) -> int:
+        return int(self.xy.size)
+
+    @staticmethod
+    def build(
+        xy: NDArray[np.floating], radius: float, payload: NDArray[np.floating] | None = None
+    ) -> CentreTable | None:
+        """Table of points float[N, 2] (N may be 0) for queries within `radius` (m);
+        payload: float[N, P] carried along per point (None: P = 0)."""
+        p = np.asarray(xy, np.float64).reshape(-1, 2)
+        load = np.zeros((len(p), 0), np.float32) if payload is None else payload
+        load = np.asarray(load, np.float32)
+        if load.ndim != 2 or load.shape[0] != len(p):
+            raise ValueError(f"CentreTable.build: payload must be [{len(p)}, P], got {load.shape}")
+        cell = radius / 5.0
+        reach = int(np.ceil(radius / cell))
+        pad = 2 * reach
+        ki = np.floor(p / cell).astype(np.int64)
+        if len(p) == 0:
+            x0 = y0 = 0
+            w = h = 1
+        else:
+            x0, y0 = int(ki[:, 0].min()) - pad, int(ki[:, 1].min()) - pad
+            w = int(ki[:, 0].max()) + pad - x0 + 1
+            h = int(ki[:, 1].max()) + pad - y0 + 1
+        if w * h > _MAX_TABLE:
+            return None
+        lin = (ki[:, 0] - x0) * h + (ki[:, 1] - y0)
+        order = np.argsort(lin, kind="stable")
+        counts = np.bincount(lin, minlength=w * h)
+        first = np.zeros(w * h + 1, np.int64)
+        np.cumsum(counts, out=first[1:])
+        # near[cell]: some centre lies in the stencil around it (a query there may have pairs).
+        occ = (counts > 0).reshape(w, h)
+        near = np.zeros((w, h), np.bool_)
+        for i, j in stencil(radius, cell):
+            src = occ[max(i, 0) : w + min(i, 0), max(j, 0) : h + min(j, 0)]
+            near[max(-i, 0) : w + min(-i, 0), max(-j, 0) : h + min(-j, 0)] |= src
+        # Payload rows padded to a power-of-two size: numpy copies those items fastest.
+        width = 1 << int(np.ceil(np.log2(max(load.shape[1], 1))))
+        rows = np.zeros((len(p), width), np.float32)
+        rows[:, : load.shape[1]] = load[order]
+        xy_c = np.ascontiguousarray(p[order]).view(np.complex128).ravel()
+        return CentreTable(
+            xy=xy_c,
+            payload=rows,
+            first=first,
+            near=near.ravel(),
+            origin=(x0, y0),
+            shape=(w, h),
+            radius=radius,
+            cell=cell,
+        )
+
+    def pairs(self, query_xy: NDArray[np.floating]) -> Iterator[QueryPairs]:
+        """Chunks of candidate pairs covering every (centre, query) closer than radius once.
+
+        query_xy: float[M, 2] in the centres' frame. Queries without any candidate are left
+        out (they have no pair); the others appear in increasing order, each in one chunk.
+        """
+        q = np.asarray(query_xy, np.float64).reshape(-1, 2)
+        if len(q) == 0 or len(self) == 0:
+            return
+        (x0, y0), (w, h) = self.origin, self.shape
+        k = np.floor(q / self.cell).astype(np.int64)
+        kx, ky = k[:, 0] - x0, k[:, 1] - y0
+        # Only queries whose whole stencil lies inside the table can have pairs (pad = 2 reach).
+        r = self.reach
+        idx = np.flatnonzero((kx >= r) & (kx < w - r) & (ky >= r) & (ky < h - r))
+        lin = kx[idx] * h + ky[idx]
+        keep = self.near[lin]
+        idx, lin = idx[keep], lin[keep]
+        if idx.size == 0:
+            return
+        # Per query and stencil row: one contiguous run [s, s + c) of sorted centres.
+        lo = lin[:, None] + (self.rows * h - self.half)[None, :]
+        s = self.first[lo]
+        c = self.first[lo + (2 * self.half + 1)[None, :]] - s
+        per_q = c.sum(axis=1)
+        has = per_q > 0
+        idx, s, c, per_q = idx[has], s[has], c[has], per_q[has]
+        qxy = np.ascontiguousarray(q[idx]).view(np.complex128).ravel()
+        cum = np.cumsum(per_q)
+        r2 = self.radius**2
+        first_q = 0
+        while first_q < idx.size:
+            base = int(cum[first_q] - per_q[first_q])
+            last_q = int(np.searchsorted(cum, base + _CHUNK, side="right"))
+            last_q = min(max(last_q, first_q + 1), idx.size)
+            cc = c[first_q:last_q].ravel()
+            total = int(cum[last_q - 1]) - base
+            centre = np.arange(total, dtype=np.intp)
+            centre += np.repeat(s[first_q:last_q].ravel() - (np.cumsum(cc) - cc), cc)
+            per = per_q[first_q:last_q]
+            d = self.xy[centre]
+            d -= np.repeat(qxy[first_q:last_q], per)
+            d32 = d.view(np.float64).astype(np.float32)
+            dx, dy = d32[0::2], d32[1::2]
+            hit = dx * dx + dy * dy < r2
+            start = np.zeros(last_q - first_q, np.intp)
+            np.cumsum(per[:-1], out=start[1:])
+            load = np.take(self._rows, centre).view(np.float32).reshape(total, -1)
+            yield QueryPairs(idx[first_q:last_q], start, dx, dy, hit, load)
+            first_q = last_q

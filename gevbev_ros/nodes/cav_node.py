@@ -185,6 +185,7 @@ class CavNode:
         if stats.points_in == stats.non_finite:
             self.counters.add("empty_clouds")
         pose = self.pose_at(stamp_ns)
+        self.prepare_answers(prediction)
         with self.lock:
             self.results[stamp_ns] = FrameResult(stamp_ns, pose, prediction)
             while len(self.results) > self.params.keep_frames:
@@ -254,6 +255,14 @@ class CavNode:
         )
 
     # ------------------------------------------------------------------ CPM responses
+    def prepare_answers(self, pred: Any) -> None:
+        """Build the fields' search structures now, so a request only evaluates the fields."""
+        from gevbev_core.evidential.field import EvidenceField
+
+        for layer in (pred.road, pred.object):
+            if isinstance(layer, EvidenceField):
+                layer.prepare()
+
     def answer_ready(self) -> None:
         """Answer every queued request whose frame we have (or have passed)."""
         with self.lock:

@@ -54,6 +54,8 @@ class Pending:
     ego_object: Any
     stamp_ns: int
     responses: list[tuple[Any, int, int]] = field(default_factory=list)  # (msg, bytes, ns)
+    # response_from_msg of each response, decoded on arrival (a CpmDecodeError if it failed)
+    decoded: list[Any] = field(default_factory=list)
 
 
 class EgoNode:
@@ -81,6 +83,7 @@ class EgoNode:
         self.grid = GridSpec.centered(params.grid_extent, params.grid_resolution)
         self.cell_centers = self.grid.cell_centers()
         self.gt_cache: dict[int, dict[str, np.ndarray]] = {}  # stamp -> GT masks on the grid
+        self.road_cache: tuple[int, Any, np.ndarray] | None = None  # (stamp, map, road cells)
         self.expected = [c for c in params.cavs if c and c != params.ego_id]
         self.counters = Counters()
         self.lock = threading.Lock()
@@ -186,7 +189,6 @@ class EgoNode:
             CpmRequestData,
             Strategy,
             make_request,
-            road_cells_in_frame,
         )
         from gevbev_ros.bridge.cpm import request_to_msg
         from gevbev_ros.bridge.evidential import map_from_msg
@@ -198,6 +200,8 @@ class EgoNode:
         self.counters.add("maps")
         road = GridEvidence.from_source(data.road, self.grid)
         obj = GridEvidence.from_source(data.object, self.grid)
+        # the ego's uncertainty is the same for every mode: computed once per map
+        u_road, u_obj = road.uncertainty(), obj.uncertainty()
         for mode in self.params.modes:
             if mode == "share_all":
                 cared, u_thr, strategy = None, 0.0, Strategy.ALL
@@ -205,7 +209,7 @@ class EgoNode:
                 if self.hd_map is None:
                     self.counters.add("no_hd_map_for_cpm_road")
                     continue
-                cared = road_cells_in_frame(self.hd_map, self.grid, data.t_map_from_sensor)
+                cared = self.road_cells(stamp, data.t_map_from_sensor)
                 u_thr, strategy = self.params.u_ego, Strategy.ROAD
             else:
                 cared, u_thr, strategy = None, self.params.u_ego, Strategy.ALL
@@ -224,8 +228,8 @@ class EgoNode:
                 grid=self.grid,
                 u_threshold=u_thr,
                 strategy=strategy,
-                road_mask=make_request(road.uncertainty(), cared, u_thr),
-                object_mask=make_request(obj.uncertainty(), cared, u_thr),
+                road_mask=make_request(u_road, cared, u_thr),
+                object_mask=make_request(u_obj, cared, u_thr),
                 deadline_ns=deadline_ns,
             )
             pending = Pending(
@@ -237,9 +241,23 @@ class EgoNode:
             self.pub_request.publish(wire_bytes(request_to_msg(request, data.frame_id)))
             self.counters.add(f"requests_{mode}")
 
+    def road_cells(self, stamp_ns: int, t_map_from_ego: np.ndarray) -> np.ndarray:
+        """HD-map road cells of the grid at this frame: once per frame for cpm_road and GT."""
+        cached = self.road_cache
+        if cached is not None and cached[0] == stamp_ns and cached[1] is self.hd_map:
+            return cached[2]
+        from gevbev_core.cpm.select import road_cells_in_frame
+
+        road = road_cells_in_frame(self.hd_map, self.grid, t_map_from_ego)
+        self.road_cache = (stamp_ns, self.hd_map, road)
+        return road
+
     # ------------------------------------------------------------------ responses
     def on_response(self, raw: bytes) -> None:
         from rclpy.serialization import deserialize_message
+
+        from gevbev_core.errors import CpmDecodeError
+        from gevbev_ros.bridge.cpm import response_from_msg
 
         now = time.monotonic()
         try:
@@ -261,8 +279,29 @@ class EgoNode:
                     "after the request was closed"
                 )
                 return
-            # arrival on the node clock, the clock of the request's deadline_ns (fuse checks it)
-            pending.responses.append((msg, len(raw), self.node.get_clock().now().nanoseconds))
+            request = pending.request
+        # arrival on the node clock, the clock of the request's deadline_ns (fuse checks it)
+        arrival = self.node.get_clock().now().nanoseconds
+        # decoded now, while the other responses are still on their way
+        try:
+            decoded: Any = response_from_msg(msg, request)
+        except CpmDecodeError as exc:
+            decoded = exc
+        with self.lock:
+            if self.pending.get(int(msg.request_seq)) is not pending:
+                self.counters.add("responses_unmatched")  # closed by its deadline meanwhile
+                return
+            pending.responses.append((msg, len(raw), arrival))
+            pending.decoded.append(decoded)
+            done = self._complete(pending)
+            if done:
+                del self.pending[int(msg.request_seq)]
+        if done:  # every expected CAV answered: fuse now, not at the next timer tick
+            try:
+                self.finish(pending, time.monotonic())
+            except Exception as exc:
+                self.counters.add("failed_fusions")
+                self.log.error(f"fusion of request {pending.request.seq}: {exc}")
 
     def check_deadlines(self) -> None:
         now = time.monotonic()
@@ -287,20 +326,18 @@ class EgoNode:
         from gevbev_core.cpm.fusion import fuse
         from gevbev_core.errors import CpmDecodeError
         from gevbev_ros.bridge.arrays import to_seq
-        from gevbev_ros.bridge.cpm import response_from_msg
         from gevbev_ros.bridge.geometry import header
         from gevbev_ros.bridge.wire import wire_bytes
 
-        decoded, arrivals, sizes, invalid = [], [], [], 0
-        for msg, nbytes, arrival_ns in job.responses:
-            try:
-                decoded.append(response_from_msg(msg, job.request))
-            except CpmDecodeError as exc:
-                invalid += 1
-                self.log.warning(f"response from {msg.sender_id!r}: {exc}")
+        decoded, arrivals, sizes, bad = [], [], [], []
+        for (msg, nbytes, arrival_ns), response in zip(job.responses, job.decoded, strict=True):
+            if isinstance(response, CpmDecodeError):
+                bad.append(f"response from {msg.sender_id!r}: {response}")
                 continue
+            decoded.append(response)
             arrivals.append(arrival_ns)
             sizes.append((msg, nbytes))
+        invalid = len(bad)
         result = fuse(
             job.request,
             job.ego_road,
@@ -309,15 +346,20 @@ class EgoNode:
             arrival_ns=arrivals,
             expected_senders=self.expected,
         )
+        primary = job.mode == self.params.modes[0]
+        if primary:
+            self.publish_fused(job, result)
+        latency_ms = 1000 * (time.monotonic() - job.published)
+        # the fused map is out: boxes, logs, IoU and stats do not delay it
+        if primary:
+            self.publish_fused_boxes(job)
+        for line in bad:
+            self.log.warning(line)
         self.counters.add("responses_late", result.stats.late)
         self.counters.add("responses_invalid", invalid + result.stats.invalid)
         self.counters.add("responses_fused", result.stats.used)
         used = {s for s in result.stats.cells_by_sender}
         rows = [(m, b) for m, b in sizes if m.sender_id in used]
-        primary = job.mode == self.params.modes[0]
-        if primary:
-            self.publish_fused(job, result)
-        latency_ms = 1000 * (time.monotonic() - job.published)
         self.latencies.append(latency_ms)
         iou = self.ious(job, result)
         stats = FusionStats(
@@ -350,10 +392,7 @@ class EgoNode:
     def publish_fused(self, job: Pending, result: Any) -> None:
         from gevbev_msgs.msg import EvidentialMap
 
-        from gevbev_core.data.types import Boxes3D
-        from gevbev_core.model.det_head import late_fusion
         from gevbev_ros.bridge.arrays import to_seq
-        from gevbev_ros.bridge.boxes import to_box_array
         from gevbev_ros.bridge.evidential import grid_to_msg
         from gevbev_ros.bridge.geometry import header, pose_from_matrix
         from gevbev_ros.bridge.wire import wire_bytes
@@ -373,7 +412,15 @@ class EgoNode:
             part.cell_index = to_seq(cells, np.uint32)
             part.cell_evidence = to_seq(layer.evidence[cells].ravel(), np.float32)
         self.pub_fused.publish(wire_bytes(msg))
-        # late fusion of every CAV's newest stage-one boxes at this frame
+
+    def publish_fused_boxes(self, job: Pending) -> None:
+        """Late fusion of every CAV's newest stage-one boxes at this frame."""
+        from gevbev_core.data.types import Boxes3D
+        from gevbev_core.model.det_head import late_fusion
+        from gevbev_ros.bridge.boxes import to_box_array
+        from gevbev_ros.bridge.wire import wire_bytes
+
+        frame = f"cav_{self.params.ego_id}/lidar"
         boxes, scores, transforms = [], [], []
         t_ego_inv = np.linalg.inv(job.request.t_map_from_ego)
         for cav, (stamp, b, s) in list(self.proposals.items()):
@@ -423,14 +470,13 @@ class EgoNode:
     def ground_truth(self, job: Pending) -> dict[str, np.ndarray]:
         """GT masks on the grid for the job's frame, computed once for all request modes."""
         from gevbev_core.boxes.ops import points_in_any_box
-        from gevbev_core.cpm.select import road_cells_in_frame
 
         cached = self.gt_cache.get(job.stamp_ns)
         if cached is not None:
             return cached
         gts: dict[str, np.ndarray] = {}
         if self.hd_map is not None:
-            gts["road"] = road_cells_in_frame(self.hd_map, self.grid, job.request.t_map_from_ego)
+            gts["road"] = self.road_cells(job.stamp_ns, job.request.t_map_from_ego)
         with self.lock:
             boxes = self.gt_boxes.get(job.stamp_ns)
         if boxes is not None:

@@ -341,3 +341,19 @@ def test_validate_float32_arrays() -> None:
     for c_in, e_in, n, message in cases:
         with pytest.raises(CpmDecodeError, match=message):
             validate_float32(c_in, e_in, num_grid_cells=n)
+
+
+@pytest.mark.parametrize("bits", [8, 16])
+def test_dequantise_by_table_equals_the_formula_bit_for_bit(bits: int) -> None:
+    """Large frames decode through a table of every code value: same float32 values."""
+    from gevbev_core.cpm.encoding import _LEVELS, _dequantise, _step
+
+    levels = _LEVELS[bits]
+    rng = np.random.default_rng(bits)
+    codes = rng.integers(0, levels + 1, (levels + 7, 2)).astype(np.uint16)
+    codes[:3] = [[0, levels], [1, 0], [levels, levels]]
+    e_max = 37.25
+    direct = e_max * np.exp((codes.astype(np.float64) - levels) * _step(bits))
+    ref = np.where(codes > 0, direct, 0.0).astype(np.float32)
+    np.testing.assert_array_equal(_dequantise(codes, e_max, bits), ref)
+    np.testing.assert_array_equal(_dequantise(codes[:5], e_max, bits), ref[:5])  # small: direct

@@ -9,7 +9,7 @@ import pytest
 
 from gevbev_core.cpm.accounting import request_bytes, response_bytes
 from gevbev_core.cpm.encoding import decode_compact, encode_compact
-from gevbev_core.cpm.fusion import GridEvidence, fuse, share_all_request
+from gevbev_core.cpm.fusion import GridEvidence, fuse, fuse_layer, share_all_request
 from gevbev_core.cpm.select import (
     CpmRequestData,
     CpmResponseData,
@@ -222,3 +222,29 @@ def test_missing_expected_senders() -> None:
     late = response(rng, req, "b", stamp_ns=300)
     out = fuse(req, road, obj, [a, late], expected_senders=["a", "b", "c"])
     assert out.stats.missing == ("b", "c") and out.stats.late == 1
+
+
+def test_fusion_of_touched_cells_is_bit_identical_to_whole_grid_float64() -> None:
+    """Only answered cells are recomputed: the result equals summing the whole grid in
+    float64 and taking the Dirichlet of every cell, bit for bit; the ego is not modified."""
+    rng = np.random.default_rng(7)
+    req = make_req(rng)
+    road = ego_layer(rng)
+    before = road.evidence.copy()
+    layers = [response(rng, req, f"cav_{i}").road for i in range(3)] + [LayerEvidence()]
+    fused = fuse_layer(road, layers)
+    acc = road.evidence.astype(np.float64)
+    for a in layers:
+        acc[a.cells] += a.evidence
+    ev = acc.astype(np.float32)
+    alpha = ev.astype(np.float64) + 1.0
+    s = alpha.sum(axis=1)
+    np.testing.assert_array_equal(fused.evidence, ev)
+    np.testing.assert_array_equal(fused.p, (alpha / s[:, None]).astype(np.float32))
+    np.testing.assert_array_equal(fused.u, (2.0 / s).astype(np.float32))
+    fused.p[:] = 0  # the fused arrays are the caller's, not views of the ego's cache
+    np.testing.assert_array_equal(road.evidence, before)
+    s_ego = (road.evidence.astype(np.float64) + 1.0).sum(axis=1)
+    u_ego = np.where(road.observed, (2.0 / s_ego).astype(np.float32), np.float32(1))
+    np.testing.assert_array_equal(road.uncertainty(), u_ego)
+    assert road.uncertainty().dtype == np.float32

@@ -263,3 +263,12 @@ def test_disjoint_views_request_response_fusion() -> None:
     assert out.road.observed.all() and out.object.observed.tolist() == left.tolist()
     np.testing.assert_allclose(out.road.evidence[~left], [[0.0, 3.0]] * 8)
     assert out.stats.cells_by_sender == {"a": (8, 0), "b": (0, 0)}
+
+
+def test_cell_centres_of_some_cells_equal_the_whole_grid_rows() -> None:
+    from gevbev_core.cpm.select import _cell_centers
+
+    for grid in (GridSpec.centered(50.0, 0.4), GridSpec(0.3, 17, 9, -2.35, 1.1)):
+        cells = np.flatnonzero(np.random.default_rng(0).random(grid.num_cells) < 0.4)
+        np.testing.assert_array_equal(_cell_centers(grid, cells), grid.cell_centers()[cells])
+        assert _cell_centers(grid, cells[:0]).shape == (0, 2)

@@ -10,7 +10,13 @@ import pytest
 from gevbev_core.data.types import GridSpec
 from gevbev_core.evidential import EvidenceField, draw_in_frame
 from gevbev_core.evidential.field import BOUNDARY_TOL
-from gevbev_core.evidential.neighbours import _flat_blocks, _sweep, neighbour_pairs, pair_blocks
+from gevbev_core.evidential.neighbours import (
+    CentreTable,
+    _flat_blocks,
+    _sweep,
+    neighbour_pairs,
+    pair_blocks,
+)
 
 
 def slow_draw(centers, evidence, sigmas, queries, nu):
@@ -217,3 +223,75 @@ def test_validation_names_the_field():
         EvidenceField(np.zeros((2, 2)), np.ones((2, 2)), np.zeros((2, 4)), "ego")
     with pytest.raises(ValueError, match="centers"):
         EvidenceField(np.zeros((2, 3)), np.ones((2, 2)), None, "ego")
+
+
+def test_centre_table_finds_exactly_the_pairs_with_their_offsets_and_payload():
+    rng = np.random.default_rng(8)
+    a = np.concatenate(
+        [rng.normal(0, 1.5, (300, 2)), np.full((5, 2), 0.33), rng.uniform(-9, 9, (50, 2))]
+    )
+    b = np.concatenate([rng.normal(0.5, 2.0, (250, 2)), np.full((4, 2), 0.33), [[50.0, 50.0]]])
+    ids = np.arange(len(a), dtype=np.float32)[:, None]  # payload: the centre's own index
+    table = CentreTable.build(a + 40.0, 2.0, np.concatenate([ids, -ids], axis=1))
+    assert table is not None and len(table) == len(a)
+    got = set()
+    seen_queries: list[int] = []
+    for qp in table.pairs(b + 40.0):
+        seen_queries += qp.query.tolist()
+        owner = np.repeat(qp.query, np.diff(np.append(qp.start, len(qp.dx))))
+        centre = qp.payload[:, 0].astype(int)
+        np.testing.assert_array_equal(qp.payload[:, 1], -qp.payload[:, 0])
+        d = a[centre] - b[owner]  # offsets centre - query, far from the origin (+40 m)
+        np.testing.assert_allclose(qp.dx, d[:, 0], atol=1e-6)
+        np.testing.assert_allclose(qp.dy, d[:, 1], atol=1e-6)
+        sel = np.flatnonzero(qp.hit)
+        got |= set(zip(centre[sel].tolist(), owner[sel].tolist(), strict=True))
+    assert seen_queries == sorted(set(seen_queries))  # increasing, each query in one chunk
+    assert len(b) - 1 not in seen_queries  # the far query has no candidate at all
+    assert got == brute_pairs(a, b, 2.0)
+
+
+def test_centre_table_empty_and_too_spread():
+    empty = CentreTable.build(np.zeros((0, 2)), 2.0)
+    assert empty is not None and list(empty.pairs(np.ones((3, 2)))) == []
+    assert CentreTable.build(np.array([[0.0, 0.0], [1e4, 1e4]]), 2.0) is None
+
+
+def test_spread_field_falls_back_to_blocks_and_matches_the_double_loop():
+    """Centres kilometres apart: no dense table, the block sweep answers the same way."""
+    rng = np.random.default_rng(9)
+    f0 = random_field(rng, 40)
+    far = np.concatenate([f0.centers, f0.centers + 5000.0])
+    f = EvidenceField(far, np.tile(f0.evidence, (2, 1)), np.tile(f0.sigmas, (2, 1)), "ego")
+    q = np.concatenate([rng.uniform(-10, 10, (40, 2)), rng.uniform(4990, 5010, (40, 2))])
+    ref, ref_obs = slow_draw(f.centers, f.evidence, f.sigmas, q, f.nu)
+    ev, obs = f.prepare().draw_observed(q)
+    np.testing.assert_allclose(ev, ref, rtol=1e-5, atol=1e-6)
+    np.testing.assert_array_equal(obs, ref_obs)
+
+
+def test_prepare_is_idempotent_and_handles_empty_fields():
+    rng = np.random.default_rng(10)
+    f = random_field(rng, 60)
+    q = rng.uniform(-10, 10, (50, 2))
+    before = f.draw_observed(q)
+    assert f.prepare() is f and f.prepare() is f
+    after = f.draw_observed(q)
+    np.testing.assert_array_equal(before[0], after[0])
+    np.testing.assert_array_equal(before[1], after[1])
+    for empty in (EvidenceField.empty("ego"), EvidenceField.empty("ego", gaussian=False)):
+        ev, obs = empty.prepare().draw_observed(q)
+        assert (ev == 0).all() and not obs.any()
+
+
+def test_far_from_origin_field_keeps_float32_precision():
+    """A field 40 m from its frame's origin (coop fields at the edge of the request grid)."""
+    rng = np.random.default_rng(11)
+    f0 = random_field(rng, 80, on_grid=True)
+    shift = np.array([40.0, -36.0])
+    f = EvidenceField(f0.centers + shift, f0.evidence, f0.sigmas, "ego")
+    q = GridSpec.centered(8.0, 0.4).cell_centers()[::3] + shift
+    ref, ref_obs = slow_draw(f.centers, f.evidence, f.sigmas, q, f.nu)
+    ev, obs = f.draw_observed(q)
+    np.testing.assert_allclose(ev, ref, rtol=1e-5, atol=1e-6)
+    np.testing.assert_array_equal(obs, ref_obs)
