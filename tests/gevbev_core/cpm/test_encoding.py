@@ -245,7 +245,7 @@ def test_decode_compact_every_truncation() -> None:
     rng = np.random.default_rng(3)
     req, cells, ev = plausible_layer(rng, 60, 60)
     for compressor in ("zlib", "lzma", "none"):
-        data = encode_compact(req, cells, ev, compressor=compressor)  # type: ignore[arg-type]
+        data = encode_compact(req, cells, ev, compressor=compressor)
         for cut in range(len(data)):
             with pytest.raises(CpmDecodeError):
                 decode_compact(data[:cut], req)

@@ -192,7 +192,7 @@ def test_end_to_end_through_compact_bytes() -> None:
         data = encode_compact(req.mask(name), layer.cells, layer.evidence)
         assert len(data) == sizes[name].compact
         layers[name] = LayerEvidence(*decode_compact(data, req.mask(name)))
-    decoded = dataclasses.replace(resp, **layers)
+    decoded = dataclasses.replace(resp, road=layers["road"], object=layers["object"])
     exact = fuse(req, road, obj, [resp])
     approx = fuse(req, road, obj, [decoded])
     np.testing.assert_array_equal(approx.road.observed, exact.road.observed)
