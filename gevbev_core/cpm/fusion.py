@@ -38,7 +38,7 @@ def _probs_uncertainty(evidence: F32) -> tuple[F32, F32]:
     = 2 / S, with alpha = evidence + 1 and S = sum alpha; as evidential.probs_uncertainty,
     computed in float64 and without importing torch (the ROS nodes use this module)."""
     alpha = np.asarray(evidence, np.float64) + 1.0
-    s = alpha.sum(axis=1)
+    s = alpha[:, 0] + alpha[:, 1]  # as alpha.sum(axis=1), without the row-wise reduction
     return (alpha / s[:, None]).astype(np.float32), (2.0 / s).astype(np.float32)
 
 
@@ -115,26 +115,37 @@ class FusionResult:
     stats: FusionStats
 
 
+def _rows(x: F32) -> NDArray[np.complex64]:
+    """complex64[N] view of a C-contiguous float32[N, 2]: (x[:, 0], x[:, 1]) as one item."""
+    return np.ascontiguousarray(x).view(np.complex64).reshape(-1)
+
+
 def fuse_layer(ego: GridEvidence, answers: Sequence[LayerEvidence]) -> FusedLayer:
     """Evidence summation e = e_ego + sum of the answers' e at their cells (alpha = e + 1).
 
     The answers must already be valid for this grid (see fuse); the sum runs in float64.
     Only the answered cells are recomputed; the others keep the ego's own values.
     """
-    observed = ego.observed.copy()
+    touched_mask = np.zeros(ego.observed.shape, np.bool_)
     for a in answers:
-        observed[a.cells] = True
+        touched_mask[a.cells] = True
+    observed = ego.observed | touched_mask
     p0, u0 = ego.probs_uncertainty
     evidence, p, u = ego.evidence.copy(), p0.copy(), u0.copy()
-    if not any(len(a) for a in answers):
+    touched = np.flatnonzero(touched_mask)  # sorted union of the answered cells
+    if touched.size == 0:
         return FusedLayer(evidence, p, u, observed)
-    # touched: sorted union of the answered cells; each answer's cells are unique and sorted
-    touched = np.unique(np.concatenate([a.cells for a in answers]))
-    acc = ego.evidence[touched].astype(np.float64)
+    slot = np.cumsum(touched_mask, dtype=np.intp)
+    slot -= 1  # slot[cell]: the cell's row in `touched`
+    # (e_fg, e_bg) rows viewed as one complex item each: a row gathers / scatters as one item,
+    # and complex additions are the float64 additions of both components.
+    acc = _rows(ego.evidence)[touched].astype(np.complex128)
     for a in answers:
-        acc[np.searchsorted(touched, a.cells)] += a.evidence
-    evidence[touched] = acc
-    p[touched], u[touched] = _probs_uncertainty(evidence[touched])
+        acc[slot[a.cells]] += _rows(a.evidence)  # cells of one answer are unique
+    fused = np.ascontiguousarray(acc.astype(np.complex64)).view(np.float32).reshape(-1, 2)
+    _rows(evidence)[touched] = _rows(fused)
+    p_t, u[touched] = _probs_uncertainty(fused)
+    _rows(p)[touched] = _rows(p_t)
     return FusedLayer(evidence, p, u, observed)
 
 

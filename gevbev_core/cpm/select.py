@@ -11,6 +11,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from gevbev_core.data.types import F32, F64, BevRaster, GridSpec
+from gevbev_core.evidential.field import EvidenceField, draw_observed_shared
 
 __all__ = [
     "CpmRequestData",
@@ -238,6 +239,30 @@ def answer_layer(
     return LayerEvidence(req[keep].astype(np.uint32), np.ascontiguousarray(ev[keep]))
 
 
+def _answer_fields(
+    request: CpmRequestData,
+    t_coop_from_ego: F64,
+    field_road: EvidenceField,
+    field_object: EvidenceField,
+    u_coop: float,
+) -> tuple[LayerEvidence, LayerEvidence]:
+    """answer_layer for both layers, the same values, the fields drawn once at the union of
+    the requested cells (one neighbour search when the layers share their centres)."""
+    _check(0.0 < u_coop <= 1.0, f"answer_layer: u_coop {u_coop} not in (0, 1]")
+    union = np.flatnonzero(request.road_mask | request.object_mask)
+    rot, shift = planar(t_coop_from_ego)
+    q = (_cell_centers(request.grid, union) @ rot.T + shift).astype(np.float32)
+    drawn = draw_observed_shared([field_road, field_object], q)
+    out = []
+    masks = (request.road_mask, request.object_mask)
+    for mask, (ev_all, obs_all) in zip(masks, drawn, strict=True):
+        mine = mask[union]
+        ev, cells = ev_all[mine], union[mine]
+        keep = obs_all[mine] & (ev.astype(np.float64).sum(axis=1) > 2.0 / u_coop - 2.0)
+        out.append(LayerEvidence(cells[keep].astype(np.uint32), np.ascontiguousarray(ev[keep])))
+    return out[0], out[1]
+
+
 def make_response(
     request: CpmRequestData,
     field_road: EvidenceSource,
@@ -255,8 +280,13 @@ def make_response(
     """
     _check(_is_rigid(t_map_from_coop), "make_response: t_map_from_coop must be rigid 4x4")
     t_coop_from_ego = np.linalg.inv(t_map_from_coop) @ request.t_map_from_ego
-    road = answer_layer(request.road_mask, request.grid, t_coop_from_ego, field_road, u_coop)
-    obj = answer_layer(request.object_mask, request.grid, t_coop_from_ego, field_object, u_coop)
+    if isinstance(field_road, EvidenceField) and isinstance(field_object, EvidenceField):
+        road, obj = _answer_fields(request, t_coop_from_ego, field_road, field_object, u_coop)
+    else:
+        road = answer_layer(request.road_mask, request.grid, t_coop_from_ego, field_road, u_coop)
+        obj = answer_layer(
+            request.object_mask, request.grid, t_coop_from_ego, field_object, u_coop
+        )
     return CpmResponseData(
         sender_id=sender_id,
         ego_id=request.ego_id,

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -9,9 +10,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from gevbev_core.data.types import GridSpec
-from gevbev_core.evidential.neighbours import CentreTable, QueryPairs, pair_blocks
+from gevbev_core.evidential.neighbours import CentreTable, PackedRows, QueryPairs, pair_blocks
 
-__all__ = ["EvidenceField", "draw_in_frame"]
+__all__ = ["EvidenceField", "draw_in_frame", "draw_observed_shared"]
 
 F32 = NDArray[np.float32]
 F64 = NDArray[np.float64]
@@ -131,12 +132,7 @@ class EvidenceField:
         fast = self._fast
         if fast is not None:
             ev, obs = ev[:m], obs[:m]
-            for qp in fast.table.pairs(q):
-                obs[qp.query] = np.logical_or.reduceat(qp.hit, qp.start)
-                if gauss:
-                    dx2, dy2 = qp.dx * qp.dx, qp.dy * qp.dy
-                    for k in (0, 1):
-                        ev[qp.query, k] = fast.class_sums(k, qp, dx2, dy2)
+            _fast_sweep(fast.table, [(fast, ev)] if gauss else [], q, obs)
             if want_evidence and self.sigmas is None:
                 ev[:] = self._cell_evidence(q)
             return ev, obs
@@ -205,32 +201,84 @@ class EvidenceField:
 
 @dataclass(frozen=True)
 class _FastField:
-    """A field's centre table whose payload per centre is, per class k, the Gaussian terms
-    nhx_k, nhy_k = -0.5 / sigma^2 along x / y and the evidence o_k (columns 3k .. 3k + 2)."""
+    """A field's centre table and, per sorted centre, its Gaussian terms packed in one row:
+    per class k, columns 3k .. 3k + 2 = nhx_k, nhy_k = -0.5 / sigma^2 along x / y and the
+    evidence o_k."""
 
     table: CentreTable
+    terms: PackedRows
 
     @staticmethod
     def build(f: EvidenceField) -> _FastField | None:
+        table = CentreTable.build(f.centers, f.nu * (1.0 - BOUNDARY_TOL))
+        if table is None:
+            return None
         sig = np.ones((len(f), 4)) if f.sigmas is None else f.sigmas.astype(np.float64)
         # As the block path: 0.5 / sigma^2 in float64, stored float32, negated exactly.
         nh = -(0.5 / sig**2).astype(np.float32)
-        payload = np.stack(
-            [nh[:, 0], nh[:, 1], f.evidence[:, 0], nh[:, 2], nh[:, 3], f.evidence[:, 1]], axis=1
-        )
-        table = CentreTable.build(f.centers, f.nu * (1.0 - BOUNDARY_TOL), payload)
-        return None if table is None else _FastField(table)
+        e = f.evidence
+        terms = np.stack([nh[:, 0], nh[:, 1], e[:, 0], nh[:, 2], nh[:, 3], e[:, 1]], axis=1)
+        return _FastField(table, PackedRows(terms[table.order]))
 
-    @staticmethod
-    def class_sums(k: int, qp: QueryPairs, dx2: F32, dy2: F32) -> F32:
-        """Float32[Q] evidence of class k at the chunk's queries: sum over hit pairs."""
-        p = qp.payload
-        w = p[:, 3 * k] * dx2
-        w += p[:, 3 * k + 1] * dy2
-        np.exp(w, out=w)
-        w *= p[:, 3 * k + 2]
-        w *= qp.hit
-        return np.add.reduceat(w, qp.start)
+    def sums(self, qp: QueryPairs, dx2: F32, dy2: F32) -> tuple[F32, F32]:
+        """Float32[Q] evidence of both classes at the chunk's queries: sums over hit pairs."""
+        t = self.terms.take(qp.centre).T  # [W, R]: one strided pass, then contiguous rows
+        t = np.ascontiguousarray(t[:6])
+        out = []
+        for k in (0, 1):
+            w = t[3 * k] * dx2
+            w += t[3 * k + 1] * dy2
+            np.exp(w, out=w)
+            w *= t[3 * k + 2]
+            w *= qp.hit
+            out.append(np.add.reduceat(w, qp.start))
+        return out[0], out[1]
+
+
+def _fast_sweep(
+    table: CentreTable, fields: list[tuple[_FastField, F32]], q: F64, obs: NDArray[np.bool_]
+) -> None:
+    """One pass over the pairs of queries q float64[M, 2] with `table`: obs bool[M] and, for
+    every (field, out float32[M, 2]) whose centres are the table's, its evidence into out."""
+    for qp in table.pairs(q):
+        obs[qp.query] = np.logical_or.reduceat(qp.hit, qp.start)
+        if fields:
+            dx2, dy2 = qp.dx * qp.dx, qp.dy * qp.dy
+            for fast, out in fields:
+                out[qp.query, 0], out[qp.query, 1] = fast.sums(qp, dx2, dy2)
+
+
+def draw_observed_shared(
+    fields: Sequence[EvidenceField], query_xy: NDArray[np.floating]
+) -> list[tuple[F32, NDArray[np.bool_]]]:
+    """draw_observed of every field at the same queries float[M, 2], each (evidence
+    float32[M, 2], observed bool[M]) exactly as field.draw_observed gives it.
+
+    Gaussian fields with equal centres and nu (the road and object layers of one prediction)
+    share one neighbour search; any other mix is drawn field by field.
+    """
+    q = np.asarray(query_xy, np.float64).reshape(-1, 2)
+    if not fields:
+        return []
+    f0 = fields[0]
+    fasts = [f._fast if f.sigmas is not None else None for f in fields]
+    shared = (
+        len(q) > 0
+        and len(f0) > 0
+        and all(
+            fast is not None and f.nu == f0.nu and np.array_equal(f.centers, f0.centers)
+            for f, fast in zip(fields, fasts, strict=True)
+        )
+    )
+    if not shared or len(fields) == 1:
+        return [f.draw_observed(q) for f in fields]
+    outs = [np.zeros((len(q), 2), np.float32) for _ in fields]
+    obs = np.zeros(len(q), np.bool_)
+    fast0 = fasts[0]
+    assert fast0 is not None
+    pairs = [(fast, out) for fast, out in zip(fasts, outs, strict=True) if fast is not None]
+    _fast_sweep(fast0.table, pairs, q, obs)
+    return [(out, obs.copy()) for out in outs]
 
 
 def draw_in_frame(

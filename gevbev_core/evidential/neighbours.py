@@ -234,39 +234,63 @@ class QueryPairs:
     """Candidate pairs of a run of queries against a CentreTable, grouped by query.
 
     query: intp[Q] query indices (increasing), each with at least one candidate; start:
-    intp[Q] index of each query's first candidate (start[0] == 0). Per candidate R: dx, dy:
+    intp[Q] index of each query's first candidate (start[0] == 0). Per candidate R: centre:
+    intp[R] index into the table's sorted centres (CentreTable.order maps it back); dx, dy:
     float32[R] centre - query offset (m, differences taken in float64); hit: bool[R],
-    dx^2 + dy^2 < radius^2; payload: float32[R, P] the centre's row of the table's payload.
+    dx^2 + dy^2 < radius^2.
     """
 
     query: Ip
     start: Ip
+    centre: Ip
     dx: F32
     dy: F32
     hit: NDArray[np.bool_]
-    payload: F32
 
 
 # Candidates per QueryPairs chunk: the chunk's arrays stay in the L2 cache.
 _CHUNK = 1 << 15
 
 
+class PackedRows:
+    """Rows float32[N, P] gathered as one opaque item each (one copy per row, not P)."""
+
+    def __init__(self, rows: NDArray[np.floating]) -> None:
+        r = np.asarray(rows, np.float32)
+        if r.ndim != 2:
+            raise ValueError(f"PackedRows: rows must be [N, P], got {r.shape}")
+        # Padded to a power-of-two row size: numpy copies those items fastest.
+        width = 1 << int(np.ceil(np.log2(max(r.shape[1], 1))))
+        padded = np.zeros((r.shape[0], width), np.float32)
+        padded[:, : r.shape[1]] = r
+        self.width = width
+        self._items = padded.view(np.dtype((np.void, 4 * width))).reshape(-1)
+
+    def __len__(self) -> int:
+        return int(self._items.size)
+
+    def take(self, index: Ip) -> F32:
+        """Float32[R, W] rows at index intp[R]; W = self.width >= P, padding columns 0."""
+        return np.take(self._items, index).view(np.float32).reshape(len(index), self.width)
+
+
 class CentreTable:
     """Fixed point set hashed once for many fixed-radius queries (build it once per field).
 
-    The centres are binned on cells of radius / 5 and sorted by cell; a dense prefix table
-    gives, for every cell, where its centres start, so the candidates of a query in one
-    stencil row of cells are one contiguous run of sorted centres. A candidate costs two
-    gathers: the centre's float64 position (one complex128) and its float32 payload row (e.g.
-    its Gaussian terms, one opaque item). `build` gives None when the dense table would be
-    too large (widely spread points): use pair_blocks then.
+    The centres are binned on cells of radius / 5 and sorted by cell (`order` maps sorted
+    index -> input index); a dense prefix table gives, for every cell, where its centres
+    start, so a query's candidates in one stencil row of cells are one contiguous run of
+    sorted centres. Two tables of the same points are identical, so one table's pairs serve
+    every point set with those positions (per-point data indexed by `QueryPairs.centre`).
+    `build` gives None when the dense table would be too large (widely spread points): use
+    pair_blocks then.
     """
 
     def __init__(
         self,
         *,
+        order: Ip,
         xy: NDArray[np.complex128],
-        payload: F32,
         first: NDArray[np.int64],
         near: NDArray[np.bool_],
         origin: tuple[int, int],
@@ -274,10 +298,7 @@ class CentreTable:
         radius: float,
         cell: float,
     ) -> None:
-        self.xy, self.first, self.near = xy, first, near
-        # Rows viewed as one opaque item each: gathering a row is one copy, not P.
-        self.payload = payload
-        self._rows = payload.view(np.dtype((np.void, payload.shape[1] * 4))).ravel()
+        self.order, self.xy, self.first, self.near = order, xy, first, near
         self.origin, self.shape = origin, shape
         self.radius, self.cell = radius, cell
         offsets = stencil(radius, cell)
@@ -290,16 +311,9 @@ class CentreTable:
         return int(self.xy.size)
 
     @staticmethod
-    def build(
-        xy: NDArray[np.floating], radius: float, payload: NDArray[np.floating] | None = None
-    ) -> CentreTable | None:
-        """Table of points float[N, 2] (N may be 0) for queries within `radius` (m);
-        payload: float[N, P] carried along per point (None: P = 0)."""
+    def build(xy: NDArray[np.floating], radius: float) -> CentreTable | None:
+        """Table of points float[N, 2] (N may be 0) for queries within `radius` (m)."""
         p = np.asarray(xy, np.float64).reshape(-1, 2)
-        load = np.zeros((len(p), 0), np.float32) if payload is None else payload
-        load = np.asarray(load, np.float32)
-        if load.ndim != 2 or load.shape[0] != len(p):
-            raise ValueError(f"CentreTable.build: payload must be [{len(p)}, P], got {load.shape}")
         cell = radius / 5.0
         reach = int(np.ceil(radius / cell))
         pad = 2 * reach
@@ -324,16 +338,11 @@ class CentreTable:
         for i, j in stencil(radius, cell):
             src = occ[max(i, 0) : w + min(i, 0), max(j, 0) : h + min(j, 0)]
             near[max(-i, 0) : w + min(-i, 0), max(-j, 0) : h + min(-j, 0)] |= src
-        # Payload rows padded to a power-of-two size: numpy copies those items fastest.
-        width = 1 << int(np.ceil(np.log2(max(load.shape[1], 1))))
-        rows = np.zeros((len(p), width), np.float32)
-        rows[:, : load.shape[1]] = load[order]
-        xy_c = np.ascontiguousarray(p[order]).view(np.complex128).ravel()
         return CentreTable(
-            xy=xy_c,
-            payload=rows,
+            order=order.astype(np.intp),
+            xy=np.ascontiguousarray(p[order]).view(np.complex128).reshape(-1),
             first=first,
-            near=near.ravel(),
+            near=near.reshape(-1),
             origin=(x0, y0),
             shape=(w, h),
             radius=radius,
@@ -355,19 +364,19 @@ class CentreTable:
         # Only queries whose whole stencil lies inside the table can have pairs (pad = 2 reach).
         r = self.reach
         idx = np.flatnonzero((kx >= r) & (kx < w - r) & (ky >= r) & (ky < h - r))
-        lin = kx[idx] * h + ky[idx]
-        keep = self.near[lin]
-        idx, lin = idx[keep], lin[keep]
+        lin = np.take(kx, idx) * h + np.take(ky, idx)
+        keep = np.flatnonzero(np.take(self.near, lin))
+        idx, lin = np.take(idx, keep), np.take(lin, keep)
         if idx.size == 0:
             return
         # Per query and stencil row: one contiguous run [s, s + c) of sorted centres.
         lo = lin[:, None] + (self.rows * h - self.half)[None, :]
-        s = self.first[lo]
-        c = self.first[lo + (2 * self.half + 1)[None, :]] - s
+        s = np.take(self.first, lo)
+        c = np.take(self.first, lo + (2 * self.half + 1)[None, :]) - s
         per_q = c.sum(axis=1)
-        has = per_q > 0
-        idx, s, c, per_q = idx[has], s[has], c[has], per_q[has]
-        qxy = np.ascontiguousarray(q[idx]).view(np.complex128).ravel()
+        has = np.flatnonzero(per_q)
+        idx, s, c, per_q = (np.take(x, has, axis=0) for x in (idx, s, c, per_q))
+        qxy = np.ascontiguousarray(q[idx]).view(np.complex128).reshape(-1)
         cum = np.cumsum(per_q)
         r2 = self.radius**2
         first_q = 0
@@ -375,18 +384,17 @@ class CentreTable:
             base = int(cum[first_q] - per_q[first_q])
             last_q = int(np.searchsorted(cum, base + _CHUNK, side="right"))
             last_q = min(max(last_q, first_q + 1), idx.size)
-            cc = c[first_q:last_q].ravel()
+            cc = c[first_q:last_q].reshape(-1)
             total = int(cum[last_q - 1]) - base
             centre = np.arange(total, dtype=np.intp)
-            centre += np.repeat(s[first_q:last_q].ravel() - (np.cumsum(cc) - cc), cc)
+            centre += np.repeat(s[first_q:last_q].reshape(-1) - (np.cumsum(cc) - cc), cc)
             per = per_q[first_q:last_q]
-            d = self.xy[centre]
+            d = np.take(self.xy, centre)
             d -= np.repeat(qxy[first_q:last_q], per)
-            d32 = d.view(np.float64).astype(np.float32)
-            dx, dy = d32[0::2], d32[1::2]
-            hit = dx * dx + dy * dy < r2
+            dx, dy = d.real.astype(np.float32), d.imag.astype(np.float32)
+            d2 = dx * dx
+            d2 += dy * dy
             start = np.zeros(last_q - first_q, np.intp)
             np.cumsum(per[:-1], out=start[1:])
-            load = np.take(self._rows, centre).view(np.float32).reshape(total, -1)
-            yield QueryPairs(idx[first_q:last_q], start, dx, dy, hit, load)
+            yield QueryPairs(idx[first_q:last_q], start, centre, dx, dy, d2 < r2)
             first_q = last_q

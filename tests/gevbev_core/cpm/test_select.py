@@ -272,3 +272,45 @@ def test_cell_centres_of_some_cells_equal_the_whole_grid_rows() -> None:
         cells = np.flatnonzero(np.random.default_rng(0).random(grid.num_cells) < 0.4)
         np.testing.assert_array_equal(_cell_centers(grid, cells), grid.cell_centers()[cells])
         assert _cell_centers(grid, cells[:0]).shape == (0, 2)
+
+
+def test_make_response_with_shared_centres_equals_each_layer_on_its_own() -> None:
+    """Road and object fields of one prediction share their centres: make_response draws them
+    in one search over the union of both requests, with the very same answer per layer."""
+    from gevbev_core.cpm.select import answer_layer
+
+    rng = np.random.default_rng(12)
+    grid = GridSpec.centered(10.0, 0.4)
+    cells = rng.choice(grid.num_cells, 300, replace=False)
+    centres = grid.cell_centers()[cells].astype(np.float32)
+
+    def layer() -> EvidenceField:
+        ev = rng.uniform(0, 3, (300, 2)) * (rng.random((300, 2)) > 0.3)
+        sig = rng.uniform(0.1, 1.5, (300, 4))
+        return EvidenceField(centres, ev.astype(np.float32), sig.astype(np.float32), "coop")
+
+    road, obj = layer(), layer()
+    t_map_from_ego = np.eye(4)
+    t_map_from_coop = np.eye(4)
+    yaw = 0.6
+    t_map_from_coop[:2, :2] = [[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]]
+    t_map_from_coop[:2, 3] = [1.3, -0.7]
+    request = CpmRequestData(
+        ego_id="ego", seq=1, stamp_ns=5, t_map_from_ego=t_map_from_ego, grid=grid,
+        u_threshold=0.5, strategy=Strategy.ALL, road_mask=rng.random(grid.num_cells) < 0.6,
+        object_mask=rng.random(grid.num_cells) < 0.4,
+    )  # fmt: skip
+    got = make_response(request, road, obj, t_map_from_coop, sender_id="c", stamp_ns=5)
+    t_coop_from_ego = np.linalg.inv(t_map_from_coop) @ t_map_from_ego
+    for name, f in (("road", road), ("object", obj)):
+        ref = answer_layer(request.mask(name), grid, t_coop_from_ego, f)
+        assert len(ref) > 20
+        np.testing.assert_array_equal(got.layer(name).cells, ref.cells)
+        np.testing.assert_array_equal(got.layer(name).evidence, ref.evidence)
+    other = EvidenceField(
+        centres + np.float32(0.01), obj.evidence, obj.sigmas, "coop"
+    )  # not shared
+    got2 = make_response(request, road, other, t_map_from_coop, sender_id="c", stamp_ns=5)
+    ref2 = answer_layer(request.object_mask, grid, t_coop_from_ego, other)
+    np.testing.assert_array_equal(got2.object.cells, ref2.cells)
+    np.testing.assert_array_equal(got2.object.evidence, ref2.evidence)

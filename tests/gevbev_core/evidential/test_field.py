@@ -12,6 +12,7 @@ from gevbev_core.evidential import EvidenceField, draw_in_frame
 from gevbev_core.evidential.field import BOUNDARY_TOL
 from gevbev_core.evidential.neighbours import (
     CentreTable,
+    PackedRows,
     _flat_blocks,
     _sweep,
     neighbour_pairs,
@@ -225,22 +226,21 @@ def test_validation_names_the_field():
         EvidenceField(np.zeros((2, 3)), np.ones((2, 2)), None, "ego")
 
 
-def test_centre_table_finds_exactly_the_pairs_with_their_offsets_and_payload():
+def test_centre_table_finds_exactly_the_pairs_with_their_offsets():
     rng = np.random.default_rng(8)
     a = np.concatenate(
         [rng.normal(0, 1.5, (300, 2)), np.full((5, 2), 0.33), rng.uniform(-9, 9, (50, 2))]
     )
     b = np.concatenate([rng.normal(0.5, 2.0, (250, 2)), np.full((4, 2), 0.33), [[50.0, 50.0]]])
-    ids = np.arange(len(a), dtype=np.float32)[:, None]  # payload: the centre's own index
-    table = CentreTable.build(a + 40.0, 2.0, np.concatenate([ids, -ids], axis=1))
+    table = CentreTable.build(a + 40.0, 2.0)
     assert table is not None and len(table) == len(a)
+    assert sorted(table.order.tolist()) == list(range(len(a)))
     got = set()
     seen_queries: list[int] = []
     for qp in table.pairs(b + 40.0):
         seen_queries += qp.query.tolist()
         owner = np.repeat(qp.query, np.diff(np.append(qp.start, len(qp.dx))))
-        centre = qp.payload[:, 0].astype(int)
-        np.testing.assert_array_equal(qp.payload[:, 1], -qp.payload[:, 0])
+        centre = table.order[qp.centre]
         d = a[centre] - b[owner]  # offsets centre - query, far from the origin (+40 m)
         np.testing.assert_allclose(qp.dx, d[:, 0], atol=1e-6)
         np.testing.assert_allclose(qp.dy, d[:, 1], atol=1e-6)
@@ -249,6 +249,16 @@ def test_centre_table_finds_exactly_the_pairs_with_their_offsets_and_payload():
     assert seen_queries == sorted(set(seen_queries))  # increasing, each query in one chunk
     assert len(b) - 1 not in seen_queries  # the far query has no candidate at all
     assert got == brute_pairs(a, b, 2.0)
+
+
+def test_packed_rows_take_whole_rows():
+    rows = np.arange(30, dtype=np.float32).reshape(5, 6)
+    packed = PackedRows(rows)
+    got = packed.take(np.array([4, 0, 0, 2]))
+    assert len(packed) == 5 and got.dtype == np.float32 and got.shape == (4, 8)
+    np.testing.assert_array_equal(got[:, :6], rows[[4, 0, 0, 2]])
+    assert (got[:, 6:] == 0).all()
+    assert PackedRows(np.zeros((0, 3))).take(np.zeros(0, np.intp)).shape == (0, 4)
 
 
 def test_centre_table_empty_and_too_spread():
