@@ -5,6 +5,8 @@ private DDS domain; for each frame of the sample bag the cooperative clouds are 
 and their maps awaited, then the ego's cloud: the ego's request is answered from predictions
 already made, so the FusionStats latency (request published -> fused map published, measured
 by the ego_node) excludes inference. Also reports each cav_node's inference time per frame.
+Also reports the cooperative cav_nodes' answer time (request received -> response published,
+from their final log line), the part of the round trip spent evaluating their fields.
 Target: median < 20 ms.
 """
 
@@ -16,7 +18,7 @@ import random
 import statistics
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
 
@@ -55,11 +57,13 @@ def main() -> int:
         latencies = _drive(frames, ego, coops)
     finally:
         group.stop_all()
+    answer_ms = [ms for node in nodes[1:] for ms in _final(node.lines).get("answer_ms", [])]
     result: dict[str, object] = {
         "frames": len(latencies),
         "latency_ms_median": round(statistics.median(latencies), 2) if latencies else None,
         "latency_ms_p90": round(float(np.percentile(latencies, 90)), 2) if latencies else None,
         "latency_ms_max": round(max(latencies), 2) if latencies else None,
+        "coop_answer_ms_median": round(statistics.median(answer_ms), 2) if answer_ms else None,
         "target_median_ms": 20,
     }
     print(json.dumps(result, indent=1))
@@ -72,6 +76,15 @@ def main() -> int:
     )
     print(write_record("bench_cpm_latency", "CPM round-trip latency", [result], notes))
     return 0
+
+
+def _final(lines: Iterable[str]) -> dict[str, Any]:
+    """The JSON of a cav_node's "cav_node final: {...}" line ({} if it has none)."""
+    prefix = "cav_node final: "
+    for line in reversed(list(lines)):
+        if line.startswith(prefix):
+            return dict(json.loads(line[len(prefix) :]))
+    return {}
 
 
 def _drive(frames: dict[int, dict[str, bytes]], ego: str, coops: list[str]) -> list[float]:

@@ -246,20 +246,27 @@ def _answer_fields(
     field_object: EvidenceField,
     u_coop: float,
 ) -> tuple[LayerEvidence, LayerEvidence]:
-    """answer_layer for both layers, the same values, the fields drawn once at the union of
-    the requested cells (one neighbour search when the layers share their centres)."""
+    """answer_layer for both layers with the same values: the cells requested in both layers
+    are drawn in one neighbour search when the fields share their centres, the others by
+    their own field."""
     _check(0.0 < u_coop <= 1.0, f"answer_layer: u_coop {u_coop} not in (0, 1]")
-    union = np.flatnonzero(request.road_mask | request.object_mask)
     rot, shift = planar(t_coop_from_ego)
-    q = (_cell_centers(request.grid, union) @ rot.T + shift).astype(np.float32)
-    drawn = draw_observed_shared([field_road, field_object], q)
+
+    def moved(cells: NDArray[np.intp]) -> F32:
+        return (_cell_centers(request.grid, cells) @ rot.T + shift).astype(np.float32)
+
+    road, obj = request.road_mask, request.object_mask
+    both, road_only, obj_only = (np.flatnonzero(m) for m in (road & obj, road & ~obj, obj & ~road))
+    shared = draw_observed_shared([field_road, field_object], moved(both))
+    own = (field_road.draw_observed(moved(road_only)), field_object.draw_observed(moved(obj_only)))
     out = []
-    masks = (request.road_mask, request.object_mask)
-    for mask, (ev_all, obs_all) in zip(masks, drawn, strict=True):
-        mine = mask[union]
-        ev, cells = ev_all[mine], union[mine]
-        keep = obs_all[mine] & (ev.astype(np.float64).sum(axis=1) > 2.0 / u_coop - 2.0)
-        out.append(LayerEvidence(cells[keep].astype(np.uint32), np.ascontiguousarray(ev[keep])))
+    for (ev_b, obs_b), (ev_o, obs_o), only in zip(shared, own, (road_only, obj_only), strict=True):
+        cells = np.concatenate([both, only])
+        order = np.argsort(cells, kind="stable")
+        ev = np.concatenate([ev_b, ev_o])[order]
+        obs = np.concatenate([obs_b, obs_o])[order]
+        keep = obs & (ev.astype(np.float64).sum(axis=1) > 2.0 / u_coop - 2.0)
+        out.append(LayerEvidence(cells[order][keep].astype(np.uint32), ev[keep]))
     return out[0], out[1]
 
 

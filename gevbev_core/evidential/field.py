@@ -216,12 +216,18 @@ class _FastField:
         sig = np.ones((len(f), 4)) if f.sigmas is None else f.sigmas.astype(np.float64)
         # As the block path: 0.5 / sigma^2 in float64, stored float32, negated exactly.
         nh = -(0.5 / sig**2).astype(np.float32)
+        # Strictly negative even for absurd sigmas (0.5 / sigma^2 underflowing to 0), so that
+        # nh * inf is -inf, never NaN; exp of a tiny exponent stays 1 as before.
+        np.minimum(nh, -np.finfo(np.float32).tiny, out=nh)
         e = f.evidence
         terms = np.stack([nh[:, 0], nh[:, 1], e[:, 0], nh[:, 2], nh[:, 3], e[:, 1]], axis=1)
         return _FastField(table, PackedRows(terms[table.order]))
 
     def sums(self, qp: QueryPairs, dx2: F32, dy2: F32) -> tuple[F32, F32]:
-        """Float32[Q] evidence of both classes at the chunk's queries: sums over hit pairs."""
+        """Float32[Q] evidence of both classes at the chunk's queries: sums over the pairs.
+
+        dx2 must be +inf at the candidates that are no hit: their exponent is then -inf (nhx
+        < 0), their weight exactly 0, so no hit mask is applied per class."""
         t = self.terms.take(qp.centre).T  # [W, R]: one strided pass, then contiguous rows
         t = np.ascontiguousarray(t[:6])
         out = []
@@ -230,7 +236,6 @@ class _FastField:
             w += t[3 * k + 1] * dy2
             np.exp(w, out=w)
             w *= t[3 * k + 2]
-            w *= qp.hit
             out.append(np.add.reduceat(w, qp.start))
         return out[0], out[1]
 
@@ -244,6 +249,7 @@ def _fast_sweep(
         obs[qp.query] = np.logical_or.reduceat(qp.hit, qp.start)
         if fields:
             dx2, dy2 = qp.dx * qp.dx, qp.dy * qp.dy
+            np.copyto(dx2, np.float32(np.inf), where=~qp.hit)
             for fast, out in fields:
                 out[qp.query, 0], out[qp.query, 1] = fast.sums(qp, dx2, dy2)
 

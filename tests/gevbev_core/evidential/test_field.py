@@ -305,3 +305,14 @@ def test_far_from_origin_field_keeps_float32_precision():
     ev, obs = f.draw_observed(q)
     np.testing.assert_allclose(ev, ref, rtol=1e-5, atol=1e-6)
     np.testing.assert_array_equal(obs, ref_obs)
+
+
+def test_huge_sigmas_spread_evidence_flat_without_nan():
+    """0.5 / sigma^2 underflows to 0 for absurd sigmas: the weight is 1 within nu, never NaN."""
+    c = np.array([[0.0, 0.0], [0.4, 0.0]])
+    f = EvidenceField(c, np.array([[2.0, 1.0], [0.5, 0.0]]), np.full((2, 4), 1e30), "ego")
+    q = np.array([[0.1, 0.1], [1.9, 0.0], [2.3, 0.0], [9.0, 9.0]])
+    ev, obs = f.draw_observed(q)
+    assert np.isfinite(ev).all()
+    np.testing.assert_allclose(ev, [[2.5, 1.0], [2.5, 1.0], [0.5, 0.0], [0.0, 0.0]])
+    np.testing.assert_array_equal(obs, [True, True, True, False])
