@@ -19,6 +19,7 @@ from typing import Any
 
 import numpy as np
 
+from gevbev_ros.meter import STAGE_TWO
 from gevbev_ros.procs import Child, ProcessGroup
 from gevbev_ros.rosenv import REPO_ROOT, ros_environment
 
@@ -242,6 +243,16 @@ def summarize(
             iou[layer][mode] = _mean(vals)
         ego_vals = [s["extra"][f"iou_{layer}_ego_only"] for s in stats if s["mode"] == MODES[1]]
         iou_ego[layer] = _mean(ego_vals)
+    primary = [s for s in stats if s["mode"] == MODES[1]]
+    stage_two = {
+        "bytes_per_frame": sum(
+            m["layer_bytes"].get(STAGE_TWO, 0) for m in responses if m["mode"] == MODES[1]
+        )
+        / frames,
+        "keypoints_per_frame": sum(s["extra"].get("keypoints_used", 0) for s in primary) / frames,
+        "boxes_refined_per_frame": sum(s["extra"].get("boxes_refined", 0) for s in primary)
+        / frames,
+    }
     latency = [s["extra"]["latency_ms"] for s in stats]
     drops = sum(f.get("counters", {}).get("dropped_stale", 0) for f in finals)
     processing = [t for f in finals for t in f.get("processing_ms", [])]
@@ -252,6 +263,7 @@ def summarize(
         "bytes_per_frame": bytes_per_frame,
         "paper_bytes_per_frame": paper_per_frame,
         "request_bytes_per_frame": sum(m["bytes"] for m in requests) / frames,
+        "stage_two": stage_two,
         "iou_fused": {layer: iou[layer]["cpm_all"] for layer in LAYERS},
         "iou_fused_by_mode": iou,
         "iou_ego_only": iou_ego,
@@ -305,6 +317,12 @@ def print_table(r: dict[str, Any]) -> None:
             f"{num(b['cpm_road']):>14}   {num(p['share_all'])} / {num(p['cpm_all'])} / "
             f"{num(p['cpm_road'])}"
         )
+    s2 = r["stage_two"]
+    print(
+        f"stage two (CPM_all responses): proposals + keypoints {num(s2['bytes_per_frame'])} B "
+        f"per frame; {num(s2['boxes_refined_per_frame'], '.1f')} fused boxes refined per frame "
+        f"from {num(s2['keypoints_per_frame'])} keypoints"
+    )
     print("\nIoU_all (%) vs ground truth, mean over frames:")
     print(f"{'layer':<8}{'ego only':>10}{'share-all':>11}{'CPM_all':>10}{'CPM_road':>10}")
     for layer in LAYERS:

@@ -124,6 +124,8 @@ def measure(
             "invalid": int(msg.responses_invalid),
             "missing": list(msg.missing),
             "senders": list(msg.senders),
+            "keypoints_used": int(msg.keypoints_used),
+            "boxes_refined": int(msg.boxes_refined),
         }
     return record
 

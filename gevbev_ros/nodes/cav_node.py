@@ -4,8 +4,11 @@ Topics (CAV id 641 as example; all under /cav_641):
   in   /cav_641/lidar/points  sensor_msgs/PointCloud2 (sensor data QoS), /cav_641/pose
        geometry_msgs/PoseStamped (the LiDAR pose in "map"), /cpm/request gevbev_msgs/CpmRequest
   out  /cav_641/evidential_map gevbev_msgs/EvidentialMap, /cav_641/proposals gevbev_msgs/BoxArray,
-       /cav_641/cpm/response gevbev_msgs/CpmResponse, /cav_641/viewer/road_confidence and
-       /cav_641/viewer/road_uncertainty nav_msgs/OccupancyGrid, /cav_641/viewer/boxes
+       /cav_641/cpm/response gevbev_msgs/CpmResponse (with proposals and stage-two keypoints
+       when the request asks for them), /cav_641/keypoints sensor_msgs/PointCloud2 (x, y, z
+       and the learned keypoint features; for the ego's own ego_node),
+       /cav_641/viewer/road_confidence and /cav_641/viewer/road_uncertainty
+       nav_msgs/OccupancyGrid, /cav_641/viewer/boxes
        visualization_msgs/MarkerArray, /diagnostics
 Only the newest cloud is processed: a cloud that arrives while the model runs replaces the
 waiting one (counted as a drop). Messages are serialized once and published as those bytes,
@@ -94,6 +97,7 @@ class CavNode:
         self.pub_map = node.create_publisher(EvidentialMap, f"{ns}/evidential_map", reliable)
         self.pub_props = node.create_publisher(BoxArray, f"{ns}/proposals", reliable)
         self.pub_resp = node.create_publisher(CpmResponse, f"{ns}/cpm/response", reliable)
+        self.pub_kpts = node.create_publisher(PointCloud2, f"{ns}/keypoints", reliable)
         self.pub_conf = node.create_publisher(OccupancyGrid, f"{ns}/viewer/road_confidence", 1)
         self.pub_unc = node.create_publisher(OccupancyGrid, f"{ns}/viewer/road_uncertainty", 1)
         self.pub_boxes = node.create_publisher(MarkerArray, f"{ns}/viewer/boxes", 1)
@@ -148,7 +152,9 @@ class CavNode:
             return
         self.counters.add("requests")
         with self.lock:
-            self.requests.append((request, msg.header.frame_id, time.monotonic()))
+            self.requests.append(
+                (request, msg.header.frame_id, time.monotonic(), bool(msg.stage_two))
+            )
         self.answer_ready()
 
     # ------------------------------------------------------------------ inference thread
@@ -211,8 +217,12 @@ class CavNode:
         from gevbev_core.evidential.field import EvidenceField
         from gevbev_ros.bridge.boxes import box_markers, to_box_array
         from gevbev_ros.bridge.evidential import map_to_msg
+        from gevbev_ros.bridge.keypoints import keypoints_to_pointcloud2
         from gevbev_ros.bridge.wire import wire_bytes
 
+        if pred.keypoints is not None and self.pub_kpts.get_subscription_count():
+            # before the map: the ego's ego_node refines with them once the map has arrived
+            self.pub_kpts.publish(wire_bytes(keypoints_to_pointcloud2(pred.keypoints, stamp_ns)))
         if isinstance(pred.road, EvidenceField) and isinstance(pred.object, EvidenceField):
             msg = map_to_msg(
                 self.params.cav_id,
@@ -269,11 +279,11 @@ class CavNode:
             queue, self.requests = self.requests, []
             results = dict(self.results)
         keep = []
-        for request, frame_id, received in queue:
+        for request, frame_id, received, stage_two in queue:
             result = results.get(request.stamp_ns)
             newest = max(results) if results else None
             if result is None and (newest is None or newest < request.stamp_ns):
-                keep.append((request, frame_id, received))  # our frame is still coming
+                keep.append((request, frame_id, received, stage_two))  # frame still coming
                 continue
             if result is None:
                 older = [s for s in results if s <= request.stamp_ns]
@@ -283,7 +293,7 @@ class CavNode:
                 result = results[max(older)]
                 self.counters.add("answered_with_older_frame")
             try:
-                self.respond(request, frame_id, result)
+                self.respond(request, frame_id, result, stage_two=stage_two)
                 self.answer_ms.append(1000 * (time.monotonic() - received))
             except Exception as exc:
                 self.counters.add("failed_responses")
@@ -292,7 +302,11 @@ class CavNode:
             with self.lock:
                 self.requests = keep + self.requests
 
-    def respond(self, request: Any, frame_id: str, result: FrameResult) -> None:
+    def respond(
+        self, request: Any, frame_id: str, result: FrameResult, *, stage_two: bool = False
+    ) -> None:
+        """Publish the response; stage_two: with this frame's keypoints (if the model has
+        stage two)."""
         from gevbev_core.cpm.select import make_response
         from gevbev_core.evidential.field import EvidenceField
         from gevbev_ros.bridge.cpm import response_to_msg
@@ -318,6 +332,7 @@ class CavNode:
             self.frame_id,
             encoding=self.params.cpm_encoding,  # type: ignore[arg-type]
             proposals=(det.boxes, det.scores),
+            keypoints=(kp.xyz, kp.features) if stage_two and (kp := pred.keypoints) else None,
         )
         data = wire_bytes(msg)
         self.pub_resp.publish(data)

@@ -16,6 +16,7 @@ from __future__ import annotations
 import sys
 import threading
 import time
+from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -40,6 +41,12 @@ class EgoNodeParams:
     grid_extent: float = param(50.0, "half size (m) of the request grid", lo=5.0, hi=200.0)
     grid_resolution: float = param(0.4, "cell size (m) of the request grid", lo=0.1, hi=2.0)
     summary_period: float = param(5.0, "seconds between summary log lines", lo=0.5, hi=3600.0)
+    checkpoint: str = param(
+        "", "checkpoint whose stage-two RoI head refines the fused boxes; empty: shipped weights"
+    )
+    stage_two: bool = param(
+        True, "ask the primary mode's responses for keypoints and refine the fused boxes"
+    )
 
 
 @dataclass
@@ -56,6 +63,8 @@ class Pending:
     responses: list[tuple[Any, int, int]] = field(default_factory=list)  # (msg, bytes, ns)
     # response_from_msg of each response, decoded on arrival (a CpmDecodeError if it failed)
     decoded: list[Any] = field(default_factory=list)
+    keypoints_used: int = 0  # stage two: keypoints read / fused boxes refined
+    boxes_refined: int = 0
 
 
 class EgoNode:
@@ -69,9 +78,11 @@ class EgoNode:
             FusionStats,
         )
         from nav_msgs.msg import OccupancyGrid
+        from sensor_msgs.msg import PointCloud2
 
         from gevbev_core.data.types import GridSpec
         from gevbev_ros.bridge.msgtypes import default_qos
+        from gevbev_ros.weights import load_roi_head
 
         if not params.ego_id:
             raise ValueError("ego_node: parameter ego_id is required (e.g. -p ego_id:=641)")
@@ -94,6 +105,12 @@ class EgoNode:
         self.gt_boxes: dict[int, Any] = {}
         self.proposals: dict[str, tuple[int, Any, np.ndarray]] = {}
         self.latencies: list[float] = []
+        self.roi_head = load_roi_head(params.checkpoint) if params.stage_two else None
+        if params.stage_two and self.roi_head is None:
+            self.log.warning(
+                "stage_two: the checkpoint has no RoI head; fused boxes stay stage one"
+            )
+        self.ego_keypoints: OrderedDict[int, Any] = OrderedDict()  # stamp -> Keypoints
         self.classes = {"response": CpmResponse}
         reliable = default_qos("gevbev_msgs/msg/CpmRequest", "")
         self.pub_request = node.create_publisher(CpmRequest, "/cpm/request", reliable)
@@ -106,6 +123,10 @@ class EgoNode:
         latched = default_qos("nav_msgs/msg/OccupancyGrid", "/gt/road")
         node.create_subscription(OccupancyGrid, "/gt/road", self.on_road, latched)
         node.create_subscription(BoxArray, "/gt/objects", self.on_gt_objects, reliable)
+        if self.roi_head is not None:
+            node.create_subscription(
+                PointCloud2, f"{ego_ns}/keypoints", self.on_ego_keypoints, reliable
+            )
         self.response_subs: dict[str, Any] = {}
         for cav in [*self.expected, params.ego_id]:
             self.subscribe_cav(cav)
@@ -159,6 +180,22 @@ class EgoNode:
             self.gt_boxes[ns_from_time(msg.header.stamp)] = boxes
             while len(self.gt_boxes) > 50:
                 self.gt_boxes.pop(min(self.gt_boxes))
+
+    def on_ego_keypoints(self, msg: Any) -> None:
+        from gevbev_ros.bridge.geometry import ns_from_time
+        from gevbev_ros.bridge.keypoints import keypoints_from_pointcloud2
+        from gevbev_ros.bridge.pointcloud import CloudFormatError
+
+        try:
+            kp = keypoints_from_pointcloud2(msg)
+        except CloudFormatError as exc:
+            self.counters.add("bad_keypoints")
+            self.log.error(f"/cav_{self.params.ego_id}/keypoints: {exc}")
+            return
+        with self.lock:
+            self.ego_keypoints[ns_from_time(msg.header.stamp)] = kp
+            while len(self.ego_keypoints) > 10:
+                self.ego_keypoints.popitem(last=False)
 
     def _on_proposals(self, cav: str) -> Any:
         def cb(msg: Any) -> None:
@@ -238,7 +275,9 @@ class EgoNode:
             with self.lock:
                 self.pending[seq] = pending
                 self.sent_at[seq] = now
-            self.pub_request.publish(wire_bytes(request_to_msg(request, data.frame_id)))
+            out = request_to_msg(request, data.frame_id)
+            out.stage_two = self.roi_head is not None and mode == self.params.modes[0]
+            self.pub_request.publish(wire_bytes(out))
             self.counters.add(f"requests_{mode}")
 
     def road_cells(self, stamp_ns: int, t_map_from_ego: np.ndarray) -> np.ndarray:
@@ -328,6 +367,7 @@ class EgoNode:
         from gevbev_ros.bridge.arrays import to_seq
         from gevbev_ros.bridge.geometry import header
         from gevbev_ros.bridge.wire import wire_bytes
+        from gevbev_ros.meter import stage_two_bytes
 
         decoded, arrivals, sizes, bad = [], [], [], []
         for (msg, nbytes, arrival_ns), response in zip(job.responses, job.decoded, strict=True):
@@ -381,6 +421,9 @@ class EgoNode:
             ),
             road_cells=to_seq(np.array([m.road.num_cells for m, _ in rows]), np.uint32),
             object_cells=to_seq(np.array([m.object.num_cells for m, _ in rows]), np.uint32),
+            stage_two_bytes=to_seq(np.array([stage_two_bytes(m) for m, _ in rows]), np.uint32),
+            keypoints_used=job.keypoints_used,
+            boxes_refined=job.boxes_refined,
             responses_late=result.stats.late,
             responses_invalid=invalid + result.stats.invalid,
             missing=list(result.stats.missing),
@@ -414,7 +457,8 @@ class EgoNode:
         self.pub_fused.publish(wire_bytes(msg))
 
     def publish_fused_boxes(self, job: Pending) -> None:
-        """Late fusion of every CAV's newest stage-one boxes at this frame."""
+        """Late fusion of every CAV's newest stage-one boxes at this frame, then stage two:
+        refined with the keypoints of the ego and of the CAVs that answered."""
         from gevbev_core.data.types import Boxes3D
         from gevbev_core.model.det_head import late_fusion
         from gevbev_ros.bridge.boxes import to_box_array
@@ -433,9 +477,48 @@ class EgoNode:
             scores.append(s)
             transforms.append(t_ego_inv @ pose)
         fused = late_fusion(boxes, scores, transforms) if boxes else None
-        if fused is not None:
-            out = Boxes3D(fused.boxes, frame)
-            self.pub_boxes.publish(wire_bytes(to_box_array(out, job.stamp_ns, fused.scores)))
+        if fused is None:
+            return
+        out_boxes, out_scores = fused.boxes, fused.scores
+        if self.roi_head is not None:
+            kp = self.keypoints_for(job, frame, t_ego_inv)
+            refined = self.roi_head.refine(fused.boxes, fused.scores, kp)
+            out_boxes, out_scores = refined.boxes, refined.scores
+            job.keypoints_used, job.boxes_refined = len(kp), int(refined.refined.sum())
+        out = Boxes3D(out_boxes, frame)
+        self.pub_boxes.publish(wire_bytes(to_box_array(out, job.stamp_ns, out_scores)))
+
+    def keypoints_for(self, job: Pending, frame: str, t_ego_inv: np.ndarray) -> Any:
+        """The ego's own keypoints of the frame and those of every valid response, in the
+        ego frame (stage-two input)."""
+        from gevbev_core.errors import CpmDecodeError
+        from gevbev_core.model.keypoints import Keypoints
+        from gevbev_ros.bridge.cpm import keypoints_from_msg
+        from gevbev_ros.bridge.geometry import matrix_from_pose
+
+        assert self.roi_head is not None
+        channels = self.roi_head.config.keypoint_channels
+        with self.lock:
+            own = self.ego_keypoints.get(job.stamp_ns)
+        parts = []
+        if own is None:
+            self.counters.add("ego_keypoints_missing")
+        elif own.channels == channels:
+            parts.append(Keypoints(own.xyz, own.features, frame))
+        for (msg, _, _), decoded in zip(job.responses, job.decoded, strict=True):
+            if isinstance(decoded, CpmDecodeError) or not len(msg.keypoint_xyz):
+                continue
+            try:
+                xyz, feats = keypoints_from_msg(msg)
+                if feats.shape[1] != channels:
+                    raise CpmDecodeError(f"{feats.shape[1]} keypoint features, need {channels}")
+                t = t_ego_inv @ matrix_from_pose(msg.sender_pose)
+            except (CpmDecodeError, ValueError) as exc:
+                self.counters.add("bad_keypoints")
+                self.log.error(f"keypoints from {msg.sender_id!r}: {exc}")
+                continue
+            parts.append(Keypoints(xyz, feats, msg.header.frame_id).transformed(t, frame))
+        return Keypoints.concat(parts, frame, channels)
 
     def _sender_pose(self, cav: str, job: Pending) -> np.ndarray | None:
         if cav == self.params.ego_id:

@@ -22,3 +22,5 @@ uint32 object_count                 # number of requested object-layer cells
 uint8[] object_mask                 # requested cells of the object layer
 builtin_interfaces/Time deadline    # responses arriving later are not fused
 string[] recipients                 # CAV ids asked to answer; empty = every CAV in range
+bool stage_two                      # also answer with proposals and keypoints (stage two);
+                                    # the ego asks for them once per frame (primary mode)

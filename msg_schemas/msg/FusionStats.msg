@@ -15,6 +15,9 @@ uint32[] road_bytes              # [len(senders)] bytes of its road CellEvidence
 uint32[] object_bytes            # [len(senders)] bytes of its object CellEvidence
 uint32[] road_cells              # [len(senders)] answered cells per layer
 uint32[] object_cells
+uint32[] stage_two_bytes         # [len(senders)] bytes of its proposals + keypoints (meter rule)
+uint32 keypoints_used            # keypoints (all CAVs, ego included) the refinement read
+uint32 boxes_refined             # fused boxes stage two refined (0: no stage two / no keypoints)
 uint32 responses_late            # arrived after the deadline (not fused)
 uint32 responses_invalid         # undecodable / not matching the request (not fused)
 string[] missing                 # expected CAVs that did not answer
