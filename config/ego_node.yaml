@@ -10,3 +10,5 @@
     grid_extent: 50.0
     grid_resolution: 0.4
     summary_period: 5.0
+    checkpoint: ""             # whose stage-two RoI head refines the fused boxes; "": shipped
+    stage_two: true            # ask the primary mode for keypoints and refine the fused boxes

@@ -31,7 +31,10 @@ def _nodes(context, *args, **kwargs):
         Node(
             package="gevbev_ros",
             executable="ego_node",
-            parameters=[f"{share}/config/ego_node.yaml", {"ego_id": cavs[0], "cavs": cavs[1:]}],
+            parameters=[
+                f"{share}/config/ego_node.yaml",
+                {"ego_id": cavs[0], "cavs": cavs[1:], "checkpoint": ckpt},
+            ],
             output="screen",
         )
     )

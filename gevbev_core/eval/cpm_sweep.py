@@ -36,6 +36,7 @@ from gevbev_core.eval.run import _frame_list, _torch_threads, predict_frame
 from gevbev_core.evidential.field import EvidenceField
 from gevbev_core.metrics.bev import BevIouMeter, positive_prediction
 from gevbev_core.model.gevbev import GevBEV, Prediction
+from gevbev_core.model.keypoints import stage_two_bytes
 
 __all__ = [
     "CPM_THRESHOLDS",
@@ -72,6 +73,7 @@ RECORD_KEYS = (
     "iou_all_compact",
     "requested_cells",
     "answered_cells",
+    "bytes_stage_two",
     "frames",
 )
 #: A query of a CellLookup must lie this close (m) to a cell centre of its grid.
@@ -181,6 +183,7 @@ class CpmSweepMeter:
         self._acc = {(layer, s, t): _Acc() for layer in LAYERS for s in STRATEGIES for t in ts}
         self._share = {layer: _Acc() for layer in LAYERS}
         self._seq = 0
+        self.stage_two = 0  # bytes of the cooperative CAVs' proposals + keypoints
 
     def add(
         self, frame: ScenarioFrame, predictions: Sequence[Prediction], hd_map: BevRaster | None
@@ -276,6 +279,11 @@ class CpmSweepMeter:
         )
         share = share_all_request(base)
         tally(self._share, share, answer(share))
+        for p in predictions[1:]:
+            if p.keypoints is not None:
+                self.stage_two += stage_two_bytes(
+                    len(p.detections), len(p.keypoints), p.keypoints.channels
+                )
         self.frames += 1
         self.seconds += time.perf_counter() - start
 
@@ -343,6 +351,7 @@ class CpmSweepMeter:
                         "iou_all_compact": _pct(rc.iou_all),
                         "requested_cells": a.requested / n,
                         "answered_cells": a.bytes.num_cells / n,
+                        "bytes_stage_two": self.stage_two / n,
                         "frames": self.frames,
                     }
                     out.append({k: rec[k] for k in RECORD_KEYS})

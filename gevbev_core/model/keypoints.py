@@ -10,7 +10,7 @@ from numpy.typing import NDArray
 
 from gevbev_core.boxes.ops import points_in_any_box
 
-__all__ = ["Keypoints", "enlarge_boxes", "keypoint_rows"]
+__all__ = ["Keypoints", "enlarge_boxes", "keypoint_rows", "stage_two_bytes"]
 
 F32 = NDArray[np.float32]
 F64 = NDArray[np.float64]
@@ -109,3 +109,11 @@ def keypoint_rows(
         pick = np.linspace(0, len(rows) - 1, max_keypoints).round().astype(np.int64)
         rows = rows[pick]
     return rows
+
+
+def stage_two_bytes(num_proposals: int, num_keypoints: int, channels: int) -> int:
+    """Bytes of one CAV's stage-two share as the CpmResponse carries it: float32 arrays of
+    proposal centres, sizes, yaws and scores (8 values a box) and keypoint xyz and features
+    (3 + C values a keypoint), each array with its 4-byte length, plus the uint16 feature
+    dimension (the cpm_meter's rule)."""
+    return 2 + 6 * 4 + 4 * (8 * num_proposals + (3 + channels) * num_keypoints)

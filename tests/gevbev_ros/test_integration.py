@@ -39,6 +39,11 @@ def test_demo_pipeline_fuses_and_meters_exact_bytes(ros_env, monkeypatch) -> Non
         assert r["iou_fused"][layer] >= r["iou_ego_only"][layer]
         b = r["bytes_per_frame"][layer]
         assert 0 < b["cpm_road"] <= b["cpm_all"] <= b["share_all"]
+    # stage two: the primary mode's responses carry keypoints (the meter counts them) and the
+    # ego refines its late-fused boxes with them and with its own
+    s2 = r["stage_two"]
+    assert s2["bytes_per_frame"] > 10_000 and s2["keypoints_per_frame"] > 0
+    assert s2["boxes_refined_per_frame"] > 0
 
 
 def test_killed_cav_node_is_reported_missing_and_the_rest_goes_on(ros_env, monkeypatch) -> None:

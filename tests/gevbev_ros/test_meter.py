@@ -6,6 +6,7 @@ import numpy as np
 from gevbev_msgs.msg import CpmResponse
 from rclpy.serialization import serialize_message
 
+from gevbev_core.model.keypoints import stage_two_bytes
 from gevbev_ros.bridge.arrays import to_seq
 from gevbev_ros.meter import CPM_RESPONSE, STAGE_TWO, format_table, measure, summarize
 
@@ -29,5 +30,6 @@ def test_stage_two_bytes_are_the_proposal_and_keypoint_arrays() -> None:
     assert r_full.layer_bytes[STAGE_TWO] - r_empty.layer_bytes[STAGE_TWO] == 4 * values
     assert r_full.layer_bytes["road"] == r_empty.layer_bytes["road"]
     assert STAGE_TWO not in r_full.paper_bytes
+    assert r_full.layer_bytes[STAGE_TWO] == stage_two_bytes(p, q, 32)  # the core's count
     table = format_table(summarize([r_full]))
     assert f"stage_two {r_full.layer_bytes[STAGE_TWO]:,}" in table
