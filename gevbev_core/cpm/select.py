@@ -5,13 +5,15 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from enum import IntEnum
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
 
 from gevbev_core.data.types import F32, F64, BevRaster, GridSpec
-from gevbev_core.evidential.field import EvidenceField, draw_observed_shared
+
+if TYPE_CHECKING:
+    from gevbev_core.evidential.field import EvidenceField
 
 __all__ = [
     "CpmRequestData",
@@ -249,6 +251,8 @@ def _answer_fields(
     """answer_layer for both layers with the same values: the cells requested in both layers
     are drawn in one neighbour search when the fields share their centres, the others by
     their own field."""
+    from gevbev_core.evidential.field import draw_observed_shared
+
     _check(0.0 < u_coop <= 1.0, f"answer_layer: u_coop {u_coop} not in (0, 1]")
     rot, shift = planar(t_coop_from_ego)
 
@@ -286,6 +290,9 @@ def make_response(
     centres go ego -> map -> coop, t_coop_from_ego = inv(t_map_from_coop) @ t_map_from_ego.
     """
     _check(_is_rigid(t_map_from_coop), "make_response: t_map_from_coop must be rigid 4x4")
+    # imported here: the evidential package loads torch, which the ego's modules avoid
+    from gevbev_core.evidential.field import EvidenceField
+
     t_coop_from_ego = np.linalg.inv(t_map_from_coop) @ request.t_map_from_ego
     if isinstance(field_road, EvidenceField) and isinstance(field_object, EvidenceField):
         road, obj = _answer_fields(request, t_coop_from_ego, field_road, field_object, u_coop)

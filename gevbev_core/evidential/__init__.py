@@ -6,7 +6,7 @@ from gevbev_core.evidential.dirichlet import (
     probs_uncertainty,
     probs_uncertainty_torch,
 )
-from gevbev_core.evidential.field import EvidenceField, draw_in_frame
+from gevbev_core.evidential.field import EvidenceField, draw_in_frame, draw_observed_shared
 from gevbev_core.evidential.field_torch import (
     cell_evidence_torch,
     draw_evidence_torch,
@@ -21,6 +21,7 @@ __all__ = [
     "cross_entropy_loss",
     "draw_evidence_torch",
     "draw_in_frame",
+    "draw_observed_shared",
     "edl_mse_loss",
     "entropy_uncertainty",
     "entropy_uncertainty_torch",
