@@ -11,6 +11,7 @@
     u_coop: 1.0                # answer requested cells where u < u_coop (paper: 1.0)
     cpm_encoding: "compact"    # compact | float32
     keep_frames: 10            # recent predictions kept to answer requests
+    max_keypoints: 0           # stage-two keypoints shared per frame at most; 0: the model's cap
     publish_cells: true        # observed-cell raster in the EvidentialMap
     publish_viewer_layers: true
     summary_period: 5.0        # s

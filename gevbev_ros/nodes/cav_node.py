@@ -17,6 +17,7 @@ so their size is exact. A bad message is logged and counted; the node goes on.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import sys
 import threading
@@ -43,6 +44,9 @@ class CavNodeParams:
     u_coop: float = param(1.0, "answer requested cells where u < u_coop", lo=0.01, hi=1.0)
     cpm_encoding: str = param("compact", "CPM cell evidence encoding: compact | float32")
     keep_frames: int = param(10, "recent predictions kept to answer requests", lo=1, hi=200)
+    max_keypoints: int = param(
+        0, "stage-two keypoints shared per frame at most; 0: the model's own cap", lo=0, hi=65536
+    )
     publish_cells: bool = param(True, "add the observed-cell raster to the map message")
     publish_viewer_layers: bool = param(True, "publish OccupancyGrid / MarkerArray layers")
     summary_period: float = param(5.0, "seconds between summary log lines", lo=0.5, hi=3600.0)
@@ -79,6 +83,9 @@ class CavNode:
         self.node, self.params = node, params
         self.log = node.get_logger()
         self.perception = load_perception(params.checkpoint, params.device, params.threads)
+        head = self.perception.model.roi_head
+        if head is not None and params.max_keypoints > 0:
+            head.config = dataclasses.replace(head.config, max_keypoints=params.max_keypoints)
         self.grid = GridSpec.centered(params.grid_extent, params.grid_resolution)
         self.counters = Counters()
         self.lock = threading.Lock()
