@@ -78,6 +78,20 @@ class GridEvidence:
         ev, obs = draw_observed(source, grid.cell_centers().astype(np.float32))
         return GridEvidence(np.where(obs[:, None], ev, np.float32(0)), obs)
 
+    @staticmethod
+    def from_sources(sources: Sequence[EvidenceSource], grid: GridSpec) -> list[GridEvidence]:
+        """from_source of every source, the same values; EvidenceFields that share their
+        centres (the road and object layers of one map) are drawn in one neighbour search."""
+        # imported here: the evidential package loads torch, which the ego's modules avoid
+        from gevbev_core.evidential.field import EvidenceField, draw_observed_shared
+
+        fields = [s for s in sources if isinstance(s, EvidenceField)]
+        if len(fields) < 2 or len(fields) != len(sources):
+            return [GridEvidence.from_source(s, grid) for s in sources]
+        q = grid.cell_centers().astype(np.float32)
+        drawn = draw_observed_shared(fields, q)
+        return [GridEvidence(np.where(obs[:, None], ev, np.float32(0)), obs) for ev, obs in drawn]
+
 
 @dataclass(frozen=True)
 class FusedLayer:

@@ -235,8 +235,8 @@ class EgoNode:
         data = map_from_msg(msg)
         stamp = ns_from_time(msg.header.stamp)
         self.counters.add("maps")
-        road = GridEvidence.from_source(data.road, self.grid)
-        obj = GridEvidence.from_source(data.object, self.grid)
+        # both layers in one neighbour search (they share their centres)
+        road, obj = GridEvidence.from_sources([data.road, data.object], self.grid)
         # the ego's uncertainty is the same for every mode: computed once per map
         u_road, u_obj = road.uncertainty(), obj.uncertainty()
         for mode in self.params.modes:

@@ -248,3 +248,26 @@ def test_fusion_of_touched_cells_is_bit_identical_to_whole_grid_float64() -> Non
     u_ego = np.where(road.observed, (2.0 / s_ego).astype(np.float32), np.float32(1))
     np.testing.assert_array_equal(road.uncertainty(), u_ego)
     assert road.uncertainty().dtype == np.float32
+
+
+def test_grid_evidence_from_sources_equals_from_source_each() -> None:
+    """A map's road and object layers share their centres: drawn in one search, same values."""
+    from gevbev_core.evidential import EvidenceField
+
+    rng = np.random.default_rng(13)
+    centres = GRID.cell_centers()[rng.choice(N, 120, replace=False)].astype(np.float32)
+
+    def layer() -> EvidenceField:
+        ev = (rng.uniform(0, 3, (120, 2)) * (rng.random((120, 2)) > 0.3)).astype(np.float32)
+        return EvidenceField(centres, ev, rng.uniform(0.1, 1.5, (120, 4)).astype(np.float32), "e")
+
+    road, obj = layer(), layer()
+    got = GridEvidence.from_sources([road, obj], GRID)
+    for g, f in zip(got, (road, obj), strict=True):
+        ref = GridEvidence.from_source(f, GRID)
+        np.testing.assert_array_equal(g.evidence, ref.evidence)
+        np.testing.assert_array_equal(g.observed, ref.observed)
+    slow = GaussianField(np.array([[0.0, 0.0]]), np.array([[1.0, 2.0]]))  # not a field
+    mixed = GridEvidence.from_sources([road, slow], GRID)
+    np.testing.assert_array_equal(mixed[0].evidence, got[0].evidence)
+    np.testing.assert_array_equal(mixed[1].observed, GridEvidence.from_source(slow, GRID).observed)
