@@ -49,6 +49,9 @@ class EvidenceField:
     centres in its own cell, and 0 elsewhere. In both cases a point is observed when a centre
     lies strictly within nu (metric distance, paper section Evaluation); an observed point may
     carry zero evidence (u = 1).
+
+    The first query (or prepare()) builds search structures that are kept with the field:
+    treat its arrays as read-only afterwards.
     """
 
     centers: F32
@@ -130,7 +133,7 @@ class EvidenceField:
             return ev[:m], obs[:m]
         gauss = want_evidence and self.sigmas is not None
         fast = self._fast
-        if fast is not None:
+        if fast is not None:  # the kept centre table; the block sweep below is for spread fields
             ev, obs = ev[:m], obs[:m]
             _fast_sweep(fast.table, [(fast, ev)] if gauss else [], q, obs)
             if want_evidence and self.sigmas is None:
