@@ -15,10 +15,11 @@ from gevbev_core.eval.run import evaluate
 from gevbev_core.train.loop import load_checkpoint
 
 WEIGHTS = Path(__file__).resolve().parents[2] / "gevbev_core" / "weights" / "gevbev.pt"
-# Fused IoU_all (%) on this scene with the shipped step-1400 weights: road 30.8, object 40.0
-# (measured 2026-12-13); the floors are 80 % of that. The targets (road 80, objects 75)
+# Fused IoU_all (%) on this scene with the shipped weights (stage one at step 2000 + stage
+# two): road 32.7, object 41.7; fused AP@0.7 stage one 1.8, stage two 17.8 (measured
+# 2026-12-13). The floors are 80 % of the IoUs. The targets (road 80, objects 75)
 # are NOT reached: docs/RESULTS.md.
-FLOORS = {"road": 25.0, "object": 32.0}
+FLOORS = {"road": 26.0, "object": 33.0}
 
 
 @pytest.fixture(scope="module")
@@ -46,3 +47,6 @@ def test_shipped_weights_load_and_reach_their_measured_level(scene: Path) -> Non
     assert result["frames"] == 2
     for layer, floor in FLOORS.items():
         assert result[layer]["iou_all"] >= floor, (layer, result[layer])
+    # The shipped stage two refines the fused boxes into better ones than its input.
+    det = result["detection"]
+    assert det["stage_two"]["ap70"] > det["stage_one"]["ap70"] + 5.0, det
