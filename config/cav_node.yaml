@@ -10,6 +10,7 @@
     grid_resolution: 0.4       # m
     u_coop: 1.0                # answer requested cells where u < u_coop (paper: 1.0)
     cpm_encoding: "compact"    # compact | float32
+    keypoint_encoding: "compact"   # stage-two keypoints: compact | float32
     keep_frames: 10            # recent predictions kept to answer requests
     max_keypoints: 0           # stage-two keypoints shared per frame at most; 0: the model's cap
     publish_cells: true        # observed-cell raster in the EvidentialMap

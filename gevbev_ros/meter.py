@@ -28,10 +28,12 @@ _STAGE_TWO_ARRAYS = (
 
 
 def stage_two_bytes(msg: Any) -> int:
-    """CDR bytes of a CpmResponse's proposal and keypoint fields: per float32 array a 4-byte
-    length and 4 bytes per value, plus the uint16 keypoint_feature_dim (alignment padding
-    between fields, at most 3 bytes each, is not counted)."""
-    return 2 + sum(4 + 4 * len(getattr(msg, name)) for name in _STAGE_TWO_ARRAYS)
+    """CDR bytes of a CpmResponse's proposal and keypoint fields: per array a 4-byte length
+    and its values (4 bytes per float32, 1 per packed byte), plus keypoint_feature_dim and
+    keypoint_encoding (alignment padding between fields, at most 3 bytes each, is not
+    counted); equal to gevbev_core's stage_two_bytes of the same content."""
+    floats = sum(4 + 4 * len(getattr(msg, name)) for name in _STAGE_TWO_ARRAYS)
+    return 3 + floats + 4 + len(msg.keypoint_packed)
 
 
 @dataclass

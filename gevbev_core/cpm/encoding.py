@@ -23,6 +23,7 @@ __all__ = [
     "decode_compact",
     "decode_float32",
     "decode_request_mask",
+    "decompress_exact",
     "encode_compact",
     "encode_float32",
     "encode_request_mask",
@@ -190,8 +191,10 @@ def _compress(raw: bytes, compressor: str) -> bytes:
     return raw
 
 
-def _decompress(payload: bytes, compressor: int, raw_len: int, where: str) -> bytes:
-    """Decompress at most raw_len + 1 bytes: a bomb is cut off, never held in memory."""
+def decompress_exact(payload: bytes, compressor: int, raw_len: int, where: str) -> bytes:
+    """The raw_len bytes of payload (compressor 0 none, 1 zlib, 2 lzma), else CpmDecodeError
+    naming `where`. At most raw_len + 1 bytes are inflated: a bomb is cut off, never held in
+    memory."""
     try:
         if compressor == 0:
             out, rest = payload, b""
@@ -319,7 +322,7 @@ def decode_compact(data: bytes, request_mask: BoolA) -> tuple[U32, F32]:
         raise _fail(where, f"e_max {e_max} is not a finite value >= 0")
     bits = 16 if flags & _FLAG_16BIT else 8
     nmap = (r + 7) // 8
-    raw = _decompress(data[_CMP_HEAD.size :], flags & 3, nmap + 2 * k * bits // 8, where)
+    raw = decompress_exact(data[_CMP_HEAD.size :], flags & 3, nmap + 2 * k * bits // 8, where)
     bitmap = np.unpackbits(np.frombuffer(raw[:nmap], np.uint8), bitorder="little")
     if np.any(bitmap[r:]):
         raise _fail(where, "bitmap padding bits are set")
@@ -357,7 +360,7 @@ def decode_request_mask(data: bytes, num_cells: int, encoding: int) -> BoolA:
     where = "decode_request_mask"
     nbytes = (num_cells + 7) // 8
     if encoding == MaskEncoding.ZLIB:
-        data = _decompress(bytes(data), 1, nbytes, where)
+        data = decompress_exact(bytes(data), 1, nbytes, where)
     elif encoding != MaskEncoding.PACKED:
         raise _fail(where, f"mask_encoding {encoding} is neither MASK_PACKED nor MASK_ZLIB")
     if len(data) != nbytes:

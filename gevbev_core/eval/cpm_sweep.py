@@ -16,6 +16,7 @@ from numpy.typing import NDArray
 from gevbev_core.cpm.accounting import LayerBytes, response_bytes
 from gevbev_core.cpm.encoding import compact_roundtrip
 from gevbev_core.cpm.fusion import FusionResult, GridEvidence, fuse, share_all_request
+from gevbev_core.cpm.keypoint_encoding import encode_keypoints
 from gevbev_core.cpm.select import (
     CpmRequestData,
     CpmResponseData,
@@ -74,6 +75,7 @@ RECORD_KEYS = (
     "requested_cells",
     "answered_cells",
     "bytes_stage_two",
+    "bytes_stage_two_compact",
     "frames",
 )
 #: A query of a CellLookup must lie this close (m) to a cell centre of its grid.
@@ -183,7 +185,8 @@ class CpmSweepMeter:
         self._acc = {(layer, s, t): _Acc() for layer in LAYERS for s in STRATEGIES for t in ts}
         self._share = {layer: _Acc() for layer in LAYERS}
         self._seq = 0
-        self.stage_two = 0  # bytes of the cooperative CAVs' proposals + keypoints
+        # bytes of the cooperative CAVs' proposals + keypoints (float32, COMPACT keypoints)
+        self.stage_two = self.stage_two_compact = 0
 
     def add(
         self, frame: ScenarioFrame, predictions: Sequence[Prediction], hd_map: BevRaster | None
@@ -281,9 +284,10 @@ class CpmSweepMeter:
         tally(self._share, share, answer(share))
         for p in predictions[1:]:
             if p.keypoints is not None:
-                self.stage_two += stage_two_bytes(
-                    len(p.detections), len(p.keypoints), p.keypoints.channels
-                )
+                kp, n = p.keypoints, len(p.detections)
+                self.stage_two += stage_two_bytes(n, float32_keypoints=(len(kp), kp.channels))
+                packed = len(encode_keypoints(kp))
+                self.stage_two_compact += stage_two_bytes(n, packed_keypoints=packed)
         self.frames += 1
         self.seconds += time.perf_counter() - start
 
@@ -352,6 +356,7 @@ class CpmSweepMeter:
                         "requested_cells": a.requested / n,
                         "answered_cells": a.bytes.num_cells / n,
                         "bytes_stage_two": self.stage_two / n,
+                        "bytes_stage_two_compact": self.stage_two_compact / n,
                         "frames": self.frames,
                     }
                     out.append({k: rec[k] for k in RECORD_KEYS})

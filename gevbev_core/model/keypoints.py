@@ -111,9 +111,13 @@ def keypoint_rows(
     return rows
 
 
-def stage_two_bytes(num_proposals: int, num_keypoints: int, channels: int) -> int:
-    """Bytes of one CAV's stage-two share as the CpmResponse carries it: float32 arrays of
-    proposal centres, sizes, yaws and scores (8 values a box) and keypoint xyz and features
-    (3 + C values a keypoint), each array with its 4-byte length, plus the uint16 feature
-    dimension (the cpm_meter's rule)."""
-    return 2 + 6 * 4 + 4 * (8 * num_proposals + (3 + channels) * num_keypoints)
+def stage_two_bytes(
+    num_proposals: int, *, float32_keypoints: tuple[int, int] = (0, 0), packed_keypoints: int = 0
+) -> int:
+    """Bytes of one CAV's stage-two share as the CpmResponse carries it (the cpm_meter's
+    rule): float32 arrays of proposal centres, sizes, yaws and scores (8 values a box), the
+    keypoints either as float32 xyz and features (float32_keypoints = (Q, C): 3 + C values a
+    keypoint) or as a COMPACT payload of packed_keypoints bytes; 4 bytes of length per array
+    (7 arrays), the uint16 feature dimension and the uint8 encoding."""
+    q, c = float32_keypoints
+    return 3 + 7 * 4 + 4 * (8 * num_proposals + (3 + c) * q) + packed_keypoints

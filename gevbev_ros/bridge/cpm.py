@@ -15,8 +15,10 @@ from gevbev_core.cpm.encoding import (
     encode_request_mask,
     validate_float32,
 )
+from gevbev_core.cpm.keypoint_encoding import decode_keypoints, encode_keypoints
 from gevbev_core.cpm.select import CpmRequestData, CpmResponseData, LayerEvidence, Strategy
 from gevbev_core.errors import CpmDecodeError
+from gevbev_core.model.keypoints import Keypoints
 from gevbev_ros.bridge.arrays import from_seq, to_seq
 from gevbev_ros.bridge.evidential import grid_from_msg, grid_to_msg
 from gevbev_ros.bridge.geometry import (
@@ -141,9 +143,11 @@ def response_to_msg(
     encoding: Encoding = "compact",
     proposals: tuple[np.ndarray, np.ndarray] | None = None,
     keypoints: tuple[np.ndarray, np.ndarray] | None = None,
+    keypoint_encoding: Encoding = "float32",
 ) -> CpmResponse:
     """CpmResponse; proposals = (boxes float[P, 7], scores [P]); keypoints = (xyz [Q, 3],
-    features [Q, C]), both in the sender's frame."""
+    features [Q, C]), both in the sender's frame, as float32 arrays or COMPACT
+    (keypoint_encoding)."""
     msg = CpmResponse(
         header=header(response.stamp_ns, frame_id),
         sender_id=response.sender_id,
@@ -163,8 +167,14 @@ def response_to_msg(
     if keypoints is not None:
         xyz, features = keypoints
         msg.keypoint_feature_dim = int(features.shape[1]) if features.ndim == 2 else 0
-        msg.keypoint_xyz = to_seq(xyz.ravel(), np.float32)
-        msg.keypoint_features = to_seq(features.ravel(), np.float32)
+        if keypoint_encoding == "compact":
+            packed = encode_keypoints(Keypoints(xyz, features, frame_id))
+            msg.keypoint_encoding = CpmResponse.KEYPOINTS_COMPACT
+            msg.keypoint_packed = to_seq(np.frombuffer(packed, np.uint8), np.uint8)
+        else:
+            msg.keypoint_encoding = CpmResponse.KEYPOINTS_FLOAT32
+            msg.keypoint_xyz = to_seq(xyz.ravel(), np.float32)
+            msg.keypoint_features = to_seq(features.ravel(), np.float32)
     return msg
 
 
@@ -207,10 +217,25 @@ def proposals_from_msg(msg: Any) -> tuple[np.ndarray, np.ndarray]:
 
 
 def keypoints_from_msg(msg: Any) -> tuple[np.ndarray, np.ndarray]:
-    """(xyz float32[Q, 3], features float32[Q, C]); CpmDecodeError if the arrays disagree."""
+    """(xyz float32[Q, 3], features float32[Q, C]) of either encoding; CpmDecodeError if the
+    arrays or the COMPACT payload disagree with keypoint_feature_dim or are not finite."""
+    c = int(msg.keypoint_feature_dim)
+    if int(msg.keypoint_encoding) == CpmResponse.KEYPOINTS_COMPACT:
+        if len(msg.keypoint_xyz) or len(msg.keypoint_features):
+            raise CpmDecodeError("CpmResponse keypoints: COMPACT with float32 arrays too")
+        kp = decode_keypoints(bytes(from_seq(msg.keypoint_packed, np.uint8)), "sender")
+        if len(kp) and kp.channels != c:
+            raise CpmDecodeError(
+                f"CpmResponse keypoints: {kp.channels} packed channels, feature_dim {c}"
+            )
+        return kp.xyz, kp.features
+    if int(msg.keypoint_encoding) != CpmResponse.KEYPOINTS_FLOAT32 or len(msg.keypoint_packed):
+        raise CpmDecodeError(
+            f"CpmResponse keypoints: unknown keypoint_encoding {msg.keypoint_encoding} or a "
+            "packed payload with float32 keypoints"
+        )
     xyz = from_seq(msg.keypoint_xyz, np.float32)
     feats = from_seq(msg.keypoint_features, np.float32)
-    c = int(msg.keypoint_feature_dim)
     q = xyz.size // 3
     if xyz.size % 3 or feats.size != q * c:
         raise CpmDecodeError(

@@ -43,6 +43,7 @@ class CavNodeParams:
     grid_resolution: float = param(0.4, "cell size (m) of the map's raster grid", lo=0.1, hi=2.0)
     u_coop: float = param(1.0, "answer requested cells where u < u_coop", lo=0.01, hi=1.0)
     cpm_encoding: str = param("compact", "CPM cell evidence encoding: compact | float32")
+    keypoint_encoding: str = param("compact", "stage-two keypoints on the wire: compact | float32")
     keep_frames: int = param(10, "recent predictions kept to answer requests", lo=1, hi=200)
     max_keypoints: int = param(
         0, "stage-two keypoints shared per frame at most; 0: the model's own cap", lo=0, hi=65536
@@ -76,10 +77,11 @@ class CavNode:
 
         if not params.cav_id:
             raise ValueError("cav_node: parameter cav_id is required (e.g. -p cav_id:=641)")
-        if params.cpm_encoding not in ("compact", "float32"):
-            raise ValueError(
-                f"cav_node: cpm_encoding must be compact or float32, got {params.cpm_encoding!r}"
-            )
+        for name in ("cpm_encoding", "keypoint_encoding"):
+            if getattr(params, name) not in ("compact", "float32"):
+                raise ValueError(
+                    f"cav_node: {name} must be compact or float32, got {getattr(params, name)!r}"
+                )
         self.node, self.params = node, params
         self.log = node.get_logger()
         self.perception = load_perception(params.checkpoint, params.device, params.threads)
@@ -340,6 +342,7 @@ class CavNode:
             encoding=self.params.cpm_encoding,  # type: ignore[arg-type]
             proposals=(det.boxes, det.scores),
             keypoints=(kp.xyz, kp.features) if stage_two and (kp := pred.keypoints) else None,
+            keypoint_encoding=self.params.keypoint_encoding,  # type: ignore[arg-type]
         )
         data = wire_bytes(msg)
         self.pub_resp.publish(data)

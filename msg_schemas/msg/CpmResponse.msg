@@ -18,7 +18,14 @@ float32[] proposal_sizes            # [P * 3] m, length (x), width (y), height (
 float32[] proposal_yaws             # [P] rad, about +z
 float32[] proposal_scores           # [P] IoU-rectified scores, 0..1
 
-# Keypoints inside the proposals, for stage-two refinement at the ego
+# Keypoints inside the proposals, for stage-two refinement at the ego (only when the request
+# asked for stage two). KEYPOINTS_FLOAT32: the two float32 arrays; KEYPOINTS_COMPACT:
+# keypoint_packed (gevbev_core/cpm/keypoint_encoding.py: int16 cm coordinates, 8-bit
+# features over per-channel ranges, zlib) and empty float32 arrays.
+uint8 KEYPOINTS_FLOAT32 = 0
+uint8 KEYPOINTS_COMPACT = 1
 uint16 keypoint_feature_dim         # C
+uint8 keypoint_encoding             # KEYPOINTS_*
 float32[] keypoint_xyz              # [Q * 3] m, sender frame
 float32[] keypoint_features         # [Q * C] learned features
+uint8[] keypoint_packed             # COMPACT payload

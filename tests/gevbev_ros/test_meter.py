@@ -23,13 +23,13 @@ def test_stage_two_bytes_are_the_proposal_and_keypoint_arrays() -> None:
     full.keypoint_features = to_seq(np.ones(32 * q), np.float32)
     r_empty = measure("/cav_650/cpm/response", CPM_RESPONSE, serialize_message(empty), CpmResponse)
     r_full = measure("/cav_650/cpm/response", CPM_RESPONSE, serialize_message(full), CpmResponse)
-    assert r_empty.layer_bytes[STAGE_TWO] == 2 + 6 * 4
+    assert r_empty.layer_bytes[STAGE_TWO] == 3 + 7 * 4 == stage_two_bytes(0)
     values = 8 * p + 35 * q
     # Every added value is 4 bytes on the wire, and the stage-two part grows by exactly that.
     assert r_full.bytes - r_empty.bytes == 4 * values
     assert r_full.layer_bytes[STAGE_TWO] - r_empty.layer_bytes[STAGE_TWO] == 4 * values
     assert r_full.layer_bytes["road"] == r_empty.layer_bytes["road"]
     assert STAGE_TWO not in r_full.paper_bytes
-    assert r_full.layer_bytes[STAGE_TWO] == stage_two_bytes(p, q, 32)  # the core's count
+    assert r_full.layer_bytes[STAGE_TWO] == stage_two_bytes(p, float32_keypoints=(q, 32))
     table = format_table(summarize([r_full]))
     assert f"stage_two {r_full.layer_bytes[STAGE_TWO]:,}" in table

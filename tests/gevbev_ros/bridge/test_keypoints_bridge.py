@@ -8,12 +8,16 @@ from gevbev_msgs.msg import CpmResponse
 from rclpy.serialization import deserialize_message, serialize_message
 from sensor_msgs.msg import PointCloud2
 
+from gevbev_core.cpm.keypoint_encoding import KEYPOINT_XYZ_STEP, keypoint_feature_error
+from gevbev_core.cpm.select import CpmResponseData
 from gevbev_core.errors import CpmDecodeError
 from gevbev_core.model.keypoints import Keypoints
 from gevbev_ros.bridge.arrays import to_seq
-from gevbev_ros.bridge.cpm import keypoints_from_msg
+from gevbev_ros.bridge.cpm import keypoints_from_msg, response_to_msg
 from gevbev_ros.bridge.keypoints import keypoints_from_pointcloud2, keypoints_to_pointcloud2
 from gevbev_ros.bridge.pointcloud import CloudFormatError
+
+from .test_cpm_bridge import _answer, _request
 
 
 def _keypoints(n: int = 50, c: int = 32) -> Keypoints:
@@ -70,3 +74,37 @@ def test_response_keypoints_reject_non_finite_and_mismatched_arrays() -> None:
     with pytest.raises(CpmDecodeError, match="non-finite"):
         keypoints_from_msg(msg)
     assert xyz.shape == (4, 3)
+
+
+def test_response_carries_compact_keypoints_within_their_bounds() -> None:
+    rng = np.random.default_rng(3)
+    req = _request(rng)
+    resp = CpmResponseData(
+        sender_id="650",
+        ego_id=req.ego_id,
+        request_seq=req.seq,
+        stamp_ns=req.stamp_ns,
+        t_map_from_sender=np.eye(4),
+        u_coop=1.0,
+        road=_answer(req.road_mask, rng),
+        object=_answer(req.object_mask, rng),
+    )
+    kp = _keypoints(300)
+    kp.features[:] = np.abs(kp.features)
+    sizes = {}
+    for enc in ("compact", "float32"):
+        msg = response_to_msg(
+            resp, req, "cav_650/lidar", keypoints=(kp.xyz, kp.features), keypoint_encoding=enc
+        )
+        sizes[enc] = len(serialize_message(msg))
+        back = deserialize_message(serialize_message(msg), CpmResponse)
+        xyz, feats = keypoints_from_msg(back)
+        tol = (KEYPOINT_XYZ_STEP / 2 + 1e-5, keypoint_feature_error(kp) + 1e-6)
+        if enc == "float32":
+            tol = (0.0, 0.0)
+        assert np.abs(xyz - kp.xyz).max() <= tol[0] and np.abs(feats - kp.features).max() <= tol[1]
+    assert sizes["compact"] < sizes["float32"] / 2
+    mixed = response_to_msg(resp, req, "x", keypoints=(kp.xyz, kp.features))
+    mixed.keypoint_packed = to_seq(np.zeros(4, np.uint8), np.uint8)
+    with pytest.raises(CpmDecodeError, match="packed payload with float32"):
+        keypoints_from_msg(mixed)
