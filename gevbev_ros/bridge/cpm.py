@@ -144,10 +144,11 @@ def response_to_msg(
     proposals: tuple[np.ndarray, np.ndarray] | None = None,
     keypoints: tuple[np.ndarray, np.ndarray] | None = None,
     keypoint_encoding: Encoding = "float32",
+    packed_keypoints: bytes | None = None,
 ) -> CpmResponse:
     """CpmResponse; proposals = (boxes float[P, 7], scores [P]); keypoints = (xyz [Q, 3],
     features [Q, C]), both in the sender's frame, as float32 arrays or COMPACT
-    (keypoint_encoding)."""
+    (keypoint_encoding; packed_keypoints: their encode_keypoints bytes when already made)."""
     msg = CpmResponse(
         header=header(response.stamp_ns, frame_id),
         sender_id=response.sender_id,
@@ -168,7 +169,7 @@ def response_to_msg(
         xyz, features = keypoints
         msg.keypoint_feature_dim = int(features.shape[1]) if features.ndim == 2 else 0
         if keypoint_encoding == "compact":
-            packed = encode_keypoints(Keypoints(xyz, features, frame_id))
+            packed = packed_keypoints or encode_keypoints(Keypoints(xyz, features, frame_id))
             msg.keypoint_encoding = CpmResponse.KEYPOINTS_COMPACT
             msg.keypoint_packed = to_seq(np.frombuffer(packed, np.uint8), np.uint8)
         else:

@@ -58,6 +58,7 @@ class FrameResult:
     stamp_ns: int
     t_map_from_sensor: np.ndarray
     prediction: Any
+    packed_keypoints: bytes | None = None  # COMPACT keypoints, encoded once per frame
 
 
 class CavNode:
@@ -200,9 +201,9 @@ class CavNode:
         if stats.points_in == stats.non_finite:
             self.counters.add("empty_clouds")
         pose = self.pose_at(stamp_ns)
-        self.prepare_answers(prediction)
+        packed = self.prepare_answers(prediction)
         with self.lock:
-            self.results[stamp_ns] = FrameResult(stamp_ns, pose, prediction)
+            self.results[stamp_ns] = FrameResult(stamp_ns, pose, prediction, packed)
             while len(self.results) > self.params.keep_frames:
                 self.results.popitem(last=False)
         elapsed = time.monotonic() - started
@@ -274,13 +275,18 @@ class CavNode:
         )
 
     # ------------------------------------------------------------------ CPM responses
-    def prepare_answers(self, pred: Any) -> None:
-        """Build the fields' search structures now, so a request only evaluates the fields."""
+    def prepare_answers(self, pred: Any) -> bytes | None:
+        """Build the fields' search structures and encode the keypoints now (neither depends
+        on the request), so a request only evaluates the fields; the COMPACT keypoints."""
+        from gevbev_core.cpm.keypoint_encoding import encode_keypoints
         from gevbev_core.evidential.field import EvidenceField
 
         for layer in (pred.road, pred.object):
             if isinstance(layer, EvidenceField):
                 layer.prepare()
+        if pred.keypoints is None or self.params.keypoint_encoding != "compact":
+            return None
+        return encode_keypoints(pred.keypoints)
 
     def answer_ready(self) -> None:
         """Answer every queued request whose frame we have (or have passed)."""
@@ -343,6 +349,7 @@ class CavNode:
             proposals=(det.boxes, det.scores),
             keypoints=(kp.xyz, kp.features) if stage_two and (kp := pred.keypoints) else None,
             keypoint_encoding=self.params.keypoint_encoding,  # type: ignore[arg-type]
+            packed_keypoints=result.packed_keypoints,
         )
         data = wire_bytes(msg)
         self.pub_resp.publish(data)
