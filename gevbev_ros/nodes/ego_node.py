@@ -506,8 +506,10 @@ class EgoNode:
         elif own.channels == channels:
             parts.append(Keypoints(own.xyz, own.features, frame))
         for (msg, _, _), decoded in zip(job.responses, job.decoded, strict=True):
-            if isinstance(decoded, CpmDecodeError) or not len(msg.keypoint_xyz):
-                continue
+            if isinstance(decoded, CpmDecodeError) or not (
+                len(msg.keypoint_xyz) or len(msg.keypoint_packed)
+            ):
+                continue  # undecodable, or no stage-two part (not asked, or no stage two)
             try:
                 xyz, feats = keypoints_from_msg(msg)
                 if feats.shape[1] != channels:

@@ -42,7 +42,9 @@ def test_demo_pipeline_fuses_and_meters_exact_bytes(ros_env, monkeypatch) -> Non
     # stage two: the primary mode's responses carry keypoints (the meter counts them) and the
     # ego refines its late-fused boxes with them and with its own
     s2 = r["stage_two"]
-    assert s2["bytes_per_frame"] > 10_000 and s2["keypoints_per_frame"] > 0
+    assert s2["bytes_per_frame"] > 10_000
+    # one CAV shares at most 4096 keypoints: more means the cooperative CAVs' arrived too
+    assert s2["keypoints_per_frame"] > 4096
     assert s2["boxes_refined_per_frame"] > 0
 
 
