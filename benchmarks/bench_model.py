@@ -75,6 +75,9 @@ def run(ckpt: Path | None, *, beams: int, runs: int, threads: int, seed: int) ->
             det = model.det_head(feats.p4)
             dets = model.det_head.decode(det)
             t = lap("detection head + decode", t)
+            if model.roi_head is not None:
+                model.keypoints(feats, points, dets, [cloud.frame_id])
+                t = lap("stage-two keypoints", t)
             fields_r = model.road_head.to_fields(road, [cloud.frame_id])
             fields_o = model.object_head.to_fields(obj, [cloud.frame_id])
             t = lap("fields", t)

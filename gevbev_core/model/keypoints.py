@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from gevbev_core.boxes.ops import points_in_any_box
+from gevbev_core.boxes.ops import enclosing_aabb_bev, points_in_any_box
 
 __all__ = ["Keypoints", "enlarge_boxes", "keypoint_rows", "stage_two_bytes"]
 
@@ -80,6 +80,28 @@ def enlarge_boxes(boxes: NDArray[np.floating], margin: float) -> F64:
     return b
 
 
+#: Cell size (m) of the coarse grid that pre-selects points near a box.
+_COARSE_CELL = 2.0
+
+
+def _near_any_box(xy: NDArray[np.float64], boxes: F64) -> NDArray[np.bool_]:
+    """Bool[N]: the point's coarse cell touches a box's BEV bounding rectangle (a superset
+    of the points inside, so the exact test runs on few points)."""
+    aabb = enclosing_aabb_bev(boxes)
+    lo = aabb[:, :2].min(axis=0)
+    ij_lo = np.floor((aabb[:, :2] - lo) / _COARSE_CELL).astype(np.int64)
+    ij_hi = np.floor((aabb[:, 2:] - lo) / _COARSE_CELL).astype(np.int64)
+    shape = ij_hi.max(axis=0) + 1
+    marked = np.zeros(shape, np.bool_)
+    for (i0, j0), (i1, j1) in zip(ij_lo, ij_hi, strict=True):  # over boxes, not points
+        marked[i0 : i1 + 1, j0 : j1 + 1] = True
+    ij = np.floor((xy - lo) / _COARSE_CELL).astype(np.int64)
+    ok = (ij >= 0).all(axis=1) & (ij < shape).all(axis=1)
+    near = np.zeros(len(xy), np.bool_)
+    near[ok] = marked[ij[ok, 0], ij[ok, 1]]
+    return near
+
+
 def keypoint_rows(
     xyz: NDArray[np.floating],
     real: NDArray[np.bool_],
@@ -103,8 +125,9 @@ def keypoint_rows(
     cand = np.flatnonzero(ok)
     if len(b) == 0 or len(cand) == 0 or max_keypoints <= 0:
         return np.zeros(0, np.int64)
-    inside = points_in_any_box(pts[cand], enlarge_boxes(b, margin))
-    rows = cand[inside].astype(np.int64)
+    big = enlarge_boxes(b, margin)
+    cand = cand[_near_any_box(pts[cand, :2], big)]
+    rows = cand[points_in_any_box(pts[cand], big)].astype(np.int64)
     if len(rows) > max_keypoints:
         pick = np.linspace(0, len(rows) - 1, max_keypoints).round().astype(np.int64)
         rows = rows[pick]

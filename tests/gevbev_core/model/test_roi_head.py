@@ -145,6 +145,23 @@ def test_keypoint_rows_real_points_inside_enlarged_boxes_and_capped() -> None:
     assert len(pairs_r) == len(pairs_k)
 
 
+def test_keypoint_rows_equal_the_brute_force_test_for_many_boxes() -> None:
+    from gevbev_core.boxes.ops import points_in_any_box
+    from gevbev_core.model.keypoints import enlarge_boxes
+
+    rng = np.random.default_rng(8)
+    boxes = random_boxes(rng, 12)
+    xyz = np.concatenate(
+        [rng.uniform(-25, 25, (20_000, 3)) * [1, 1, 0.1]]
+        + [surface_points(b, 200, rng) for b in boxes]
+    )
+    real = rng.random(len(xyz)) > 0.1
+    rows = keypoint_rows(xyz, real, boxes, margin=0.5, max_keypoints=100_000)
+    brute = np.flatnonzero(real & points_in_any_box(xyz, enlarge_boxes(boxes, 0.5)))
+    np.testing.assert_array_equal(rows, brute)
+    assert len(brute) > 2000
+
+
 def test_keypoints_transform_and_concat() -> None:
     k = Keypoints(np.array([[1.0, 0.0, 0.5]], np.float32), np.ones((1, 4), np.float32), "a")
     t = np.eye(4)
