@@ -28,6 +28,7 @@ def _cloud(beams: int, seed: int) -> Any:
 
 def run(ckpt: Path | None, *, beams: int, runs: int, threads: int, seed: int) -> dict[str, Any]:
     from gevbev_core.data.types import GridSpec
+    from gevbev_core.evidential.field import EvidenceField, rasterize_shared
     from gevbev_core.model.gevbev import GevBEV, ModelConfig
     from gevbev_core.model.runtime import Perception
     from gevbev_core.model.voxelize import PointBatch
@@ -81,8 +82,9 @@ def run(ckpt: Path | None, *, beams: int, runs: int, threads: int, seed: int) ->
             fields_r = model.road_head.to_fields(road, [cloud.frame_id])
             fields_o = model.object_head.to_fields(obj, [cloud.frame_id])
             t = lap("fields", t)
-            fields_r[0].rasterize(grid)
-            fields_o[0].rasterize(grid)
+            fr, fo = fields_r[0], fields_o[0]
+            if isinstance(fr, EvidenceField) and isinstance(fo, EvidenceField):
+                rasterize_shared([fr, fo], grid)
             t = lap("evidence map 0.4 m", t)
             # the standalone voxelize pass only splits the stages; the backbone repeats it
             times.setdefault("total", []).append(1000 * (t - t_start) - times["voxelize"][-1])

@@ -6,7 +6,12 @@ from gevbev_core.evidential.dirichlet import (
     probs_uncertainty,
     probs_uncertainty_torch,
 )
-from gevbev_core.evidential.field import EvidenceField, draw_in_frame, draw_observed_shared
+from gevbev_core.evidential.field import (
+    EvidenceField,
+    draw_in_frame,
+    draw_observed_shared,
+    rasterize_shared,
+)
 from gevbev_core.evidential.field_torch import (
     cell_evidence_torch,
     draw_evidence_torch,
@@ -30,4 +35,5 @@ __all__ = [
     "neighbour_pairs",
     "probs_uncertainty",
     "probs_uncertainty_torch",
+    "rasterize_shared",
 ]

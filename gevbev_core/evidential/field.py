@@ -12,7 +12,7 @@ from numpy.typing import NDArray
 from gevbev_core.data.types import GridSpec
 from gevbev_core.evidential.neighbours import CentreTable, PackedRows, QueryPairs, pair_blocks
 
-__all__ = ["EvidenceField", "draw_in_frame", "draw_observed_shared"]
+__all__ = ["EvidenceField", "draw_in_frame", "draw_observed_shared", "rasterize_shared"]
 
 F32 = NDArray[np.float32]
 F64 = NDArray[np.float64]
@@ -309,3 +309,15 @@ def draw_in_frame(
     q = np.asarray(query_xy, np.float64).reshape(-1, 2)
     moved = q @ np.array([[c, s], [-s, c]]) + t[:2, 3]
     return field.draw_observed(moved)
+
+
+def rasterize_shared(
+    fields: Sequence[EvidenceField], grid: GridSpec
+) -> list[tuple[NDArray[np.uint32], F32]]:
+    """EvidenceField.rasterize of every field on `grid`, the layers of one prediction sharing
+    one neighbour search (draw_observed_shared)."""
+    out = []
+    for ev, obs in draw_observed_shared(fields, grid.cell_centers()):
+        idx = np.flatnonzero(obs)
+        out.append((idx.astype(np.uint32), ev[idx]))
+    return out

@@ -11,7 +11,7 @@ from gevbev_msgs.msg import GridSpec as GridSpecMsg
 
 from gevbev_core.data.types import GridSpec
 from gevbev_core.errors import CpmDecodeError
-from gevbev_core.evidential.field import EvidenceField
+from gevbev_core.evidential.field import EvidenceField, rasterize_shared
 from gevbev_ros.bridge.arrays import from_seq, to_seq
 from gevbev_ros.bridge.geometry import header, matrix_from_pose, ns_from_time, pose_from_matrix
 
@@ -40,14 +40,17 @@ def grid_from_msg(msg: Any, where: str = "grid") -> GridSpec:
 
 
 def field_to_layer(
-    field: EvidenceField, layer: str, grid: GridSpec | None = None
+    field: EvidenceField,
+    layer: str,
+    grid: GridSpec | None = None,
+    raster: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> EvidenceLayer:
-    """EvidenceLayer of a field; with a grid also the evidence drawn at its observed cells."""
-    cells, cell_ev = (
-        field.rasterize(grid)
-        if grid is not None
-        else (np.zeros(0, np.uint32), np.zeros((0, 2), np.float32))
-    )
+    """EvidenceLayer of a field; with a grid also the evidence drawn at its observed cells
+    (raster: field.rasterize(grid) when already drawn)."""
+    if grid is None:
+        cells, cell_ev = np.zeros(0, np.uint32), np.zeros((0, 2), np.float32)
+    else:
+        cells, cell_ev = raster if raster is not None else field.rasterize(grid)
     return EvidenceLayer(
         layer=LAYER_IDS[layer],
         nu=float(field.nu),
@@ -112,13 +115,14 @@ def map_to_msg(
 ) -> EvidentialMap:
     """EvidentialMap of both fields (frame: the fields'); with_cells adds the raster part."""
     g = grid if with_cells else None
+    rasters = rasterize_shared([road, obj], grid) if with_cells else [None, None]
     return EvidentialMap(
         header=header(stamp_ns, road.frame_id),
         cav_id=cav_id,
         sensor_pose=pose_from_matrix(t_map_from_sensor),
         grid=grid_to_msg(grid),
-        road=field_to_layer(road, "road", g),
-        object=field_to_layer(obj, "object", g),
+        road=field_to_layer(road, "road", g, rasters[0]),
+        object=field_to_layer(obj, "object", g, rasters[1]),
         processing_time=float(processing_time),
     )
 
