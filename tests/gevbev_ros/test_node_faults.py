@@ -1,4 +1,5 @@
-"""A cav_node survives bad clouds and bad CPM requests: logged, counted, good ones still served."""
+"""A cav_node survives bad clouds and bad CPM requests, an ego_node bad stage-two keypoints:
+logged, counted, good ones still served."""
 
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ from gevbev_core.model.gevbev import GevBEV, ModelConfig
 from gevbev_core.train.loop import save_checkpoint
 
 DRIVER = str(Path(__file__).with_name("fault_driver.py"))
+EGO_DRIVER = str(Path(__file__).with_name("ego_fault_driver.py"))
 REPO = Path(__file__).resolve().parents[2]
 
 
@@ -62,3 +64,43 @@ def test_cav_node_counts_bad_input_and_keeps_serving(spawn, tmp_path, checkpoint
     assert got["responses"] == [4]  # only the valid request was answered
     assert got["maps"] == [1_700_000_000_000_000_000 + k * 100_000_000 for k in (0, 1, 3)]
     assert "lacks fields" in out and "CpmRequest from 'ego'" in out  # logged with the reason
+
+
+@pytest.fixture(scope="module")
+def stage_two_checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from gevbev_core.model.roi_head import RoiHeadConfig
+
+    torch.manual_seed(0)
+    model = GevBEV(ModelConfig(roi_head=RoiHeadConfig()))
+    path = tmp_path_factory.mktemp("ckpt2") / "random_stage_two.pt"
+    save_checkpoint(path, {"model_config": model.config.to_dict(), "model": model.state_dict()})
+    return path
+
+
+@pytest.mark.ros
+def test_ego_node_counts_bad_keypoints_and_refines_with_good_ones(
+    spawn, tmp_path, stage_two_checkpoint
+) -> None:
+    node = spawn(
+        "-m", "gevbev_ros.nodes.ego_node", "--ros-args",
+        "-p", "ego_id:=77", "-p", "cavs:=['88']", "-p", "modes:=['cpm_all']",
+        "-p", "deadline_ms:=5000.0", "-p", "grid_extent:=20.0",
+        "-p", f"checkpoint:={stage_two_checkpoint}",
+    )  # fmt: skip
+    driver = spawn(EGO_DRIVER, str(tmp_path / "got.json"), "77", "88", "150")
+    drv_out, _ = driver.communicate(timeout=200)
+    assert driver.returncode == 0, drv_out
+    node.send_signal(signal.SIGINT)
+    out, _ = node.communicate(timeout=60)
+    assert node.returncode == 0, out
+    got = json.loads((tmp_path / "got.json").read_text())
+    assert got["stage_two"] == [True, True]  # the primary mode asks for keypoints
+    first, second = got["stats"]
+    # Frame 1: the cooperative keypoints are corrupt - logged, counted, the ego's own used;
+    # its evidence was still fused. Frame 2: both CAVs' keypoints reach the refinement.
+    assert first["senders"] == ["88"] and second["senders"] == ["88"]
+    assert first["keypoints_used"] == 200 and second["keypoints_used"] == 400
+    assert second["boxes_refined"] >= 1
+    # the stats count what came: the 500 corrupt bytes, then the real payload
+    assert first["stage_two_bytes"][0] > 500 and second["stage_two_bytes"][0] > 2000
+    assert "keypoints from '88'" in out and "'bad_keypoints': 1" in out
