@@ -8,31 +8,15 @@ import numpy as np
 from sensor_msgs.msg import PointCloud2, PointField
 
 from gevbev_core.model.keypoints import Keypoints
-from gevbev_ros.bridge.arrays import from_seq, to_seq
-from gevbev_ros.bridge.geometry import header
-from gevbev_ros.bridge.pointcloud import CloudFormatError
+from gevbev_ros.bridge.arrays import from_seq
+from gevbev_ros.bridge.pointcloud import CloudFormatError, float32_pointcloud2
 
 
 def keypoints_to_pointcloud2(kp: Keypoints, stamp_ns: int) -> PointCloud2:
     """A dense float32 PointCloud2 in kp.frame_id: x, y, z, then the C learned features."""
-    n, c = len(kp), kp.channels
-    data = np.concatenate([kp.xyz, kp.features], axis=1).astype(np.float32)
-    names = ["x", "y", "z", *(f"f{i}" for i in range(c))]
-    step = 4 * len(names)
-    return PointCloud2(
-        header=header(stamp_ns, kp.frame_id),
-        height=1,
-        width=n,
-        fields=[
-            PointField(name=name, offset=4 * k, datatype=PointField.FLOAT32, count=1)
-            for k, name in enumerate(names)
-        ],
-        is_bigendian=False,
-        point_step=step,
-        row_step=step * n,
-        data=to_seq(np.ascontiguousarray(data).view(np.uint8).ravel(), np.uint8),
-        is_dense=True,
-    )
+    names = ["x", "y", "z", *(f"f{i}" for i in range(kp.channels))]
+    data = np.concatenate([kp.xyz, kp.features], axis=1)
+    return float32_pointcloud2(data, names, stamp_ns, kp.frame_id)
 
 
 def keypoints_from_pointcloud2(msg: Any) -> Keypoints:

@@ -28,26 +28,34 @@ class CloudFormatError(ValueError):
     """A PointCloud2 lacks a field, has inconsistent sizes or an unsupported layout."""
 
 
-def to_pointcloud2(cloud: PointCloud, stamp_ns: int) -> PointCloud2:
-    """PointCloud2 with fields x, y, z, intensity (float32, 16-byte points), frame of the cloud."""
-    n = len(cloud)
-    data = np.empty((n, 4), np.float32)
-    data[:, :3] = cloud.xyz
-    data[:, 3] = cloud.intensity
+def float32_pointcloud2(
+    data: np.ndarray, names: list[str], stamp_ns: int, frame_id: str
+) -> PointCloud2:
+    """Dense little-endian PointCloud2 of float32[N, K] values, field k = names[k]."""
+    n, k = data.shape
+    step = 4 * k
     return PointCloud2(
-        header=header(stamp_ns, cloud.frame_id),
+        header=header(stamp_ns, frame_id),
         height=1,
         width=n,
         fields=[
-            PointField(name=name, offset=4 * k, datatype=PointField.FLOAT32, count=1)
-            for k, name in enumerate(FIELDS)
+            PointField(name=name, offset=4 * i, datatype=PointField.FLOAT32, count=1)
+            for i, name in enumerate(names)
         ],
         is_bigendian=False,
-        point_step=16,
-        row_step=16 * n,
-        data=to_seq(data.view(np.uint8).ravel(), np.uint8),
+        point_step=step,
+        row_step=step * n,
+        data=to_seq(np.ascontiguousarray(data, np.float32).view(np.uint8).ravel(), np.uint8),
         is_dense=True,
     )
+
+
+def to_pointcloud2(cloud: PointCloud, stamp_ns: int) -> PointCloud2:
+    """PointCloud2 with fields x, y, z, intensity (float32, 16-byte points), frame of the cloud."""
+    data = np.empty((len(cloud), 4), np.float32)
+    data[:, :3] = cloud.xyz
+    data[:, 3] = cloud.intensity
+    return float32_pointcloud2(data, list(FIELDS), stamp_ns, cloud.frame_id)
 
 
 def from_pointcloud2(msg: Any) -> PointCloud:
