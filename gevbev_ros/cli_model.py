@@ -1,0 +1,249 @@
+"""The model commands of the gevbev CLI: train (stage one or two), eval, cpm-sweep."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import Any
+
+__all__ = ["add_cpm_sweep", "add_eval", "add_train"]
+
+
+def _cmd_train(args: argparse.Namespace) -> int:
+    from gevbev_core.errors import GevbevError
+    from gevbev_core.model.gevbev import ModelConfig
+    from gevbev_core.train.loop import TrainConfig, train
+
+    if args.stage == "two":
+        return _train_stage_two(args)
+    model = ModelConfig.for_variant(args.variant, paper_backbone=args.paper_backbone)
+    config = TrainConfig(
+        epochs=args.epochs,
+        batch_size=args.batch_size,
+        lr=args.lr,
+        seed=args.seed,
+        workers=args.workers,
+        max_steps=args.max_steps,
+        threads=args.threads,
+        device=args.device,
+    )
+    try:
+        train(args.data, args.out, model, config)
+    except GevbevError as exc:
+        print(f"gevbev train: {exc}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _train_stage_two(args: argparse.Namespace) -> int:
+    from gevbev_core.errors import GevbevError
+    from gevbev_core.train.stage_two import StageTwoConfig, train_stage_two
+
+    if args.init is None:
+        print("gevbev train: --stage two needs --init STAGE_ONE_CKPT", file=sys.stderr)
+        return 2
+    config = StageTwoConfig(
+        steps=args.max_steps or 2000,
+        batch_size=args.batch_size,
+        lr=args.lr,
+        seed=args.seed,
+        threads=args.threads,
+        every=args.every,
+    )
+    try:
+        train_stage_two(args.data, args.init, args.out, config)
+    except GevbevError as exc:
+        print(f"gevbev train: {exc}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def add_train(sub: argparse._SubParsersAction) -> None:
+    from gevbev_core.model.gevbev import VARIANTS
+
+    p = sub.add_parser(
+        "train",
+        help="train a GevBEV model on OPV2V-format scenarios",
+        description="Trains on every (frame, CAV) of the scenarios under --data (a split or a "
+        "scenario folder); checkpoints to --out every 200 steps and resumes from it. "
+        "--stage two trains the stage-two RoI head on the frozen stage one of --init "
+        "(--max-steps steps, default 2000) and writes the whole model to --out.",
+    )
+    p.add_argument("--stage", default="one", choices=("one", "two"))
+    p.add_argument("--init", type=Path, help="stage two: the trained stage-one checkpoint")
+    p.add_argument("--every", type=int, default=1, help="stage two: every k-th frame")
+    p.add_argument("--data", type=Path, required=True)
+    p.add_argument("--variant", default="gevbev", choices=VARIANTS)
+    p.add_argument("--out", type=Path, required=True, help="checkpoint file (.pt)")
+    p.add_argument("--epochs", type=int, default=10)
+    p.add_argument("--batch-size", type=int, default=2)
+    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--max-steps", type=int, default=0, help="stop after N steps (0: no cap)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--workers", type=int, default=1, help="data loading processes")
+    p.add_argument("--threads", type=int, default=2, help="torch CPU threads")
+    p.add_argument("--device", default="auto", help="auto | cpu | cuda")
+    p.add_argument(
+        "--paper-backbone", action="store_true", help="the paper's U-Net widths (slower)"
+    )
+    p.set_defaults(handler=_cmd_train)
+
+
+def _parse_noise(text: str) -> tuple[float, float]:
+    try:
+        t, r = (float(v) for v in text.split(","))
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"--loc-noise wants T_STD,R_STD, got {text!r}") from exc
+    if t < 0 or r < 0:
+        raise argparse.ArgumentTypeError("--loc-noise sigmas must be >= 0")
+    return t, r
+
+
+def _cmd_eval(args: argparse.Namespace) -> int:
+    import json
+
+    from gevbev_core.errors import GevbevError
+    from gevbev_core.eval.run import evaluate, loc_noise_sweep
+    from gevbev_core.train.loop import load_checkpoint
+    from gevbev_ros.weights import DEFAULT_WEIGHTS
+
+    ckpt = args.ckpt or DEFAULT_WEIGHTS
+    try:
+        model, _ = load_checkpoint(ckpt)
+        if args.loc_noise_sweep:
+            result: object = loc_noise_sweep(
+                args.data,
+                model,
+                res=args.res,
+                max_frames=args.max_frames,
+                plots_dir=args.plots,
+                threads=args.threads,
+            )
+        else:
+            result = evaluate(
+                args.data,
+                model,
+                res=args.res,
+                max_frames=args.max_frames,
+                loc_noise=args.loc_noise,
+                plots_dir=args.plots,
+                threads=args.threads,
+            )
+    except GevbevError as exc:
+        print(f"gevbev eval: {exc}", file=sys.stderr)
+        return 1
+    text = json.dumps(result, indent=1, allow_nan=False)
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(text + "\n")
+    if isinstance(result, dict):
+        _print_eval(result)
+    else:
+        print(text)
+    return 0
+
+
+def _print_eval(r: dict[str, Any]) -> None:
+    def fmt(v: object) -> str:
+        return "  n/a" if v is None else f"{v:5.1f}" if isinstance(v, float) else str(v)
+
+    print(f"{r['variant']} on {r['frames']} frames at {r['res']} m:")
+    print(f"{'':18}{'fused':>22}{'ego only':>22}")
+    for layer in ("road", "object"):
+        for key in ("iou_all", "iou_obs"):
+            fused, ego = fmt(r[layer][key]), fmt(r["ego_only"][layer][key])
+            print(f"{layer + ' ' + key:18}{fused:>22}{ego:>22}")
+        off = r[layer]["calibration_offset"]
+        off_e = r["ego_only"][layer]["calibration_offset"]
+        print(f"{layer + ' calib. offset':18}{_fmt_off(off):>22}{_fmt_off(off_e):>22}")
+    for key in ("ap30", "ap50", "ap70"):
+        print(
+            f"{'AP ' + key[2:] + ' %':18}{fmt(r['detection'][key]):>22}"
+            f"{fmt(r['ego_only']['detection'][key]):>22}"
+        )
+
+
+def _fmt_off(v: object) -> str:
+    return "  n/a" if v is None else f"{v:.3f}"
+
+
+def add_eval(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "eval",
+        help="evaluate a checkpoint: IoU_all/IoU_obs, calibration, AP (ego-only and fused)",
+        description="DATA: a split folder of scenarios or one scenario folder.",
+    )
+    p.add_argument("--data", type=Path, required=True)
+    p.add_argument("--ckpt", type=Path, default=None, help="checkpoint (default: shipped weights)")
+    p.add_argument("--res", type=float, default=0.4, help="evaluation grid resolution (m)")
+    p.add_argument("--json", type=Path, default=None)
+    p.add_argument("--plots", type=Path, default=None, help="folder for PNG figures")
+    p.add_argument("--max-frames", type=int, default=None)
+    p.add_argument(
+        "--loc-noise",
+        type=_parse_noise,
+        default=(0.0, 0.0),
+        metavar="T_STD,R_STD",
+        help="localization noise on the cooperative poses (m, deg)",
+    )
+    p.add_argument(
+        "--loc-noise-sweep",
+        action="store_true",
+        help="sweep 0..0.5 m / 0..1 deg instead (plot loc_noise.png into --plots)",
+    )
+    p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    p.set_defaults(handler=_cmd_eval)
+
+
+def _cmd_cpm_sweep(args: argparse.Namespace) -> int:
+    import json
+
+    from gevbev_core.errors import GevbevError
+    from gevbev_core.eval.cpm_sweep import cpm_sweep, plot_cpm_sweep
+    from gevbev_core.train.loop import load_checkpoint
+    from gevbev_ros.weights import DEFAULT_WEIGHTS
+
+    try:
+        model, _ = load_checkpoint(args.ckpt or DEFAULT_WEIGHTS)
+        records = cpm_sweep(
+            args.data,
+            model,
+            max_frames=args.max_frames,
+            u_coop=args.u_coop,
+            threads=args.threads,
+        )
+    except GevbevError as exc:
+        print(f"gevbev cpm-sweep: {exc}", file=sys.stderr)
+        return 1
+    args.json.parent.mkdir(parents=True, exist_ok=True)
+    args.json.write_text(json.dumps(records, indent=1) + "\n")
+    if args.plot:
+        plot_cpm_sweep(records, args.plot)
+    print(
+        f"{'layer':<7}{'strategy':<9}{'u_ego':>6}{'paper B':>11}{'compact B':>11}"
+        f"{'share-all B':>13}{'IoU_all':>9}{'share-all IoU':>15}"
+    )
+    for r in records:
+        iou = "n/a" if r["iou_all"] is None else f"{r['iou_all']:.1f}"
+        iou_sa = "n/a" if r["iou_all_share_all"] is None else f"{r['iou_all_share_all']:.1f}"
+        print(
+            f"{r['layer']:<7}{r['strategy']:<9}{r['u_ego']:>6.1f}{r['bytes_paper']:>11,.0f}"
+            f"{r['bytes_compact']:>11,.0f}{r['bytes_share_all']:>13,.0f}{iou:>9}{iou_sa:>15}"
+        )
+    return 0
+
+
+def add_cpm_sweep(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "cpm-sweep",
+        help="CPM bytes and fused IoU against the ego's uncertainty threshold (paper figure)",
+    )
+    p.add_argument("--data", type=Path, required=True)
+    p.add_argument("--ckpt", type=Path, default=None, help="checkpoint (default: shipped weights)")
+    p.add_argument("--json", type=Path, required=True)
+    p.add_argument("--plot", type=Path, default=None, help="PNG of the sweep")
+    p.add_argument("--max-frames", type=int, default=None)
+    p.add_argument("--u-coop", type=float, default=1.0)
+    p.add_argument("--threads", type=int, default=1)
+    p.set_defaults(handler=_cmd_cpm_sweep)
