@@ -157,11 +157,13 @@ def _print_eval(r: dict[str, Any]) -> None:
         off = r[layer]["calibration_offset"]
         off_e = r["ego_only"][layer]["calibration_offset"]
         print(f"{layer + ' calib. offset':18}{_fmt_off(off):>22}{_fmt_off(off_e):>22}")
+    det, det_e = r["detection"], r["ego_only"]["detection"]
     for key in ("ap30", "ap50", "ap70"):
-        print(
-            f"{'AP ' + key[2:] + ' %':18}{fmt(r['detection'][key]):>22}"
-            f"{fmt(r['ego_only']['detection'][key]):>22}"
-        )
+        print(f"{'AP ' + key[2:] + ' %':18}{fmt(det[key]):>22}{fmt(det_e[key]):>22}")
+    if "stage_one" in det:  # the boxes above are stage two's; its input, stage one:
+        for key in ("ap30", "ap50", "ap70"):
+            one, one_e = fmt(det["stage_one"][key]), fmt(det_e["stage_one"][key])
+            print(f"{'AP ' + key[2:] + ' % stage 1':18}{one:>22}{one_e:>22}")
 
 
 def _fmt_off(v: object) -> str:
