@@ -76,9 +76,9 @@ class EgoSample:
 
 @torch.no_grad()
 def cache_frame(model: GevBEV, frame: ScenarioFrame) -> list[EgoSample]:
-    """Stage one on every CAV of the frame (each in its own frame), keypoints inside its
-    proposals and its GT boxes (so jittered GT RoIs see keypoints too), and one EgoSample per
-    CAV as the ego."""
+    """Stage one on every CAV of the frame (each in its own frame), the keypoints it would
+    share (inside its own proposals, as at inference), and one EgoSample per CAV as the ego.
+    Jittered GT RoIs see the keypoints of the CAVs whose proposals overlap them."""
     from gevbev_core.eval.run import cav_samples
 
     if model.roi_head is None:
@@ -99,12 +99,9 @@ def cache_frame(model: GevBEV, frame: ScenarioFrame) -> list[EgoSample]:
     for b, (s, det) in enumerate(zip(samples, dets, strict=True)):
         xyz, p0, real = model.keypoint_candidates(feats, points, b)
         xyz_np = xyz.numpy()
+        # Exactly what the CAV shares at inference (GevBEV.keypoints): inside its proposals.
         rows = keypoint_rows(
-            xyz_np,
-            real,
-            np.concatenate([det.boxes, s.boxes.data]),
-            margin=cfg.keypoint_margin,
-            max_keypoints=cfg.max_keypoints,
+            xyz_np, real, det.boxes, margin=cfg.keypoint_margin, max_keypoints=cfg.max_keypoints
         )
         caches[s.cav_ids[0]] = CavCache(
             det.boxes, det.scores, xyz_np[rows], p0.numpy()[rows].astype(np.float16)
