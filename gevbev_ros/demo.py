@@ -100,8 +100,14 @@ def run_demo(config: DemoConfig) -> dict[str, Any]:
                     "1",
                 ],
             )
+            # the ego refines with the RoI head of the model the CAVs run
             ego_node = start_ego_node(
-                group, ego, cavs[1:], deadline_ms=config.deadline_ms, u_ego=config.u_ego
+                group,
+                ego,
+                cavs[1:],
+                deadline_ms=config.deadline_ms,
+                u_ego=config.u_ego,
+                checkpoint=ckpt,
             )
             nodes = [start_cav_node(group, c, ckpt) for c in cavs]
             wait_ready([meter, ego_node, *nodes])

@@ -28,6 +28,8 @@ KEYPOINT_XYZ_STEP = 0.01
 MAX_KEYPOINTS = 1 << 16
 MAX_KEYPOINT_CHANNELS = 1024
 _LEVELS = 255
+#: Coordinate steps (m) a payload may use: 0.1 mm .. 1 m (32767 steps stay finite in float32).
+_MIN_STEP, _MAX_STEP = 1e-4, 1.0
 
 
 def _fail(what: str) -> CpmDecodeError:
@@ -41,6 +43,8 @@ def encode_keypoints(kp: Keypoints, *, step: float = KEYPOINT_XYZ_STEP) -> bytes
     q, c = len(kp), kp.channels
     if q > MAX_KEYPOINTS or c > MAX_KEYPOINT_CHANNELS:
         raise ValueError(f"encode_keypoints: {q} keypoints x {c} channels exceed the format")
+    if not _MIN_STEP <= step <= _MAX_STEP:
+        raise ValueError(f"encode_keypoints: step {step} m outside {_MIN_STEP} .. {_MAX_STEP}")
     if not (np.isfinite(kp.xyz).all() and np.isfinite(kp.features).all()):
         raise ValueError("encode_keypoints: non-finite keypoint coordinates or features")
     xyz = np.round(kp.xyz.astype(np.float64) / step)
@@ -63,19 +67,32 @@ def keypoint_feature_error(kp: Keypoints) -> float:
     return float((kp.features.max(axis=0) - kp.features.min(axis=0)).max()) / (2 * _LEVELS)
 
 
-def decode_keypoints(data: bytes, frame_id: str) -> Keypoints:
+def decode_keypoints(
+    data: bytes,
+    frame_id: str,
+    *,
+    channels: int | None = None,
+    max_keypoints: int = MAX_KEYPOINTS,
+) -> Keypoints:
     """Keypoints of encode_keypoints bytes; CpmDecodeError on any inconsistency (magic,
-    version, sizes, truncation, a bomb, non-finite ranges), never a crash."""
+    version, sizes, truncation, a bomb, non-finite ranges or coordinates), never a crash.
+
+    channels: the feature width the reader expects; max_keypoints: the most it accepts. Both
+    are checked on the header, before anything is inflated or allocated.
+    """
     data = bytes(data)
     if len(data) < _HEAD.size:
         raise _fail(f"{len(data)} bytes, shorter than the {_HEAD.size}-byte header")
     magic, version, flags, q, c, step = _HEAD.unpack_from(data)
     if magic != _MAGIC or version != _VERSION or flags != 0:
         raise _fail(f"not a keypoint payload (magic {magic!r}, version {version}, flags {flags})")
-    if q > MAX_KEYPOINTS or c > MAX_KEYPOINT_CHANNELS:
-        raise _fail(f"claims {q} keypoints x {c} channels (at most {MAX_KEYPOINTS} x 1024)")
-    if not (np.isfinite(step) and step > 0):
-        raise _fail(f"bad coordinate step {step}")
+    limit = min(max_keypoints, MAX_KEYPOINTS)
+    if q > limit or c > MAX_KEYPOINT_CHANNELS:
+        raise _fail(f"claims {q} keypoints x {c} channels (at most {limit} x 1024)")
+    if channels is not None and c != channels:
+        raise _fail(f"{c} feature channels, the reader expects {channels}")
+    if not (_MIN_STEP <= step <= _MAX_STEP):
+        raise _fail(f"bad coordinate step {step} (allowed {_MIN_STEP} .. {_MAX_STEP} m)")
     n_ranges = 8 * c
     if len(data) < _HEAD.size + n_ranges:
         raise _fail("truncated in the feature ranges")
@@ -83,9 +100,14 @@ def decode_keypoints(data: bytes, frame_id: str) -> Keypoints:
     if not np.isfinite(ranges).all() or (ranges[:, 1] < ranges[:, 0]).any():
         raise _fail("feature ranges are not finite or not ordered")
     raw = decompress_exact(data[_HEAD.size + n_ranges :], 1, q * (6 + c), "COMPACT keypoints")
-    xyz = np.frombuffer(raw, "<i2", 3 * q).reshape(q, 3).astype(np.float64) * step
-    codes = np.frombuffer(raw, np.uint8, q * c, 6 * q).reshape(q, c).astype(np.float64)
+    xyz = (np.frombuffer(raw, "<i2", 3 * q).reshape(q, 3) * np.float64(step)).astype(np.float32)
+    codes = np.frombuffer(raw, np.uint8, q * c, 6 * q).reshape(q, c)
     lo, hi = ranges[:, 0], ranges[:, 1]
-    span = np.where(hi > lo, hi - lo, 1.0)
-    feats = lo + codes / _LEVELS * span
-    return Keypoints(xyz.astype(np.float32), feats.astype(np.float32), frame_id)
+    scale = (np.where(hi > lo, hi - lo, 1.0) / _LEVELS).astype(np.float32)
+    # float32 throughout: the output is the only Q x C array made
+    feats = codes.astype(np.float32)
+    feats *= scale
+    feats += lo.astype(np.float32)
+    if not (np.isfinite(xyz).all() and np.isfinite(feats).all()):
+        raise _fail("decoded coordinates or features are not finite")
+    return Keypoints(xyz, feats, frame_id)

@@ -171,8 +171,10 @@ def _box_stages(
     """MapSet of the stage-one boxes, refined by stage two when there is a refiner (keypoints:
     the contributing CAVs', already in frame_id)."""
     s1 = _in_range(crop, boxes, scores)
-    if refine is None or not keypoints:
+    if refine is None:
         return MapSet(road, obj, *s1)
+    if not keypoints:  # stage two without keypoints keeps the stage-one boxes
+        return MapSet(road, obj, *s1, *s1)
     kp = Keypoints.concat(keypoints, frame_id, keypoints[0].channels)
     refined = refine(boxes, scores, kp)
     return MapSet(road, obj, *_in_range(crop, refined.boxes, refined.scores), *s1)

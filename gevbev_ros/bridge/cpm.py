@@ -189,16 +189,19 @@ def response_from_msg(msg: Any, request: CpmRequestData) -> CpmResponseData:
     u = float(msg.u_coop)
     if not 0.0 < u <= 1.0:
         raise CpmDecodeError(f"CpmResponse.u_coop {u} not in (0, 1]")
-    return CpmResponseData(
-        sender_id=msg.sender_id,
-        ego_id=msg.ego_id,
-        request_seq=int(msg.request_seq),
-        stamp_ns=ns_from_time(msg.header.stamp),
-        t_map_from_sender=_pose(msg.sender_pose, "CpmResponse.sender_pose"),
-        u_coop=u,
-        road=cells_from_msg(msg.road, request.road_mask, "CpmResponse.road"),
-        object=cells_from_msg(msg.object, request.object_mask, "CpmResponse.object"),
-    )
+    try:
+        return CpmResponseData(
+            sender_id=msg.sender_id,
+            ego_id=msg.ego_id,
+            request_seq=int(msg.request_seq),
+            stamp_ns=ns_from_time(msg.header.stamp),
+            t_map_from_sender=_pose(msg.sender_pose, "CpmResponse.sender_pose"),
+            u_coop=u,
+            road=cells_from_msg(msg.road, request.road_mask, "CpmResponse.road"),
+            object=cells_from_msg(msg.object, request.object_mask, "CpmResponse.object"),
+        )
+    except ValueError as exc:  # e.g. a finite but not rigid sender_pose
+        raise CpmDecodeError(f"CpmResponse from {msg.sender_id!r}: {exc}") from None
 
 
 def proposals_from_msg(msg: Any) -> tuple[np.ndarray, np.ndarray]:
@@ -217,18 +220,20 @@ def proposals_from_msg(msg: Any) -> tuple[np.ndarray, np.ndarray]:
     return boxes.astype(np.float64), scores.copy()
 
 
-def keypoints_from_msg(msg: Any) -> tuple[np.ndarray, np.ndarray]:
+def keypoints_from_msg(msg: Any, *, channels: int | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(xyz float32[Q, 3], features float32[Q, C]) of either encoding; CpmDecodeError if the
-    arrays or the COMPACT payload disagree with keypoint_feature_dim or are not finite."""
+    arrays or the COMPACT payload disagree with keypoint_feature_dim (or with `channels`, the
+    width the reader needs, checked before decoding) or are not finite."""
     c = int(msg.keypoint_feature_dim)
+    if channels is not None and c != channels:
+        raise CpmDecodeError(
+            f"CpmResponse keypoints: feature_dim {c}, the reader needs {channels}"
+        )
     if int(msg.keypoint_encoding) == CpmResponse.KEYPOINTS_COMPACT:
         if len(msg.keypoint_xyz) or len(msg.keypoint_features):
             raise CpmDecodeError("CpmResponse keypoints: COMPACT with float32 arrays too")
-        kp = decode_keypoints(bytes(from_seq(msg.keypoint_packed, np.uint8)), "sender")
-        if len(kp) and kp.channels != c:
-            raise CpmDecodeError(
-                f"CpmResponse keypoints: {kp.channels} packed channels, feature_dim {c}"
-            )
+        packed = bytes(from_seq(msg.keypoint_packed, np.uint8))
+        kp = decode_keypoints(packed, "sender", channels=c)
         return kp.xyz, kp.features
     if int(msg.keypoint_encoding) != CpmResponse.KEYPOINTS_FLOAT32 or len(msg.keypoint_packed):
         raise CpmDecodeError(

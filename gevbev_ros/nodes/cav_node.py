@@ -286,7 +286,19 @@ class CavNode:
                 layer.prepare()
         if pred.keypoints is None or self.params.keypoint_encoding != "compact":
             return None
-        return encode_keypoints(pred.keypoints)
+        try:
+            return encode_keypoints(pred.keypoints)
+        except ValueError as exc:  # the frame still answers, without stage two
+            self.counters.add("keypoints_not_encodable")
+            self.log.error(f"keypoints not shared: {exc}")
+            return None
+
+    def shared(self, result: FrameResult) -> Any:
+        """The frame's keypoints to share, or None (no stage two, or not encodable)."""
+        kp = result.prediction.keypoints
+        if self.params.keypoint_encoding == "compact" and result.packed_keypoints is None:
+            return None
+        return kp
 
     def answer_ready(self) -> None:
         """Answer every queued request whose frame we have (or have passed)."""
@@ -347,7 +359,7 @@ class CavNode:
             self.frame_id,
             encoding=self.params.cpm_encoding,  # type: ignore[arg-type]
             proposals=(det.boxes, det.scores),
-            keypoints=(kp.xyz, kp.features) if stage_two and (kp := pred.keypoints) else None,
+            keypoints=(kp.xyz, kp.features) if stage_two and (kp := self.shared(result)) else None,
             keypoint_encoding=self.params.keypoint_encoding,  # type: ignore[arg-type]
             packed_keypoints=result.packed_keypoints,
         )

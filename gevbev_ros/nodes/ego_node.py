@@ -188,7 +188,7 @@ class EgoNode:
 
         try:
             kp = keypoints_from_pointcloud2(msg)
-        except CloudFormatError as exc:
+        except (CloudFormatError, ValueError) as exc:
             self.counters.add("bad_keypoints")
             self.log.error(f"/cav_{self.params.ego_id}/keypoints: {exc}")
             return
@@ -324,8 +324,8 @@ class EgoNode:
         # decoded now, while the other responses are still on their way
         try:
             decoded: Any = response_from_msg(msg, request)
-        except CpmDecodeError as exc:
-            decoded = exc
+        except (CpmDecodeError, ValueError) as exc:  # never out of the callback
+            decoded = exc if isinstance(exc, CpmDecodeError) else CpmDecodeError(str(exc))
         with self.lock:
             if self.pending.get(int(msg.request_seq)) is not pending:
                 self.counters.add("responses_unmatched")  # closed by its deadline meanwhile
@@ -392,7 +392,7 @@ class EgoNode:
         latency_ms = 1000 * (time.monotonic() - job.published)
         # the fused map is out: boxes, logs, IoU and stats do not delay it
         if primary:
-            self.publish_fused_boxes(job)
+            self.publish_fused_boxes(job, set(result.stats.cells_by_sender))
         for line in bad:
             self.log.warning(line)
         self.counters.add("responses_late", result.stats.late)
@@ -456,9 +456,9 @@ class EgoNode:
             part.cell_evidence = to_seq(layer.evidence[cells].ravel(), np.float32)
         self.pub_fused.publish(wire_bytes(msg))
 
-    def publish_fused_boxes(self, job: Pending) -> None:
+    def publish_fused_boxes(self, job: Pending, fused_senders: set[str]) -> None:
         """Late fusion of every CAV's newest stage-one boxes at this frame, then stage two:
-        refined with the keypoints of the ego and of the CAVs that answered."""
+        refined with the keypoints of the ego and of the CAVs whose evidence was fused."""
         from gevbev_core.data.types import Boxes3D
         from gevbev_core.model.det_head import late_fusion
         from gevbev_ros.bridge.boxes import to_box_array
@@ -481,16 +481,19 @@ class EgoNode:
             return
         out_boxes, out_scores = fused.boxes, fused.scores
         if self.roi_head is not None:
-            kp = self.keypoints_for(job, frame, t_ego_inv)
+            kp = self.keypoints_for(job, frame, t_ego_inv, fused_senders)
             refined = self.roi_head.refine(fused.boxes, fused.scores, kp)
             out_boxes, out_scores = refined.boxes, refined.scores
             job.keypoints_used, job.boxes_refined = len(kp), int(refined.refined.sum())
         out = Boxes3D(out_boxes, frame)
         self.pub_boxes.publish(wire_bytes(to_box_array(out, job.stamp_ns, out_scores)))
 
-    def keypoints_for(self, job: Pending, frame: str, t_ego_inv: np.ndarray) -> Any:
-        """The ego's own keypoints of the frame and those of every valid response, in the
-        ego frame (stage-two input)."""
+    def keypoints_for(
+        self, job: Pending, frame: str, t_ego_inv: np.ndarray, fused_senders: set[str]
+    ) -> Any:
+        """The ego's own keypoints of the frame and those of the responses whose evidence
+        fuse() used (one per sender, in time: no late or duplicate copies), in the ego frame
+        (stage-two input)."""
         from gevbev_core.errors import CpmDecodeError
         from gevbev_core.model.keypoints import Keypoints
         from gevbev_ros.bridge.cpm import keypoints_from_msg
@@ -503,17 +506,26 @@ class EgoNode:
         parts = []
         if own is None:
             self.counters.add("ego_keypoints_missing")
-        elif own.channels == channels:
+        elif own.channels != channels:
+            self.counters.add("bad_keypoints")
+            self.log.error(f"own keypoints have {own.channels} features, the head {channels}")
+        else:
             parts.append(Keypoints(own.xyz, own.features, frame))
-        for (msg, _, _), decoded in zip(job.responses, job.decoded, strict=True):
-            if isinstance(decoded, CpmDecodeError) or not (
-                len(msg.keypoint_xyz) or len(msg.keypoint_packed)
+        deadline = job.request.deadline_ns
+        taken: set[str] = set()
+        for (msg, _, arrival), decoded in zip(job.responses, job.decoded, strict=True):
+            sender = msg.sender_id
+            if (
+                isinstance(decoded, CpmDecodeError)
+                or sender not in fused_senders
+                or sender in taken
+                or (deadline is not None and arrival > deadline)
+                or not (len(msg.keypoint_xyz) or len(msg.keypoint_packed))
             ):
-                continue  # undecodable, or no stage-two part (not asked, or no stage two)
+                continue  # not fused, a second or late copy, or no stage-two part
+            taken.add(sender)
             try:
-                xyz, feats = keypoints_from_msg(msg)
-                if feats.shape[1] != channels:
-                    raise CpmDecodeError(f"{feats.shape[1]} keypoint features, need {channels}")
+                xyz, feats = keypoints_from_msg(msg, channels=channels)
                 t = t_ego_inv @ matrix_from_pose(msg.sender_pose)
             except (CpmDecodeError, ValueError) as exc:
                 self.counters.add("bad_keypoints")

@@ -1,7 +1,7 @@
 """Child process of test_node_faults: plays the ego's own cav_node and one cooperative CAV for
-an ego_node. Two frames; the cooperative response of the first carries a corrupt COMPACT
-keypoint payload, the second a valid one. Records the requests' stage_two flags and the
-ego's FusionStats.
+an ego_node. Three frames: the cooperative response of the first has a finite but not rigid
+sender pose, the second a corrupt COMPACT keypoint payload, the third is valid. Records the
+requests' stage_two flags and the ego's FusionStats.
 
 Usage: ego_fault_driver.py REPORT_JSON EGO_ID COOP_ID TIMEOUT_S
 """
@@ -90,7 +90,7 @@ def main() -> None:
     t_ego = np.eye(4)
     t_coop = np.eye(4)
     t_coop[:3, 3] = [3.0, -1.0, 0.0]
-    for k, corrupt in enumerate((True, False)):
+    for k, fault in enumerate(("bad_pose", "corrupt_keypoints", None)):
         stamp = T0 + k * 100_000_000
         ego_frame, coop_frame = f"cav_{ego}/lidar", f"cav_{coop}/lidar"
         kp_pub.publish(wire_bytes(keypoints_to_pointcloud2(keypoints(rng, ego_frame), stamp)))
@@ -129,8 +129,11 @@ def main() -> None:
             keypoints=(kp.xyz, kp.features),
             keypoint_encoding="compact",
         )
-        if corrupt:
+        if fault == "corrupt_keypoints":
             msg.keypoint_packed = to_seq(rng.integers(0, 256, 500, dtype=np.uint8), np.uint8)
+        elif fault == "bad_pose":  # normalises to a non-rotation: must not reach the fusion
+            q = msg.sender_pose.orientation
+            q.x, q.y, q.z, q.w = 1e-160, 0.0, 0.0, 0.0
         resp_pub.publish(wire_bytes(msg))
         spin_until(
             lambda s=int(request.seq): any(int(x.request_seq) == s for x in stats),
@@ -145,6 +148,7 @@ def main() -> None:
                 "keypoints_used": int(s.keypoints_used),
                 "boxes_refined": int(s.boxes_refined),
                 "stage_two_bytes": [int(b) for b in s.stage_two_bytes],
+                "invalid": int(s.responses_invalid),
             }
             for s in stats
         ],

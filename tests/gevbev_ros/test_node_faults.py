@@ -94,13 +94,18 @@ def test_ego_node_counts_bad_keypoints_and_refines_with_good_ones(
     out, _ = node.communicate(timeout=60)
     assert node.returncode == 0, out
     got = json.loads((tmp_path / "got.json").read_text())
-    assert got["stage_two"] == [True, True]  # the primary mode asks for keypoints
-    first, second = got["stats"]
-    # Frame 1: the cooperative keypoints are corrupt - logged, counted, the ego's own used;
-    # its evidence was still fused. Frame 2: both CAVs' keypoints reach the refinement.
+    assert got["stage_two"] == [True, True, True]  # the primary mode asks for keypoints
+    bad_pose, first, second = got["stats"]
+    # Frame 0: a response whose pose is not rigid is rejected (counted invalid), not fused,
+    # and the node goes on. Frame 1: the cooperative keypoints are corrupt - logged, counted,
+    # the ego's own used; its evidence was still fused. Frame 2: both CAVs' keypoints reach
+    # the refinement.
+    assert bad_pose["senders"] == [] and bad_pose["invalid"] == 1
+    assert bad_pose["keypoints_used"] == 200
     assert first["senders"] == ["88"] and second["senders"] == ["88"]
     assert first["keypoints_used"] == 200 and second["keypoints_used"] == 400
     assert second["boxes_refined"] >= 1
     # the stats count what came: the 500 corrupt bytes, then the real payload
     assert first["stage_two_bytes"][0] > 500 and second["stage_two_bytes"][0] > 2000
     assert "keypoints from '88'" in out and "'bad_keypoints': 1" in out
+    assert "rigid 4x4" in out  # the reason is logged

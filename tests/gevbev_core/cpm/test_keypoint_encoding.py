@@ -71,6 +71,9 @@ def test_bad_input_fails_with_a_clear_error() -> None:
         "trailing": good + b"\0",
         "claims": _head(MAX_KEYPOINTS + 1, 32) + bytes(256),
         "bad coordinate step": _head(1, 1, step=float("nan")) + bytes(8),
+        "allowed": _head(1, 1, step=3e38)
+        + struct.pack("<2f", 0.0, 1.0)
+        + zlib.compress(struct.pack("<3h", 32767, 0, 0) + bytes(1)),
         "not finite or not ordered": _head(0, 1) + struct.pack("<2f", 1.0, 0.0),
     }
     for what, data in cases.items():
@@ -84,3 +87,16 @@ def test_a_decompression_bomb_is_cut_off() -> None:
     bomb = _head(10, 1) + struct.pack("<2f", 0.0, 1.0) + zlib.compress(bytes(50_000_000), 9)
     with pytest.raises(CpmDecodeError, match=r"too long|holds"):
         decode_keypoints(bomb, "x")
+
+
+def test_reader_limits_are_checked_before_anything_is_inflated() -> None:
+    # 65536 keypoints x 1024 channels of zeros compress to ~70 KB but would inflate to
+    # 67 MB and several float arrays of that size: a reader that needs 32 channels, or at
+    # most 4096 keypoints, rejects the header first.
+    huge = _head(MAX_KEYPOINTS, 1024) + bytes(8 * 1024)
+    with pytest.raises(CpmDecodeError, match="the reader expects 32"):
+        decode_keypoints(huge + b"x", "x", channels=32)
+    with pytest.raises(CpmDecodeError, match="at most 4096"):
+        decode_keypoints(huge + b"x", "x", max_keypoints=4096)
+    kp = _keypoints(10, 8)
+    assert len(decode_keypoints(encode_keypoints(kp), "x", channels=8, max_keypoints=10)) == 10
