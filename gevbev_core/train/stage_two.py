@@ -76,9 +76,9 @@ class EgoSample:
 
 @torch.no_grad()
 def cache_frame(model: GevBEV, frame: ScenarioFrame) -> list[EgoSample]:
-    """Stage one on every CAV of the frame (each in its own frame), the keypoints it would
-    share (inside its own proposals, as at inference), and one EgoSample per CAV as the ego.
-    Jittered GT RoIs see the keypoints of the CAVs whose proposals overlap them."""
+    """Stage one on every CAV of the frame (each in its own frame), keypoints inside its
+    proposals and its GT boxes (a training augmentation: at inference a CAV shares the ones
+    inside its proposals only), and one EgoSample per CAV as the ego."""
     from gevbev_core.eval.run import cav_samples
 
     if model.roi_head is None:
@@ -99,9 +99,15 @@ def cache_frame(model: GevBEV, frame: ScenarioFrame) -> list[EgoSample]:
     for b, (s, det) in enumerate(zip(samples, dets, strict=True)):
         xyz, p0, real = model.keypoint_candidates(feats, points, b)
         xyz_np = xyz.numpy()
-        # Exactly what the CAV shares at inference (GevBEV.keypoints): inside its proposals.
+        # Inside its proposals AND its GT boxes: more than it shares at inference (proposals
+        # only), so that jittered GT RoIs see keypoints too. Measured against inference-exact
+        # selection (docs/RESULTS.md, stage two): AP@0.7 24.9 vs 22.9 on 30 test frames.
         rows = keypoint_rows(
-            xyz_np, real, det.boxes, margin=cfg.keypoint_margin, max_keypoints=cfg.max_keypoints
+            xyz_np,
+            real,
+            np.concatenate([det.boxes, s.boxes.data]),
+            margin=cfg.keypoint_margin,
+            max_keypoints=cfg.max_keypoints,
         )
         caches[s.cav_ids[0]] = CavCache(
             det.boxes, det.scores, xyz_np[rows], p0.numpy()[rows].astype(np.float16)
