@@ -58,12 +58,21 @@ def main() -> int:
     finally:
         group.stop_all()
     answer_ms = [ms for node in nodes[1:] for ms in _final(node.lines).get("answer_ms", [])]
+    stages: dict[str, list[float]] = {}
+    for node in nodes[1:]:
+        for name, values in _final(node.lines).get("answer_stages_ms", {}).items():
+            stages.setdefault(name, []).extend(values)
     result: dict[str, object] = {
         "frames": len(latencies),
         "latency_ms_median": round(statistics.median(latencies), 2) if latencies else None,
         "latency_ms_p90": round(float(np.percentile(latencies, 90)), 2) if latencies else None,
         "latency_ms_max": round(max(latencies), 2) if latencies else None,
         "coop_answer_ms_median": round(statistics.median(answer_ms), 2) if answer_ms else None,
+        **{
+            f"coop_{name}_ms_median": round(statistics.median(v), 2)
+            for name, v in stages.items()
+            if v
+        },
         "target_median_ms": 20,
     }
     print(json.dumps(result, indent=1))

@@ -100,6 +100,8 @@ class CavNode:
         self.processing_ms: list[float] = []
         self.published: list[tuple[str, int, int]] = []  # (ego id, request seq, bytes)
         self.answer_ms: list[float] = []  # request received -> response published
+        # per answer, ms: request waiting in the queue, field evaluation, message, publish
+        self.answer_stages: dict[str, list[float]] = {}
         self.stopping = False
         ns = f"/cav_{params.cav_id}"
         self.frame_id = f"cav_{params.cav_id}/lidar"
@@ -319,6 +321,7 @@ class CavNode:
                     continue
                 result = results[max(older)]
                 self.counters.add("answered_with_older_frame")
+            self._stage("queued", received)
             try:
                 self.respond(request, frame_id, result, stage_two=stage_two)
                 self.answer_ms.append(1000 * (time.monotonic() - received))
@@ -343,6 +346,7 @@ class CavNode:
         if not isinstance(pred.road, EvidenceField):
             self.counters.add("no_evidence_variant")
             return
+        t = time.monotonic()
         response = make_response(
             request,
             pred.road,
@@ -352,6 +356,7 @@ class CavNode:
             sender_id=self.params.cav_id,
             stamp_ns=result.stamp_ns,
         )
+        t = self._stage("make_response", t)
         det = pred.detections
         msg = response_to_msg(
             response,
@@ -364,9 +369,16 @@ class CavNode:
             packed_keypoints=result.packed_keypoints,
         )
         data = wire_bytes(msg)
+        t = self._stage("message", t)
         self.pub_resp.publish(data)
+        self._stage("publish", t)
         self.published.append((request.ego_id, request.seq, len(data)))
         self.counters.add("responses")
+
+    def _stage(self, name: str, since: float) -> float:
+        now = time.monotonic()
+        self.answer_stages.setdefault(name, []).append(1000 * (now - since))
+        return now
 
     # ------------------------------------------------------------------ diagnostics
     def summary(self, publish: bool = True) -> None:
@@ -429,6 +441,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             "processing_ms": cav.processing_ms,
             "published_responses": cav.published,
             "answer_ms": cav.answer_ms,
+            "answer_stages_ms": cav.answer_stages,
         }
         print(f"cav_node final: {json.dumps(final)}", flush=True)
         node.destroy_node()
