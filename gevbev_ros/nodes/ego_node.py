@@ -5,7 +5,8 @@ Per ego map (/cav_<ego>/evidential_map from the ego's own cav_node) and per requ
 latched /gt/road map); share_all: every cell, the baseline), it publishes a CpmRequest on
 /cpm/request, collects the /cav_*/cpm/response answers until the deadline (default 50 ms after
 the request), fuses the evidence by summation and publishes /ego/fused_map (EvidentialMap,
-raster part) for the primary mode, /ego/fused_boxes (late fusion of all stage-one proposals)
+raster part) for the primary mode, /ego/fused_boxes (late fusion of the ego's stage-one
+boxes and the proposals inside the fused responses, refined by stage two)
 and /ego/stats (gevbev_msgs/FusionStats per mode: bytes per sender and layer, late / missing,
 latency, and IoU against the ground-truth topics when they are published). Late, duplicate or
 malformed responses are counted and dropped; the node goes on.
@@ -103,7 +104,7 @@ class EgoNode:
         self.sent_at: dict[int, float] = {}
         self.hd_map: Any = None
         self.gt_boxes: dict[int, Any] = {}
-        self.proposals: dict[str, tuple[int, Any, np.ndarray]] = {}
+        self.ego_proposals: tuple[int, Any, np.ndarray] | None = None  # (stamp, boxes, scores)
         self.latencies: list[float] = []
         self.roi_head = load_roi_head(params.checkpoint) if params.stage_two else None
         if params.stage_two and self.roi_head is None:
@@ -123,6 +124,8 @@ class EgoNode:
         latched = default_qos("nav_msgs/msg/OccupancyGrid", "/gt/road")
         node.create_subscription(OccupancyGrid, "/gt/road", self.on_road, latched)
         node.create_subscription(BoxArray, "/gt/objects", self.on_gt_objects, reliable)
+        # the ego's own boxes; the cooperative CAVs' come inside their responses
+        node.create_subscription(BoxArray, f"{ego_ns}/proposals", self.on_ego_proposals, reliable)
         if self.roi_head is not None:
             node.create_subscription(
                 PointCloud2, f"{ego_ns}/keypoints", self.on_ego_keypoints, reliable
@@ -136,7 +139,7 @@ class EgoNode:
 
     # ------------------------------------------------------------------ subscriptions
     def subscribe_cav(self, cav: str) -> None:
-        from gevbev_msgs.msg import BoxArray, CpmResponse
+        from gevbev_msgs.msg import CpmResponse
 
         from gevbev_ros.bridge.msgtypes import default_qos
 
@@ -144,11 +147,8 @@ class EgoNode:
             return
         qos = default_qos("gevbev_msgs/msg/CpmResponse", "")
         topic = f"/cav_{cav}/cpm/response"
-        self.response_subs[cav] = (
-            self.node.create_subscription(CpmResponse, topic, self.on_response, qos, raw=True),
-            self.node.create_subscription(
-                BoxArray, f"/cav_{cav}/proposals", self._on_proposals(cav), qos
-            ),
+        self.response_subs[cav] = self.node.create_subscription(
+            CpmResponse, topic, self.on_response, qos, raw=True
         )
 
     def discover(self) -> None:
@@ -197,20 +197,17 @@ class EgoNode:
             while len(self.ego_keypoints) > 10:
                 self.ego_keypoints.popitem(last=False)
 
-    def _on_proposals(self, cav: str) -> Any:
-        def cb(msg: Any) -> None:
-            from gevbev_ros.bridge.boxes import from_box_array
-            from gevbev_ros.bridge.geometry import ns_from_time
+    def on_ego_proposals(self, msg: Any) -> None:
+        from gevbev_ros.bridge.boxes import from_box_array
+        from gevbev_ros.bridge.geometry import ns_from_time
 
-            try:
-                boxes, scores = from_box_array(msg)
-            except ValueError as exc:
-                self.counters.add("bad_proposals")
-                self.log.error(f"/cav_{cav}/proposals: {exc}")
-                return
-            self.proposals[cav] = (ns_from_time(msg.header.stamp), boxes, scores)
-
-        return cb
+        try:
+            boxes, scores = from_box_array(msg)
+        except ValueError as exc:
+            self.counters.add("bad_proposals")
+            self.log.error(f"/cav_{self.params.ego_id}/proposals: {exc}")
+            return
+        self.ego_proposals = (ns_from_time(msg.header.stamp), boxes, scores)
 
     # ------------------------------------------------------------------ requests
     def on_map(self, msg: Any) -> None:
@@ -456,32 +453,64 @@ class EgoNode:
             part.cell_evidence = to_seq(layer.evidence[cells].ravel(), np.float32)
         self.pub_fused.publish(wire_bytes(msg))
 
+    def fused_responses(self, job: Pending, fused_senders: set[str]) -> list[Any]:
+        """The response messages whose evidence fuse() used: per sender its first copy that
+        decoded and arrived in time (no late or duplicate copies), in arrival order."""
+        from gevbev_core.errors import CpmDecodeError
+
+        deadline = job.request.deadline_ns
+        out, taken = [], set()
+        for (msg, _, arrival), decoded in zip(job.responses, job.decoded, strict=True):
+            sender = msg.sender_id
+            if (
+                isinstance(decoded, CpmDecodeError)
+                or sender not in fused_senders
+                or sender in taken
+                or (deadline is not None and arrival > deadline)
+            ):
+                continue
+            taken.add(sender)
+            out.append(msg)
+        return out
+
     def publish_fused_boxes(self, job: Pending, fused_senders: set[str]) -> None:
-        """Late fusion of every CAV's newest stage-one boxes at this frame, then stage two:
-        refined with the keypoints of the ego and of the CAVs whose evidence was fused."""
+        """Late fusion of the ego's stage-one boxes of this frame and of the proposals inside
+        the fused responses, then stage two: refined with the keypoints of the ego and of
+        those responses."""
         from gevbev_core.data.types import Boxes3D
+        from gevbev_core.errors import CpmDecodeError
         from gevbev_core.model.det_head import late_fusion
         from gevbev_ros.bridge.boxes import to_box_array
+        from gevbev_ros.bridge.cpm import proposals_from_msg
+        from gevbev_ros.bridge.geometry import matrix_from_pose
         from gevbev_ros.bridge.wire import wire_bytes
 
         frame = f"cav_{self.params.ego_id}/lidar"
         boxes, scores, transforms = [], [], []
+        own = self.ego_proposals
+        if own is not None and own[0] == job.stamp_ns:
+            boxes.append(own[1].data)
+            scores.append(own[2])
+            transforms.append(np.eye(4))
         t_ego_inv = np.linalg.inv(job.request.t_map_from_ego)
-        for cav, (stamp, b, s) in list(self.proposals.items()):
-            if stamp != job.stamp_ns:
+        responses = self.fused_responses(job, fused_senders)
+        for msg in responses:
+            try:
+                b, sc = proposals_from_msg(msg)
+                t = t_ego_inv @ matrix_from_pose(msg.sender_pose)
+            except (CpmDecodeError, ValueError) as exc:
+                self.counters.add("bad_proposals")
+                self.log.error(f"proposals from {msg.sender_id!r}: {exc}")
                 continue
-            pose = self._sender_pose(cav, job)
-            if pose is None:
-                continue
-            boxes.append(b.data)
-            scores.append(s)
-            transforms.append(t_ego_inv @ pose)
+            boxes.append(b)
+            scores.append(sc)
+            transforms.append(t)
         fused = late_fusion(boxes, scores, transforms) if boxes else None
         if fused is None:
             return
         out_boxes, out_scores = fused.boxes, fused.scores
         if self.roi_head is not None:
-            kp = self.keypoints_for(job, frame, t_ego_inv, fused_senders)
+            kp = self.keypoints_for(job, frame, t_ego_inv, responses)
             refined = self.roi_head.refine(fused.boxes, fused.scores, kp)
             out_boxes, out_scores = refined.boxes, refined.scores
             job.keypoints_used, job.boxes_refined = len(kp), int(refined.refined.sum())
@@ -489,11 +518,10 @@ class EgoNode:
         self.pub_boxes.publish(wire_bytes(to_box_array(out, job.stamp_ns, out_scores)))
 
     def keypoints_for(
-        self, job: Pending, frame: str, t_ego_inv: np.ndarray, fused_senders: set[str]
+        self, job: Pending, frame: str, t_ego_inv: np.ndarray, responses: list[Any]
     ) -> Any:
-        """The ego's own keypoints of the frame and those of the responses whose evidence
-        fuse() used (one per sender, in time: no late or duplicate copies), in the ego frame
-        (stage-two input)."""
+        """The ego's own keypoints of the frame and those of the fused responses (see
+        fused_responses) that carry a stage-two part, in the ego frame (stage-two input)."""
         from gevbev_core.errors import CpmDecodeError
         from gevbev_core.model.keypoints import Keypoints
         from gevbev_ros.bridge.cpm import keypoints_from_msg
@@ -511,19 +539,9 @@ class EgoNode:
             self.log.error(f"own keypoints have {own.channels} features, the head {channels}")
         else:
             parts.append(Keypoints(own.xyz, own.features, frame))
-        deadline = job.request.deadline_ns
-        taken: set[str] = set()
-        for (msg, _, arrival), decoded in zip(job.responses, job.decoded, strict=True):
-            sender = msg.sender_id
-            if (
-                isinstance(decoded, CpmDecodeError)
-                or sender not in fused_senders
-                or sender in taken
-                or (deadline is not None and arrival > deadline)
-                or not (len(msg.keypoint_xyz) or len(msg.keypoint_packed))
-            ):
-                continue  # not fused, a second or late copy, or no stage-two part
-            taken.add(sender)
+        for msg in responses:
+            if not (len(msg.keypoint_xyz) or len(msg.keypoint_packed)):
+                continue  # no stage-two part (not asked for, or the sender has no stage two)
             try:
                 xyz, feats = keypoints_from_msg(msg, channels=channels)
                 t = t_ego_inv @ matrix_from_pose(msg.sender_pose)
@@ -533,16 +551,6 @@ class EgoNode:
                 continue
             parts.append(Keypoints(xyz, feats, msg.header.frame_id).transformed(t, frame))
         return Keypoints.concat(parts, frame, channels)
-
-    def _sender_pose(self, cav: str, job: Pending) -> np.ndarray | None:
-        if cav == self.params.ego_id:
-            return np.asarray(job.request.t_map_from_ego)
-        for msg, _, _ in job.responses:
-            if msg.sender_id == cav:
-                from gevbev_ros.bridge.geometry import matrix_from_pose
-
-                return matrix_from_pose(msg.sender_pose)
-        return None
 
     def ious(self, job: Pending, result: Any) -> dict[str, float]:
         """Fused and ego-only IoU_all (%) per layer against /gt/road and /gt/objects."""
