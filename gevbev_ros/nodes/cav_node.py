@@ -382,8 +382,6 @@ class CavNode:
 
     # ------------------------------------------------------------------ diagnostics
     def summary(self, publish: bool = True) -> None:
-        from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-
         times = self.processing_ms[-100:]
         median = float(np.median(times)) if times else float("nan")
         values = dict(self.counters.values)
@@ -392,16 +390,15 @@ class CavNode:
             f"{values.get('dropped_stale', 0)} dropped, {values.get('responses', 0)} responses, "
             f"median {median:.0f} ms/frame, counters {values}"
         )
-        status = DiagnosticStatus(
-            level=DiagnosticStatus.OK,
-            name=f"gevbev/cav_node/{self.params.cav_id}",
-            message=f"median {median:.0f} ms/frame",
-            hardware_id=self.params.cav_id,
-            values=[KeyValue(key="median_ms", value=f"{median:.1f}")]
-            + [KeyValue(key=k, value=str(v)) for k, v in sorted(values.items())],
-        )
         if publish:
-            self.pub_diag.publish(DiagnosticArray(status=[status]))
+            self.pub_diag.publish(
+                self.counters.diagnostics(
+                    f"gevbev/cav_node/{self.params.cav_id}",
+                    self.params.cav_id,
+                    f"median {median:.0f} ms/frame",
+                    median_ms=f"{median:.1f}",
+                )
+            )
 
     def close(self) -> None:
         self.stopping = True

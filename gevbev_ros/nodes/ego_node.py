@@ -593,23 +593,20 @@ class EgoNode:
         return gts
 
     def summary(self, publish: bool = True) -> None:
-        from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-
         lat = self.latencies[-200:]
         p50 = float(np.median(lat)) if lat else float("nan")
         values = dict(self.counters.values)
         self.log.info(f"ego {self.params.ego_id}: median latency {p50:.1f} ms, counters {values}")
         if not publish:
             return
-        status = DiagnosticStatus(
-            level=DiagnosticStatus.OK,
-            name=f"gevbev/ego_node/{self.params.ego_id}",
-            message=f"median request -> fused latency {p50:.1f} ms",
-            hardware_id=self.params.ego_id,
-            values=[KeyValue(key="median_latency_ms", value=f"{p50:.1f}")]
-            + [KeyValue(key=k, value=str(v)) for k, v in sorted(values.items())],
+        self.pub_diag.publish(
+            self.counters.diagnostics(
+                f"gevbev/ego_node/{self.params.ego_id}",
+                self.params.ego_id,
+                f"median request -> fused latency {p50:.1f} ms",
+                median_latency_ms=f"{p50:.1f}",
+            )
         )
-        self.pub_diag.publish(DiagnosticArray(status=[status]))
 
 
 def _iou(pred: np.ndarray, gt: np.ndarray) -> float:
