@@ -108,11 +108,12 @@ class FusedLayer:
 class FusionStats:
     """What happened to the responses: used once, late (after the deadline), duplicate (same
     sender and seq again), stale (for another ego or request seq), invalid (cells outside the
-    request or bad evidence); cells_by_sender: sender -> (road cells, object cells) used;
-    missing: expected senders (sorted) of which no response was used; problems: one line per
-    dropped response, for the log."""
+    request or bad evidence); used_index: positions (increasing) in fuse()'s `responses` of
+    the ones fused; cells_by_sender: sender -> (road cells, object cells) used; missing:
+    expected senders (sorted) of which no response was used; problems: one line per dropped
+    response, for the log."""
 
-    used: int = 0
+    used_index: tuple[int, ...] = ()
     late: int = 0
     duplicate: int = 0
     stale: int = 0
@@ -120,6 +121,11 @@ class FusionStats:
     cells_by_sender: dict[str, tuple[int, int]] = field(default_factory=dict)
     missing: tuple[str, ...] = ()
     problems: tuple[str, ...] = ()
+
+    @property
+    def used(self) -> int:
+        """How many responses were fused."""
+        return len(self.used_index)
 
 
 @dataclass(frozen=True)
@@ -200,6 +206,7 @@ def fuse(
     if arrival_ns is not None and len(arrival_ns) != len(responses):
         raise ValueError(f"fuse: {len(arrival_ns)} arrival times for {len(responses)} responses")
     used: list[CpmResponseData] = []
+    used_index: list[int] = []
     seen: set[str] = set()
     counts = {"late": 0, "duplicate": 0, "stale": 0, "invalid": 0}
     problems: list[str] = []
@@ -225,8 +232,9 @@ def fuse(
             continue
         seen.add(r.sender_id)
         used.append(r)
+        used_index.append(i)
     stats = FusionStats(
-        used=len(used),
+        used_index=tuple(used_index),
         cells_by_sender={r.sender_id: (len(r.road), len(r.object)) for r in used},
         missing=tuple(sorted(set(expected_senders) - seen)),
         problems=tuple(problems),

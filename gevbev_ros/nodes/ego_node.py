@@ -388,15 +388,14 @@ class EgoNode:
             self.publish_fused(job, result)
         latency_ms = 1000 * (time.monotonic() - job.published)
         # the fused map is out: boxes, logs, IoU and stats do not delay it
+        rows = [sizes[i] for i in result.stats.used_index]  # (message, bytes) of the fused
         if primary:
-            self.publish_fused_boxes(job, set(result.stats.cells_by_sender))
+            self.publish_fused_boxes(job, [m for m, _ in rows])
         for line in bad:
             self.log.warning(line)
         self.counters.add("responses_late", result.stats.late)
         self.counters.add("responses_invalid", invalid + result.stats.invalid)
         self.counters.add("responses_fused", result.stats.used)
-        used = {s for s in result.stats.cells_by_sender}
-        rows = [(m, b) for m, b in sizes if m.sender_id in used]
         self.latencies.append(latency_ms)
         iou = self.ious(job, result)
         stats = FusionStats(
@@ -453,30 +452,10 @@ class EgoNode:
             part.cell_evidence = to_seq(layer.evidence[cells].ravel(), np.float32)
         self.pub_fused.publish(wire_bytes(msg))
 
-    def fused_responses(self, job: Pending, fused_senders: set[str]) -> list[Any]:
-        """The response messages whose evidence fuse() used: per sender its first copy that
-        decoded and arrived in time (no late or duplicate copies), in arrival order."""
-        from gevbev_core.errors import CpmDecodeError
-
-        deadline = job.request.deadline_ns
-        out, taken = [], set()
-        for (msg, _, arrival), decoded in zip(job.responses, job.decoded, strict=True):
-            sender = msg.sender_id
-            if (
-                isinstance(decoded, CpmDecodeError)
-                or sender not in fused_senders
-                or sender in taken
-                or (deadline is not None and arrival > deadline)
-            ):
-                continue
-            taken.add(sender)
-            out.append(msg)
-        return out
-
-    def publish_fused_boxes(self, job: Pending, fused_senders: set[str]) -> None:
+    def publish_fused_boxes(self, job: Pending, responses: list[Any]) -> None:
         """Late fusion of the ego's stage-one boxes of this frame and of the proposals inside
-        the fused responses, then stage two: refined with the keypoints of the ego and of
-        those responses."""
+        `responses` (the messages whose evidence fuse() used), then stage two: refined with
+        the keypoints of the ego and of those responses."""
         from gevbev_core.data.types import Boxes3D
         from gevbev_core.errors import CpmDecodeError
         from gevbev_core.model.det_head import late_fusion
@@ -493,7 +472,6 @@ class EgoNode:
             scores.append(own[2])
             transforms.append(np.eye(4))
         t_ego_inv = np.linalg.inv(job.request.t_map_from_ego)
-        responses = self.fused_responses(job, fused_senders)
         for msg in responses:
             try:
                 b, sc = proposals_from_msg(msg)
@@ -520,8 +498,8 @@ class EgoNode:
     def keypoints_for(
         self, job: Pending, frame: str, t_ego_inv: np.ndarray, responses: list[Any]
     ) -> Any:
-        """The ego's own keypoints of the frame and those of the fused responses (see
-        fused_responses) that carry a stage-two part, in the ego frame (stage-two input)."""
+        """The ego's own keypoints of the frame and those of the fused responses that carry a
+        stage-two part, in the ego frame (stage-two input)."""
         from gevbev_core.errors import CpmDecodeError
         from gevbev_core.model.keypoints import Keypoints
         from gevbev_ros.bridge.cpm import keypoints_from_msg

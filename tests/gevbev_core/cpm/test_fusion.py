@@ -130,6 +130,7 @@ def test_late_duplicate_stale_invalid() -> None:
     out = fuse(req, road, obj, [a, b, late, dup, stale, other_ego, bad, nan])
     s = out.stats
     assert (s.used, s.late, s.duplicate, s.stale, s.invalid) == (2, 1, 1, 2, 2)
+    assert s.used_index == (0, 1)  # which of the given responses were fused
     assert set(s.cells_by_sender) == {"a", "b"} and len(s.problems) == 6
     assert any("not requested" in p for p in s.problems)
     check(out.road, road, [a.road, b.road])
