@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import argparse
+import json
 import sys
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -100,43 +102,56 @@ def _parse_noise(text: str) -> tuple[float, float]:
     return t, r
 
 
-def _cmd_eval(args: argparse.Namespace) -> int:
-    import json
-
+def _with_model(command: str, ckpt: Path | None, job: Callable[[Any], Any]) -> Any:
+    """job(model) with the checkpoint (the shipped weights by default); a GevbevError is
+    printed as `gevbev COMMAND: ...` and gives None."""
     from gevbev_core.errors import GevbevError
-    from gevbev_core.eval.run import evaluate, loc_noise_sweep
     from gevbev_core.train.loop import load_checkpoint
     from gevbev_ros.weights import DEFAULT_WEIGHTS
 
-    ckpt = args.ckpt or DEFAULT_WEIGHTS
     try:
-        model, _ = load_checkpoint(ckpt)
-        if args.loc_noise_sweep:
-            result: object = loc_noise_sweep(
-                args.data,
-                model,
-                res=args.res,
-                max_frames=args.max_frames,
-                plots_dir=args.plots,
-                threads=args.threads,
-            )
-        else:
-            result = evaluate(
-                args.data,
-                model,
-                res=args.res,
-                max_frames=args.max_frames,
-                loc_noise=args.loc_noise,
-                plots_dir=args.plots,
-                threads=args.threads,
-            )
+        model, _ = load_checkpoint(ckpt or DEFAULT_WEIGHTS)
+        return job(model)
     except GevbevError as exc:
-        print(f"gevbev eval: {exc}", file=sys.stderr)
+        print(f"gevbev {command}: {exc}", file=sys.stderr)
+        return None
+
+
+def _write_json(path: Path, data: object) -> str:
+    """The JSON text of data (strict: NaN must have become null), written to path."""
+    text = json.dumps(data, indent=1, allow_nan=False)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(text + "\n")
+    return text
+
+
+def _cmd_eval(args: argparse.Namespace) -> int:
+    from gevbev_core.eval.run import evaluate, loc_noise_sweep
+
+    def job(model: Any) -> object:
+        if args.loc_noise_sweep:
+            return loc_noise_sweep(
+                args.data,
+                model,
+                res=args.res,
+                max_frames=args.max_frames,
+                plots_dir=args.plots,
+                threads=args.threads,
+            )
+        return evaluate(
+            args.data,
+            model,
+            res=args.res,
+            max_frames=args.max_frames,
+            loc_noise=args.loc_noise,
+            plots_dir=args.plots,
+            threads=args.threads,
+        )
+
+    result = _with_model("eval", args.ckpt, job)
+    if result is None:
         return 1
-    text = json.dumps(result, indent=1, allow_nan=False)
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(text + "\n")
+    text = _write_json(args.json, result) if args.json else json.dumps(result, indent=1)
     if isinstance(result, dict):
         _print_eval(result)
     else:
@@ -199,27 +214,18 @@ def add_eval(sub: argparse._SubParsersAction) -> None:
 
 
 def _cmd_cpm_sweep(args: argparse.Namespace) -> int:
-    import json
-
-    from gevbev_core.errors import GevbevError
     from gevbev_core.eval.cpm_sweep import cpm_sweep, plot_cpm_sweep
-    from gevbev_core.train.loop import load_checkpoint
-    from gevbev_ros.weights import DEFAULT_WEIGHTS
 
-    try:
-        model, _ = load_checkpoint(args.ckpt or DEFAULT_WEIGHTS)
-        records = cpm_sweep(
-            args.data,
-            model,
-            max_frames=args.max_frames,
-            u_coop=args.u_coop,
-            threads=args.threads,
-        )
-    except GevbevError as exc:
-        print(f"gevbev cpm-sweep: {exc}", file=sys.stderr)
+    records = _with_model(
+        "cpm-sweep",
+        args.ckpt,
+        lambda model: cpm_sweep(
+            args.data, model, max_frames=args.max_frames, u_coop=args.u_coop, threads=args.threads
+        ),
+    )
+    if records is None:
         return 1
-    args.json.parent.mkdir(parents=True, exist_ok=True)
-    args.json.write_text(json.dumps(records, indent=1) + "\n")
+    _write_json(args.json, records)
     if args.plot:
         plot_cpm_sweep(records, args.plot)
     print(
