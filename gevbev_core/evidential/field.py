@@ -23,8 +23,9 @@ NU_DEFAULT = 2.0
 CELL_DEFAULT = 0.4
 #: Distances within this fraction of nu below nu count as "not within nu": grids whose spacing
 #: divides nu (0.4 m cells, nu = 2 m) then decide their exact-nu pairs the same way whatever the
-#: float rounding of the coordinates.
-BOUNDARY_TOL = 1e-6
+#: float rounding of the coordinates. A float32 distance between points up to 50 m out is off
+#: by up to ~5e-6 m, so the margin (2e-5 m at nu = 2 m) must be above that (1e-6 was not).
+BOUNDARY_TOL = 1e-5
 
 
 def _as_f32(x: NDArray[np.floating], cols: int, what: str) -> F32:
@@ -117,9 +118,7 @@ class EvidenceField:
     def rasterize(self, grid: GridSpec) -> tuple[NDArray[np.uint32], F32]:
         """Observed cells of `grid` (cell centre observed): row-major cell index uint32[M] in
         increasing order and their evidence float32[M, 2] drawn at the cell centres."""
-        ev, obs = self.draw_observed(grid.cell_centers())
-        idx = np.flatnonzero(obs)
-        return idx.astype(np.uint32), ev[idx]
+        return rasterize_shared([self], grid)[0]
 
     def _evaluate(
         self, query_xy: NDArray[np.floating], *, want_evidence: bool
@@ -314,8 +313,14 @@ def draw_in_frame(
 def rasterize_shared(
     fields: Sequence[EvidenceField], grid: GridSpec
 ) -> list[tuple[NDArray[np.uint32], F32]]:
-    """EvidenceField.rasterize of every field on `grid`, the layers of one prediction sharing
-    one neighbour search (draw_observed_shared)."""
+    """EvidenceField.rasterize of every field on `grid`. Gaussian fields whose centres sit on
+    the grid's cell centres (a CAV's own map) are summed by dense stencils (lattice.py);
+    others share one neighbour search (draw_observed_shared)."""
+    from gevbev_core.evidential.lattice import rasterize_on_lattice  # imports this module
+
+    on_lattice = rasterize_on_lattice(fields, grid)
+    if on_lattice is not None:
+        return on_lattice
     out = []
     for ev, obs in draw_observed_shared(fields, grid.cell_centers()):
         idx = np.flatnonzero(obs)
