@@ -26,9 +26,15 @@ def _cloud(beams: int, seed: int) -> Any:
     return render_frame(scenario, 0)[0].points
 
 
-def run(ckpt: Path | None, *, beams: int, runs: int, threads: int, seed: int) -> dict[str, Any]:
+def run(
+    ckpt: Path | None, *, beams: int, runs: int, threads: int, seed: int, head_precision: str
+) -> dict[str, Any]:
     from gevbev_core.data.types import GridSpec
-    from gevbev_core.evidential.field import EvidenceField, rasterize_shared
+    from gevbev_core.evidential.field import (
+        EvidenceField,
+        draw_observed_shared,
+        rasterize_shared,
+    )
     from gevbev_core.model.gevbev import GevBEV, ModelConfig
     from gevbev_core.model.runtime import Perception
     from gevbev_core.model.voxelize import PointBatch
@@ -39,6 +45,7 @@ def run(ckpt: Path | None, *, beams: int, runs: int, threads: int, seed: int) ->
         shipped = Path(__file__).resolve().parent.parent / "gevbev_core" / "weights" / "gevbev.pt"
         ckpt = shipped if shipped.is_file() else None
     model = load_checkpoint(ckpt)[0] if ckpt else GevBEV(ModelConfig()).eval()
+    model.set_head_precision(head_precision)
     perception = Perception(model)
     cloud = _cloud(beams, seed)
     grid = GridSpec.centered(50.0, 0.4)
@@ -88,6 +95,11 @@ def run(ckpt: Path | None, *, beams: int, runs: int, threads: int, seed: int) ->
             t = lap("evidence map 0.4 m", t)
             # the standalone voxelize pass only splits the stages; the backbone repeats it
             times.setdefault("total", []).append(1000 * (t - t_start) - times["voxelize"][-1])
+            if isinstance(fr, EvidenceField) and isinstance(fo, EvidenceField):
+                # The general pair path on the same cells, for comparison (not in the total).
+                t = time.perf_counter()
+                draw_observed_shared([fr, fo], grid.cell_centers())
+                lap("evidence map, pair path (reference)", t)
             del dets
         if run_index < 3:  # warm-up
             for v in times.values():
@@ -104,6 +116,7 @@ def run(ckpt: Path | None, *, beams: int, runs: int, threads: int, seed: int) ->
         "points_in": len(cloud),
         "points_model": n_points,
         "threads": threads,
+        "head_precision": head_precision,
         "runs": runs,
         "variant": model.config.variant,
         "stages": stages,
@@ -122,8 +135,21 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=4242)
     p.add_argument("--json", type=Path, default=None)
     p.add_argument("--no-write", action="store_true", help="leave docs/benchmarks alone")
+    p.add_argument(
+        "--head-precision",
+        default="fp32",
+        choices=("fp32", "bf16"),
+        help="distribution heads' dense convs (GevBEV.set_head_precision)",
+    )
     args = p.parse_args(argv)
-    result = run(args.ckpt, beams=args.beams, runs=args.runs, threads=args.threads, seed=args.seed)
+    result = run(
+        args.ckpt,
+        beams=args.beams,
+        runs=args.runs,
+        threads=args.threads,
+        seed=args.seed,
+        head_precision=args.head_precision,
+    )
     print(json.dumps(result, indent=1))
     if args.json:
         args.json.write_text(json.dumps(result, indent=1) + "\n")
@@ -134,9 +160,11 @@ def main(argv: list[str] | None = None) -> int:
         notes = (
             f"{result['beams']}-beam synthetic cloud, {result['points_in']} points in, "
             f"{result['points_model']} to the model (with free-space points, cropped), "
-            f"{result['threads']} torch threads, {result['runs']} runs after 3 warm-ups; "
+            f"{result['threads']} torch threads, heads {result['head_precision']}, "
+            f"{result['runs']} runs after 3 warm-ups; "
             f"target: total <= 100 ms. 'backbone (all)' includes voxelize (timed alone too; the "
-            "total counts it once)."
+            "total counts it once); the pair path is the general evidence sum on the same cells, "
+            "timed for comparison and not in the total."
         )
         print(write_record("bench_model", "GevBEV forward latency per CAV frame", rows, notes))
     return 0

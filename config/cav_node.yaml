@@ -6,6 +6,7 @@
     checkpoint: ""             # empty: the shipped weights gevbev_core/weights/gevbev.pt
     device: "cpu"              # or "cuda"
     threads: 2                 # torch CPU threads
+    head_precision: "fp32"     # fp32 | bf16 (heads' dense convs; bf16 needs a CPU with bf16)
     grid_extent: 50.0          # m, half size of the map's raster grid
     grid_resolution: 0.4       # m
     u_coop: 1.0                # answer requested cells where u < u_coop (paper: 1.0)

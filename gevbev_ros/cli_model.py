@@ -102,7 +102,9 @@ def _parse_noise(text: str) -> tuple[float, float]:
     return t, r
 
 
-def _with_model(command: str, ckpt: Path | None, job: Callable[[Any], Any]) -> Any:
+def _with_model(
+    command: str, ckpt: Path | None, job: Callable[[Any], Any], head_precision: str = "fp32"
+) -> Any:
     """job(model) with the checkpoint (the shipped weights by default); a GevbevError is
     printed as `gevbev COMMAND: ...` and gives None."""
     from gevbev_core.errors import GevbevError
@@ -111,6 +113,7 @@ def _with_model(command: str, ckpt: Path | None, job: Callable[[Any], Any]) -> A
 
     try:
         model, _ = load_checkpoint(ckpt or DEFAULT_WEIGHTS)
+        model.set_head_precision(head_precision)
         return job(model)
     except GevbevError as exc:
         print(f"gevbev {command}: {exc}", file=sys.stderr)
@@ -148,7 +151,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
             threads=args.threads,
         )
 
-    result = _with_model("eval", args.ckpt, job)
+    result = _with_model("eval", args.ckpt, job, args.head_precision)
     if result is None:
         return 1
     text = _write_json(args.json, result) if args.json else json.dumps(result, indent=1)
@@ -210,6 +213,12 @@ def add_eval(sub: argparse._SubParsersAction) -> None:
         help="sweep 0..0.5 m / 0..1 deg instead (plot loc_noise.png into --plots)",
     )
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    p.add_argument(
+        "--head-precision",
+        default="fp32",
+        choices=("fp32", "bf16"),
+        help="distribution heads' dense convs (bf16: faster on CPUs with native bfloat16)",
+    )
     p.set_defaults(handler=_cmd_eval)
 
 

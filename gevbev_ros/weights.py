@@ -29,6 +29,8 @@ def load_roi_head(checkpoint: str) -> RoiHead | None:
     return model.roi_head.eval() if model.roi_head is not None else None
 
 
-def load_perception(checkpoint: str, device: str = "cpu", threads: int = 0) -> Perception:
+def load_perception(
+    checkpoint: str, device: str = "cpu", threads: int = 0, head_precision: str = "fp32"
+) -> Perception:
     """Perception from `checkpoint`, or the shipped weights when empty; clear error if absent."""
-    return Perception.from_checkpoint(_path(checkpoint), device, threads)
+    return Perception.from_checkpoint(_path(checkpoint), device, threads, head_precision)

@@ -36,6 +36,10 @@ class CoordinateExpansion(nn.Module):
     set, the output sites from a max-pool of the occupancy): the same sites and, up to float
     summation order, the same features; much faster once the expansion fills most of the grid
     (a 64-beam sweep fills about 95 % of it), at B * C * H * W floats of memory.
+
+    dense_dtype (attribute, default None = the features' dtype): the precision of the dense
+    convs in eval mode; torch.bfloat16 halves their time on CPUs with native bf16
+    (GevBEV.set_head_precision). Training always runs them in the features' dtype.
     """
 
     def __init__(
@@ -60,6 +64,7 @@ class CoordinateExpansion(nn.Module):
             cin = channels
         self.act = nn.LeakyReLU(slope)
         self.out_channels = cin
+        self.dense_dtype: torch.dtype | None = None
 
     def _layers(self) -> list[tuple[SparseConv2d, nn.BatchNorm1d]]:
         out = []
@@ -91,13 +96,17 @@ class CoordinateExpansion(nn.Module):
         idx = p2.coords.to(torch.int64)
         occ = feats.new_zeros((b, 1, h, w))
         occ[idx[:, 0], 0, idx[:, 1], idx[:, 2]] = 1.0
+        low = None if self.training else self.dense_dtype
         for conv, bn in self._layers():
             k = conv.kernel_size[0]
             grid = feats.new_zeros((b, h, w, feats.shape[1]))
             grid = grid.index_put((idx[:, 0], idx[:, 1], idx[:, 2]), feats)
             # Sparse weight [C_out, ky, kx, C_in] is torch's cross-correlation kernel
             # [C_out, C_in, ky, kx]: input cell = output cell - padding + offset.
-            y = F.conv2d(grid.permute(0, 3, 1, 2), conv.weight.permute(0, 3, 1, 2), padding=k // 2)
+            x_in, w_in = grid.permute(0, 3, 1, 2), conv.weight.permute(0, 3, 1, 2)
+            if low is not None:
+                x_in, w_in = x_in.to(low), w_in.to(low)
+            y = F.conv2d(x_in, w_in, padding=k // 2).to(grid.dtype)
             # A regular conv's output sites: every cell whose window holds an active input.
             occ = F.max_pool2d(occ, k, stride=1, padding=k // 2)
             idx = torch.nonzero(occ[:, 0] > 0)  # sorted by (b, y, x)

@@ -126,6 +126,14 @@ class Prediction:
     keypoints: Keypoints | None = None
 
 
+def bf16_native() -> bool:
+    """Whether this CPU runs oneDNN bfloat16 natively (avx512_bf16 or AMX)."""
+    try:
+        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):
+        return False
+
+
 class GevBEV(nn.Module):
     """forward(points) -> ModelOutput; loss(out, targets, epoch); predict(points, frame_ids)."""
 
@@ -137,6 +145,23 @@ class GevBEV(nn.Module):
         self.object_head = DistributionHead(config.object_head)
         self.det_head = DetectionHead(config.det_head)
         self.roi_head = RoiHead(config.roi_head) if config.roi_head is not None else None
+
+    def set_head_precision(self, precision: str) -> None:
+        """Precision of the distribution heads' dense expansion convs at inference: "fp32"
+        (default) or "bf16" (about 2x faster convs on CPUs with native bfloat16, evidence
+        within ~0.2 %; accuracy cost in docs/RESULTS.md). Raises ConfigError for "bf16" where
+        the CPU would emulate it (much slower) or for an unknown name."""
+        if precision not in ("fp32", "bf16"):
+            raise ConfigError(f"head precision must be fp32 or bf16, got {precision!r}")
+        dtype = torch.bfloat16 if precision == "bf16" else None
+        on_cpu = next(self.parameters()).device.type == "cpu"
+        if dtype is not None and on_cpu and not bf16_native():
+            raise ConfigError(
+                "head precision bf16: this CPU has no native bfloat16 (avx512_bf16 / AMX); "
+                "use fp32"
+            )
+        for head in (self.road_head, self.object_head):
+            head.expansion.dense_dtype = dtype
 
     def forward(self, points: PointBatch) -> ModelOutput:
         feats = self.backbone(points)

@@ -37,13 +37,17 @@ class Perception:
     crop: CropRange = field(default_factory=CropRange)
 
     @staticmethod
-    def from_checkpoint(path: Path, device: str = "cpu", threads: int = 0) -> Perception:
+    def from_checkpoint(
+        path: Path, device: str = "cpu", threads: int = 0, head_precision: str = "fp32"
+    ) -> Perception:
+        """Load `path` for inference; head_precision: GevBEV.set_head_precision."""
         from gevbev_core.train.loop import load_checkpoint
 
         if threads > 0:
             torch.set_num_threads(threads)
         dev = torch.device(device)
         model, _ = load_checkpoint(path, dev)
+        model.set_head_precision(head_precision)
         return Perception(model.eval(), dev)
 
     def prepare(self, cloud: PointCloud) -> tuple[np.ndarray, np.ndarray, CloudStats]:

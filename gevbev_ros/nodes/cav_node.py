@@ -39,6 +39,9 @@ class CavNodeParams:
     checkpoint: str = param("", "model checkpoint (.pt); empty: the shipped default weights")
     device: str = param("cpu", "torch device: cpu or cuda")
     threads: int = param(2, "torch CPU threads", lo=1, hi=64)
+    head_precision: str = param(
+        "fp32", "distribution heads' dense convs: fp32 | bf16 (faster on CPUs with bf16)"
+    )
     grid_extent: float = param(50.0, "half size (m) of the map's raster grid", lo=5.0, hi=200.0)
     grid_resolution: float = param(0.4, "cell size (m) of the map's raster grid", lo=0.1, hi=2.0)
     u_coop: float = param(1.0, "answer requested cells where u < u_coop", lo=0.01, hi=1.0)
@@ -85,7 +88,9 @@ class CavNode:
                 )
         self.node, self.params = node, params
         self.log = node.get_logger()
-        self.perception = load_perception(params.checkpoint, params.device, params.threads)
+        self.perception = load_perception(
+            params.checkpoint, params.device, params.threads, params.head_precision
+        )
         head = self.perception.model.roi_head
         if head is not None and params.max_keypoints > 0:
             head.config = dataclasses.replace(head.config, max_keypoints=params.max_keypoints)

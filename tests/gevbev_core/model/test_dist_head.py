@@ -10,6 +10,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+import gevbev_core.model.gevbev as gevbev_module
 from gevbev_core.data.types import GridSpec
 from gevbev_core.errors import ConfigError
 from gevbev_core.evidential.dirichlet import entropy_uncertainty
@@ -18,6 +19,7 @@ from gevbev_core.model.compress import Sparse2D
 from gevbev_core.model.dist_head import DistHeadConfig, DistOutput, DistributionHead
 from gevbev_core.model.dist_head_draw import cell_rows, gauss_draw
 from gevbev_core.model.dist_head_fields import SoftmaxField
+from gevbev_core.model.gevbev import GevBEV, ModelConfig, bf16_native
 from gevbev_core.model.spconv_cpu import SparseConv2d, SparseTensor
 
 VARIANTS = ["gevbev", "evibev", "bev"]
@@ -282,6 +284,43 @@ def test_dense_executor_equals_sparse_with_same_weights(training: bool) -> None:
     torch.testing.assert_close(es.features, ed.features, rtol=1e-10, atol=1e-10)
     torch.testing.assert_close(gs, gd, rtol=1e-10, atol=1e-10)
     torch.testing.assert_close(ws, wd, rtol=1e-10, atol=1e-10)
+
+
+@pytest.mark.skipif(not bf16_native(), reason="this CPU has no native bfloat16")
+def test_bf16_head_precision_is_close_in_eval_and_unused_in_training() -> None:
+    p2 = make_p2(random_sites(300, (30, 40), 2, seed=21))
+    hd = head("gevbev")
+    with torch.no_grad():
+        for p in hd.parameters():  # non-trivial BN statistics and affine terms
+            p.uniform_(0.5, 1.5)
+    outs = {}
+    for training in (False, True):
+        hd.train(training)
+        for dtype in (None, torch.bfloat16):
+            hd.expansion.dense_dtype = dtype
+            torch.manual_seed(0)
+            outs[training, dtype] = hd.expand(p2).features.detach()
+    fp32, bf16 = outs[False, None], outs[False, torch.bfloat16]
+    assert bf16.dtype == torch.float32 and not torch.equal(fp32, bf16)
+    # bfloat16 keeps 8 mantissa bits: products of ~2^-9 relative error, summed over 64 x 25
+    # inputs per output, stay within 2 % of the feature scale.
+    assert float((fp32 - bf16).abs().max()) <= 0.02 * float(fp32.abs().max())
+    assert torch.equal(outs[True, None], outs[True, torch.bfloat16])
+
+
+def test_set_head_precision_checks_name_and_cpu(monkeypatch: pytest.MonkeyPatch) -> None:
+    model = GevBEV(ModelConfig())
+    with pytest.raises(ConfigError, match="fp32 or bf16"):
+        model.set_head_precision("fp16")
+    monkeypatch.setattr(gevbev_module, "bf16_native", lambda: False)
+    with pytest.raises(ConfigError, match="no native bfloat16"):
+        model.set_head_precision("bf16")
+    monkeypatch.setattr(gevbev_module, "bf16_native", lambda: True)
+    model.set_head_precision("bf16")
+    assert model.road_head.expansion.dense_dtype == torch.bfloat16
+    assert model.object_head.expansion.dense_dtype == torch.bfloat16
+    model.set_head_precision("fp32")
+    assert model.road_head.expansion.dense_dtype is None
 
 
 @pytest.mark.parametrize("executor", ["sparse", "dense"])
