@@ -19,6 +19,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
     if args.stage == "two":
         return _train_stage_two(args)
+    if args.stage == "heads":
+        return _train_heads(args)
     model = ModelConfig.for_variant(args.variant, paper_backbone=args.paper_backbone)
     config = TrainConfig(
         epochs=args.epochs,
@@ -61,6 +63,29 @@ def _train_stage_two(args: argparse.Namespace) -> int:
     return 0
 
 
+def _train_heads(args: argparse.Namespace) -> int:
+    from gevbev_core.errors import GevbevError
+    from gevbev_core.train.heads import HeadsConfig, train_heads
+
+    if args.init is None:
+        print("gevbev train: --stage heads needs --init TRAINED_CKPT", file=sys.stderr)
+        return 2
+    try:
+        config = HeadsConfig(
+            steps=args.max_steps or 600,
+            batch_size=args.batch_size,
+            lr=args.lr,
+            seed=args.seed,
+            workers=args.workers,
+            threads=args.threads,
+        )
+        train_heads(args.data, args.init, args.out, args.variant, config)
+    except GevbevError as exc:
+        print(f"gevbev train: {exc}", file=sys.stderr)
+        return 1
+    return 0
+
+
 def add_train(sub: argparse._SubParsersAction) -> None:
     from gevbev_core.model.gevbev import VARIANTS
 
@@ -70,10 +95,14 @@ def add_train(sub: argparse._SubParsersAction) -> None:
         description="Trains on every (frame, CAV) of the scenarios under --data (a split or a "
         "scenario folder); checkpoints to --out every 200 steps and resumes from it. "
         "--stage two trains the stage-two RoI head on the frozen stage one of --init "
-        "(--max-steps steps, default 2000) and writes the whole model to --out.",
+        "(--max-steps steps, default 2000) and writes the whole model to --out. --stage "
+        "heads trains fresh --variant road and object heads (gevbev, evibev, bev) on the "
+        "frozen rest of --init (--max-steps steps, default 600): the head ablation.",
     )
-    p.add_argument("--stage", default="one", choices=("one", "two"))
-    p.add_argument("--init", type=Path, help="stage two: the trained stage-one checkpoint")
+    p.add_argument("--stage", default="one", choices=("one", "two", "heads"))
+    p.add_argument(
+        "--init", type=Path, help="stage two / heads: the trained checkpoint to build on"
+    )
     p.add_argument("--every", type=int, default=1, help="stage two: every k-th frame")
     p.add_argument("--data", type=Path, required=True)
     p.add_argument("--variant", default="gevbev", choices=VARIANTS)

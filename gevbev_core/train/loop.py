@@ -18,7 +18,7 @@ from gevbev_core.errors import ConfigError
 from gevbev_core.model.gevbev import GevBEV, ModelConfig
 from gevbev_core.train.data import Item, TrainSample, collate, list_items, load_item
 
-__all__ = ["TrainConfig", "load_checkpoint", "save_checkpoint", "train"]
+__all__ = ["TrainConfig", "TrainItems", "load_checkpoint", "save_checkpoint", "train"]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -51,7 +51,10 @@ class TrainConfig:
             raise ConfigError("TrainConfig: need epochs >= 1, batch_size >= 1, lr > 0")
 
 
-class _Items(Dataset[TrainSample]):
+class TrainItems(Dataset[TrainSample]):
+    """The (frame, CAV) items as augmented training samples; set `epoch` before each pass
+    (the augmentation of item i is seeded by (seed, epoch, i))."""
+
     def __init__(self, items: list[Item], model: ModelConfig, seed: int) -> None:
         self.items, self.model, self.seed, self.epoch = items, model, seed, 0
 
@@ -107,7 +110,7 @@ def train(
     torch.manual_seed(config.seed)
     device = _device(config.device)
     items = list_items(data)
-    dataset = _Items(items, model_config, config.seed)
+    dataset = TrainItems(items, model_config, config.seed)
     steps_per_epoch = math.ceil(len(items) / config.batch_size)
     total_steps = steps_per_epoch * config.epochs
     if config.max_steps:
