@@ -256,7 +256,7 @@ class CavNode:
         boxes = Boxes3D(det.boxes, self.frame_id)
         self.pub_props.publish(wire_bytes(to_box_array(boxes, stamp_ns, det.scores)))
         if self.params.publish_viewer_layers:
-            # drawing the road field on the viewer grid costs ~50 ms: only for a viewer
+            # rasterizing the road field again for the viewer (~10 ms): only for a viewer
             if self.pub_conf.get_subscription_count() or self.pub_unc.get_subscription_count():
                 self.publish_viewer(stamp_ns, pred)
             if self.pub_boxes.get_subscription_count():
@@ -266,13 +266,18 @@ class CavNode:
 
     def publish_viewer(self, stamp_ns: int, pred: Any) -> None:
         from gevbev_core.evidential.dirichlet import probs_uncertainty
+        from gevbev_core.evidential.field import EvidenceField
         from gevbev_ros.bridge.grid import to_occupancy_grid
 
-        centers = self.grid.cell_centers()
-        ev, observed = pred.road.draw(centers), pred.road.observed(centers)
-        p, u = probs_uncertainty(ev)
-        conf = np.where(observed, np.round(100 * p[:, 0]), -1).astype(np.int8)
-        unc = np.where(observed, np.round(100 * u), -1).astype(np.int8)
+        if isinstance(pred.road, EvidenceField):  # observed cells only
+            cells, ev = pred.road.rasterize(self.grid)
+            p, u = probs_uncertainty(ev)
+        else:  # the bev ablation's softmax field gives probabilities and uncertainty
+            cells, p, u = pred.road.rasterize(self.grid)
+        conf = np.full(self.grid.num_cells, -1, np.int8)
+        unc = np.full(self.grid.num_cells, -1, np.int8)
+        conf[cells] = np.round(100 * p[:, 0])
+        unc[cells] = np.round(100 * u)
         shape = (self.grid.height, self.grid.width)
         self.pub_conf.publish(
             to_occupancy_grid(conf.reshape(shape), self.grid, self.frame_id, stamp_ns)

@@ -3,7 +3,8 @@
 Usage: fault_driver.py REPORT_JSON CAV_ID TIMEOUT_S
 Publishes, in order: a NaN-filled cloud, an empty cloud, a cloud without x/y/z, a valid cloud
 (then waits for its map), a CPM request with an invalid grid, one whose mask claims more cells
-than the grid, one for an unknown CAV, a valid request; records maps and responses received.
+than the grid, one for an unknown CAV, a valid request; records maps and responses received,
+and the valid frame's road cells in its map and in the viewer's confidence grid.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ import numpy as np
 import rclpy
 from geometry_msgs.msg import PoseStamped
 from gevbev_msgs.msg import CpmRequest, CpmResponse, EvidentialMap
+from nav_msgs.msg import OccupancyGrid
 from sensor_msgs.msg import PointCloud2, PointField
 
 from gevbev_core.cpm.select import CpmRequestData, Strategy
@@ -59,12 +61,24 @@ def main() -> None:
     pose_pub = node.create_publisher(PoseStamped, f"{ns}/pose", reliable)
     req_pub = node.create_publisher(CpmRequest, "/cpm/request", reliable)
     got: dict[str, list[int]] = {"maps": [], "responses": []}
-    node.create_subscription(
-        EvidentialMap,
-        f"{ns}/evidential_map",
-        lambda m: got["maps"].append(ns_from_time(m.header.stamp)),
-        reliable,
-    )
+    # Per stamp: the road cells of the map message and what the viewer grid shows.
+    road_cells: dict[int, list[int]] = {}
+    viewer: dict[int, dict[str, list[int]]] = {}
+
+    def on_map(m: EvidentialMap) -> None:
+        stamp = ns_from_time(m.header.stamp)
+        got["maps"].append(stamp)
+        road_cells[stamp] = np.asarray(m.road.cell_index, np.int64).tolist()
+
+    def on_confidence(g: OccupancyGrid) -> None:
+        v = np.asarray(g.data, np.int64)
+        viewer[ns_from_time(g.header.stamp)] = {
+            "observed": np.flatnonzero(v >= 0).tolist(),
+            "values": sorted(set(v.tolist())),
+        }
+
+    node.create_subscription(EvidentialMap, f"{ns}/evidential_map", on_map, reliable)
+    node.create_subscription(OccupancyGrid, f"{ns}/viewer/road_confidence", on_confidence, 1)
     node.create_subscription(
         CpmResponse,
         f"{ns}/cpm/response",
@@ -138,7 +152,16 @@ def main() -> None:
     while 4 not in got["responses"] and time.monotonic() < deadline:
         spin(0.1)
     spin(0.5)
-    report.write_text(json.dumps(got))
+    good_stamp = T0 + 300_000_000
+    report.write_text(
+        json.dumps(
+            {
+                **got,
+                "good_map_road_cells": road_cells.get(good_stamp),
+                "good_viewer": viewer.get(good_stamp),
+            }
+        )
+    )
     node.destroy_node()
     rclpy.try_shutdown()
 

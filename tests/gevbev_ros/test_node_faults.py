@@ -64,6 +64,12 @@ def test_cav_node_counts_bad_input_and_keeps_serving(spawn, tmp_path, checkpoint
     assert got["responses"] == [4]  # only the valid request was answered
     assert got["maps"] == [1_700_000_000_000_000_000 + k * 100_000_000 for k in (0, 1, 3)]
     assert "lacks fields" in out and "CpmRequest from 'ego'" in out  # logged with the reason
+    # The viewer's confidence grid shows the map's observed road cells (percent), -1 elsewhere.
+    cells, shown = got["good_map_road_cells"], got["good_viewer"]
+    assert cells and shown is not None
+    assert shown["observed"] == cells
+    assert -1 in shown["values"]  # the grid's corners lie beyond the ring cloud
+    assert all(v == -1 or 0 <= v <= 100 for v in shown["values"])
 
 
 @pytest.fixture(scope="module")
