@@ -219,7 +219,11 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
         help="per-frame latency of one CAV's forward pass by stage (benchmarks/bench_model.py)",
     )
     p.add_argument("--json", type=Path, default=None)
-    p.add_argument("args", nargs=argparse.REMAINDER, help="--ckpt, --beams, --runs, --threads")
+    p.add_argument(
+        "args",
+        nargs=argparse.REMAINDER,
+        help="--ckpt, --beams, --runs, --threads, --head-precision",
+    )
     p.set_defaults(handler=_cmd_bench)
 
 
