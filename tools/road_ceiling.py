@@ -40,7 +40,7 @@ def main(argv: list[str] | None = None) -> int:
     sys.path.insert(0, str(REPO))
     from gevbev_core.data.sample import CropRange, build_sample
     from gevbev_core.eval.frame import frame_context
-    from gevbev_core.eval.run import _frame_list, predict_frame
+    from gevbev_core.eval.run import frame_list, predict_frame
     from gevbev_core.model.targets import raster_lookup
     from gevbev_core.train.loop import load_checkpoint
     from gevbev_ros.weights import DEFAULT_WEIGHTS
@@ -54,7 +54,7 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     torch.set_num_threads(2)
     model, _ = load_checkpoint(args.ckpt)
-    frames = _frame_list(args.data, None)[:: args.every][: args.frames]
+    frames = frame_list(args.data)[:: args.every][: args.frames]
     model_counts: dict[str, dict[str, list[int]]] = {}
     rule_rows = []
     for _, scenario, fi in frames:

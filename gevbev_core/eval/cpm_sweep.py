@@ -33,7 +33,7 @@ from gevbev_core.data.types import BevRaster, GridSpec, ScenarioFrame
 from gevbev_core.errors import ConfigError, DataFormatError
 from gevbev_core.eval.frame import LAYERS, frame_context
 from gevbev_core.eval.grids import object_gt, sample_raster
-from gevbev_core.eval.run import _frame_list, _torch_threads, predict_frame
+from gevbev_core.eval.run import frame_list, iter_frames, predict_frame
 from gevbev_core.evidential.field import EvidenceField
 from gevbev_core.metrics.bev import BevIouMeter, positive_prediction
 from gevbev_core.model.gevbev import GevBEV, Prediction
@@ -405,25 +405,15 @@ def cpm_sweep(
     if max_frames is not None and max_frames < 1:
         raise ConfigError(f"cpm_sweep: max_frames must be >= 1 or None, got {max_frames}")
     meter = CpmSweepMeter(thresholds, res=res, u_coop=u_coop)
-    frames = _frame_list(Path(data), max_frames)
+    frames = frame_list(Path(data), max_frames)
     maps: dict[int, BevRaster | None] = {}
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=len(frames), unit="frame", desc="cpm sweep", dynamic_ncols=True)
-    try:
-        with _torch_threads(threads):
-            for si, scenario, fi in frames:
-                if si not in maps:
-                    maps[si] = scenario.hd_map()
-                frame = scenario.read_frame(fi)
-                meter.add(frame, predict_frame(model, frame), maps[si])
-                if bar is not None:
-                    bar.update(1)
-    finally:
-        if bar is not None:
-            bar.close()
+    for si, scenario, fi in iter_frames(
+        frames, threads=threads, progress=progress, desc="cpm sweep"
+    ):
+        if si not in maps:
+            maps[si] = scenario.hd_map()
+        frame = scenario.read_frame(fi)
+        meter.add(frame, predict_frame(model, frame), maps[si])
     return meter.records()
 
 

@@ -26,6 +26,8 @@ __all__ = [
     "LOC_NOISE_TRANSLATIONS",
     "cav_samples",
     "evaluate",
+    "frame_list",
+    "iter_frames",
     "loc_noise_sweep",
     "predict_frame",
     "scenario_folders",
@@ -95,12 +97,39 @@ def _torch_threads(n: int | None) -> Iterator[None]:
         torch.set_num_threads(old)
 
 
-def _frame_list(data: Path, max_frames: int | None) -> list[tuple[int, Opv2vScenario, int]]:
+def frame_list(data: Path, max_frames: int | None = None) -> list[tuple[int, Opv2vScenario, int]]:
+    """(scenario number, scenario, frame index) of every frame under `data` (a split or one
+    scenario folder), scenarios in sorted order; the first max_frames when given."""
     out = []
     for si, sdir in enumerate(scenario_folders(data)):
         sc = Opv2vScenario(sdir)
         out += [(si, sc, fi) for fi in sc.frame_indices]
     return out if max_frames is None else out[:max_frames]
+
+
+def iter_frames(
+    frames: Sequence[tuple[int, Opv2vScenario, int]],
+    *,
+    threads: int | None,
+    progress: bool,
+    desc: str,
+) -> Iterator[tuple[int, Opv2vScenario, int]]:
+    """Yield `frames` (frame_list) with torch at `threads` threads (None: as it is) while
+    the loop runs and, with progress, a bar (rate, ETA) that advances after each frame."""
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(frames), unit="frame", desc=desc, dynamic_ncols=True)
+    try:
+        with _torch_threads(threads):
+            for item in frames:
+                yield item
+                if bar is not None:
+                    bar.update(1)
+    finally:
+        if bar is not None:
+            bar.close()
 
 
 def _run(
@@ -124,46 +153,34 @@ def _run(
     for t, r in levels:
         if t < 0 or r < 0:
             raise ConfigError(f"evaluate: loc_noise sigmas must be >= 0, got ({t}, {r})")
-    frames = _frame_list(data, max_frames)
+    frames = frame_list(data, max_frames)
     meters = [Metrics() for _ in levels]
     stages = dict.fromkeys(("load", "model", "maps", "metrics", "plots"), 0.0)
     plotted: set[int] = set()
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=len(frames), unit="frame", desc="eval", dynamic_ncols=True)
-    try:
-        with _torch_threads(threads):
-            for si, scenario, fi in frames:
-                t0 = time.perf_counter()
-                frame = scenario.read_frame(fi)
-                t1 = time.perf_counter()
-                preds = predict_frame(model, frame)
-                t2 = time.perf_counter()
-                stages["load"] += t1 - t0
-                stages["model"] += t2 - t1
-                refine = model.roi_head.refine if model.roi_head is not None else None
-                ctx = frame_context(frame, preds, res, CropRange(), refine)
-                stages["maps"] += time.perf_counter() - t2
-                for level, meter in zip(levels, meters, strict=True):
-                    t3 = time.perf_counter()
-                    rng = np.random.default_rng([seed, si, fi])
-                    maps = ctx.maps(level, rng)
-                    t4 = time.perf_counter()
-                    meter.add(maps)
-                    t5 = time.perf_counter()
-                    stages["maps"] += t4 - t3
-                    stages["metrics"] += t5 - t4
-                    if plots_dir is not None and len(levels) == 1 and si not in plotted:
-                        _plot_frame(maps, plots_dir)
-                        plotted.add(si)
-                        stages["plots"] += time.perf_counter() - t5
-                if bar is not None:
-                    bar.update(1)
-    finally:
-        if bar is not None:
-            bar.close()
+    for si, scenario, fi in iter_frames(frames, threads=threads, progress=progress, desc="eval"):
+        t0 = time.perf_counter()
+        frame = scenario.read_frame(fi)
+        t1 = time.perf_counter()
+        preds = predict_frame(model, frame)
+        t2 = time.perf_counter()
+        stages["load"] += t1 - t0
+        stages["model"] += t2 - t1
+        refine = model.roi_head.refine if model.roi_head is not None else None
+        ctx = frame_context(frame, preds, res, CropRange(), refine)
+        stages["maps"] += time.perf_counter() - t2
+        for level, meter in zip(levels, meters, strict=True):
+            t3 = time.perf_counter()
+            rng = np.random.default_rng([seed, si, fi])
+            maps = ctx.maps(level, rng)
+            t4 = time.perf_counter()
+            meter.add(maps)
+            t5 = time.perf_counter()
+            stages["maps"] += t4 - t3
+            stages["metrics"] += t5 - t4
+            if plots_dir is not None and len(levels) == 1 and si not in plotted:
+                _plot_frame(maps, plots_dir)
+                plotted.add(si)
+                stages["plots"] += time.perf_counter() - t5
     return meters, stages, len(frames)
 
 
