@@ -78,6 +78,7 @@ def _train_heads(args: argparse.Namespace) -> int:
             seed=args.seed,
             workers=args.workers,
             threads=args.threads,
+            device=args.device,
         )
         train_heads(args.data, args.init, args.out, args.variant, config)
     except GevbevError as exc:

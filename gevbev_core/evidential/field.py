@@ -28,6 +28,15 @@ CELL_DEFAULT = 0.4
 BOUNDARY_TOL = 1e-5
 
 
+def half_inv_var(sigmas: NDArray[np.floating]) -> F32:
+    """0.5 / sigma^2 float32[N, 4] of sigmas float[N, 4] (computed in float64), clipped into
+    [tiny, max] of float32: for absurd sigmas the Gaussian weight at offset 0 stays exactly 1
+    (never 0 * inf = NaN) and any other offset's weight stays 0 or a float (never NaN)."""
+    f32 = np.finfo(np.float32)
+    h = 0.5 / np.asarray(sigmas, np.float64) ** 2
+    return np.clip(h, float(f32.tiny), float(f32.max)).astype(np.float32)
+
+
 def _as_f32(x: NDArray[np.floating], cols: int, what: str) -> F32:
     arr = np.ascontiguousarray(x, np.float32)
     if arr.ndim != 2 or arr.shape[1] != cols:
@@ -64,6 +73,8 @@ class EvidenceField:
 
     def __post_init__(self) -> None:
         c = _as_f32(self.centers, 2, "centers")
+        if not np.isfinite(c).all():
+            raise ValueError("EvidenceField.centers must be finite")
         e = _as_f32(self.evidence, 2, "evidence")
         if e.shape[0] != c.shape[0]:
             raise ValueError(f"EvidenceField.evidence has {e.shape[0]} rows, centers {len(c)}")
@@ -144,7 +155,7 @@ class EvidenceField:
             # Per class k: half inverse variances along x and y and the evidence, with a
             # dummy centre at index N (no evidence) for the blocks' missing pairs.
             inv = np.ones((len(self) + 1, 4), np.float32)
-            inv[:-1] = 0.5 / self.sigmas.astype(np.float64) ** 2
+            inv[:-1] = half_inv_var(self.sigmas)
             o = np.zeros((len(self) + 1, 2), np.float32)
             o[:-1] = self.evidence
             cols = [np.ascontiguousarray(x) for x in (inv[:, 0], inv[:, 1], o[:, 0])]
@@ -215,12 +226,10 @@ class _FastField:
         table = CentreTable.build(f.centers, f.nu * (1.0 - BOUNDARY_TOL))
         if table is None:
             return None
-        sig = np.ones((len(f), 4)) if f.sigmas is None else f.sigmas.astype(np.float64)
-        # As the block path: 0.5 / sigma^2 in float64, stored float32, negated exactly.
-        nh = -(0.5 / sig**2).astype(np.float32)
-        # Strictly negative even for absurd sigmas (0.5 / sigma^2 underflowing to 0), so that
-        # nh * inf is -inf, never NaN; exp of a tiny exponent stays 1 as before.
-        np.minimum(nh, -np.finfo(np.float32).tiny, out=nh)
+        sig = np.ones((len(f), 4)) if f.sigmas is None else f.sigmas
+        # As the block path, negated exactly; strictly negative, so that nh * inf (the
+        # candidates that are no hit) is -inf, never NaN.
+        nh = -half_inv_var(sig)
         e = f.evidence
         terms = np.stack([nh[:, 0], nh[:, 1], e[:, 0], nh[:, 2], nh[:, 3], e[:, 1]], axis=1)
         return _FastField(table, PackedRows(terms[table.order]))
@@ -233,12 +242,13 @@ class _FastField:
         t = self.terms.take(qp.centre).T  # [W, R]: one strided pass, then contiguous rows
         t = np.ascontiguousarray(t[:6])
         out = []
-        for k in (0, 1):
-            w = t[3 * k] * dx2
-            w += t[3 * k + 1] * dy2
-            np.exp(w, out=w)
-            w *= t[3 * k + 2]
-            out.append(np.add.reduceat(w, qp.start))
+        with np.errstate(over="ignore"):  # absurd sigmas: nh * dx2 -> -inf, weight 0
+            for k in (0, 1):
+                w = t[3 * k] * dx2
+                w += t[3 * k + 1] * dy2
+                np.exp(w, out=w)
+                w *= t[3 * k + 2]
+                out.append(np.add.reduceat(w, qp.start))
         return out[0], out[1]
 
 

@@ -20,15 +20,17 @@ import numpy as np
 from numpy.typing import NDArray
 
 from gevbev_core.data.types import GridSpec
-from gevbev_core.evidential.field import BOUNDARY_TOL, EvidenceField
+from gevbev_core.evidential.field import BOUNDARY_TOL, EvidenceField, half_inv_var
 
 __all__ = ["LATTICE_TOL", "rasterize_on_lattice"]
 
 F32 = NDArray[np.float32]
 
-#: Largest distance (in cells) of a centre from a cell centre that still counts as "on the
-#: lattice"; float32 centres 50 m out are exact to ~4e-6 m, i.e. ~1e-5 cells.
-LATTICE_TOL = 1e-3
+#: Largest distance of a centre from a cell centre that still counts as "on the lattice", as a
+#: fraction of the "within nu" margin nu * BOUNDARY_TOL: off by more, a pair the stencil puts
+#: at exactly nu could lie inside nu for the pair path. float32 centres 50 m out are off the
+#: lattice by <= 2e-6 m, well inside (the margin is 2e-5 m at nu = 2 m).
+LATTICE_TOL = 0.5
 
 
 def _lattice_cells(
@@ -46,7 +48,8 @@ def _lattice_cells(
     col = (c[:, 0] - grid.origin_x) / res - 0.5
     row = (c[:, 1] - grid.origin_y) / res - 0.5
     icol, irow = np.rint(col), np.rint(row)
-    if len(c) and max(np.abs(col - icol).max(), np.abs(row - irow).max()) > LATTICE_TOL:
+    tol_cells = LATTICE_TOL * f0.nu * BOUNDARY_TOL / res
+    if len(c) and max(np.abs(col - icol).max(), np.abs(row - irow).max()) > tol_cells:
         return None
     pr = irow.astype(np.int64) + pad
     pc = icol.astype(np.int64) + pad
@@ -94,8 +97,7 @@ def rasterize_on_lattice(
     out = []
     for f in fields:
         assert f.sigmas is not None
-        sig = f.sigmas[keep].astype(np.float64)
-        nh = np.minimum(-(0.5 / sig**2), -np.finfo(np.float32).tiny).astype(np.float32)
+        nh = -half_inv_var(f.sigmas[keep])  # as the pair path
         ev = np.zeros((h * w, 2), np.float32)
         for k in (0, 1):
             # Dense images per distinct offset along each axis: evidence x Gaussian factor
@@ -103,9 +105,10 @@ def rasterize_on_lattice(
             ogx = np.zeros((len(d2), *shape), np.float32)
             gy = np.zeros((len(d2), *shape), np.float32)
             e_k = f.evidence[keep, k]
-            for j, d in enumerate(d2):
-                ogx[j][rows, cols] = e_k * np.exp(nh[:, 2 * k] * d)
-                gy[j][rows, cols] = np.exp(nh[:, 2 * k + 1] * d)
+            with np.errstate(over="ignore"):  # nh * d2 -> -inf for absurd sigmas: weight 0
+                for j, d in enumerate(d2):
+                    ogx[j][rows, cols] = e_k * np.exp(nh[:, 2 * k] * d)
+                    gy[j][rows, cols] = np.exp(nh[:, 2 * k + 1] * d)
             acc = np.zeros((h, w), np.float32)
             tmp = np.empty((h, w), np.float32)
             for di, dj in offsets:

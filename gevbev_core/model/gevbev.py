@@ -127,9 +127,10 @@ class Prediction:
 
 
 def bf16_native() -> bool:
-    """Whether this CPU runs oneDNN bfloat16 natively (avx512_bf16 or AMX)."""
+    """Whether this CPU has bfloat16 instructions (avx512_bf16 or AMX); oneDNN's own check
+    only asks for AVX-512 and accepts CPUs that emulate bf16, slower than float32."""
     try:
-        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+        return bool(torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported())
     except (AttributeError, RuntimeError):
         return False
 

@@ -23,9 +23,9 @@ from torch.utils.data import DataLoader
 from gevbev_core.errors import ConfigError
 from gevbev_core.model.gevbev import GevBEV
 from gevbev_core.train.data import collate, list_items
-from gevbev_core.train.loop import TrainItems, load_checkpoint, save_checkpoint
+from gevbev_core.train.loop import TrainItems, load_checkpoint, save_checkpoint, train_device
 
-__all__ = ["HEAD_VARIANTS", "HeadsConfig", "train_heads"]
+__all__ = ["HEAD_VARIANTS", "HeadsConfig", "train_heads", "with_fresh_heads"]
 
 HEAD_VARIANTS = ("gevbev", "evibev", "bev")
 
@@ -33,7 +33,8 @@ HEAD_VARIANTS = ("gevbev", "evibev", "bev")
 @dataclass(frozen=True, kw_only=True)
 class HeadsConfig:
     """steps of batch_size samples; AdamW as the main training; lr x gamma at the milestone
-    fractions; the KL weight (evidential variants) rises linearly from 0 to 1 over the run."""
+    fractions; the KL weight (evidential variants) rises linearly from 0 to 1 over the run;
+    the road and object losses are weighted by the model's ModelConfig.weights."""
 
     steps: int = 600
     batch_size: int = 2
@@ -46,13 +47,16 @@ class HeadsConfig:
     workers: int = 1
     log_every: int = 50
     threads: int = 2
+    device: str = "auto"
 
     def __post_init__(self) -> None:
         if self.steps < 1 or self.batch_size < 1 or self.lr <= 0 or self.workers < 0:
             raise ConfigError("HeadsConfig: need steps >= 1, batch_size >= 1, lr > 0")
 
 
-def _with_fresh_heads(init: Path, variant: str, seed: int) -> tuple[GevBEV, dict[str, Any]]:
+def with_fresh_heads(init: Path, variant: str, seed: int) -> tuple[GevBEV, dict[str, Any]]:
+    """The model of checkpoint `init` with new, untrained `variant` heads (torch seed `seed`)
+    and init's raw checkpoint dictionary."""
     if variant not in HEAD_VARIANTS:
         raise ConfigError(f"train heads: variant must be one of {HEAD_VARIANTS}, got {variant!r}")
     trained, state = load_checkpoint(init)
@@ -88,7 +92,9 @@ def train_heads(
     with the (frame, CAV) samples under `data`; write the whole model to `out`.
     Returns {"steps", "history", "seconds"}."""
     torch.set_num_threads(config.threads)
-    model, init_state = _with_fresh_heads(init, variant, config.seed)
+    device = train_device(config.device)
+    model, init_state = with_fresh_heads(init, variant, config.seed)
+    model = model.to(device)
     heads = [model.road_head, model.object_head]
     params = [p for h in heads for p in h.parameters()]
     for p in model.parameters():
@@ -125,7 +131,7 @@ def train_heads(
         for batch in loader:
             if step >= config.steps:
                 break
-            points, targets = collate(batch)
+            points, targets = collate(batch, device)
             with torch.no_grad():
                 p2 = model.backbone(points).p2
             # lambda_t = min(1, epoch / annealing) with epoch = step / steps: 0 -> 1.
@@ -144,7 +150,8 @@ def train_heads(
                 targets.object_batch,
                 **anneal,
             )
-            loss = road + obj
+            w_road, w_obj, _ = model.config.weights
+            loss = w_road * road + w_obj * obj
             optimizer.zero_grad(set_to_none=True)
             loss.backward()  # type: ignore[no-untyped-call]
             torch.nn.utils.clip_grad_norm_(params, 10.0)

@@ -18,7 +18,14 @@ from gevbev_core.errors import ConfigError
 from gevbev_core.model.gevbev import GevBEV, ModelConfig
 from gevbev_core.train.data import Item, TrainSample, collate, list_items, load_item
 
-__all__ = ["TrainConfig", "TrainItems", "load_checkpoint", "save_checkpoint", "train"]
+__all__ = [
+    "TrainConfig",
+    "TrainItems",
+    "load_checkpoint",
+    "save_checkpoint",
+    "train",
+    "train_device",
+]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -66,7 +73,8 @@ class TrainItems(Dataset[TrainSample]):
         return load_item(self.items[i], self.model, rng, augment=True)
 
 
-def _device(name: str) -> torch.device:
+def train_device(name: str) -> torch.device:
+    """torch device of a config's device name: "auto" is CUDA when present, else the CPU."""
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     return torch.device(name)
@@ -108,7 +116,7 @@ def train(
     """
     torch.set_num_threads(config.threads)
     torch.manual_seed(config.seed)
-    device = _device(config.device)
+    device = train_device(config.device)
     items = list_items(data)
     dataset = TrainItems(items, model_config, config.seed)
     steps_per_epoch = math.ceil(len(items) / config.batch_size)

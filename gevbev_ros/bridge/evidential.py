@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -112,17 +113,21 @@ def map_to_msg(
     obj: EvidenceField,
     processing_time: float = 0.0,
     with_cells: bool = True,
+    rasters: Sequence[tuple[np.ndarray, np.ndarray]] | None = None,
 ) -> EvidentialMap:
-    """EvidentialMap of both fields (frame: the fields'); with_cells adds the raster part."""
+    """EvidentialMap of both fields (frame: the fields'); with_cells adds the raster part
+    (rasters: rasterize_shared([road, obj], grid) when the caller has it already)."""
     g = grid if with_cells else None
-    rasters = rasterize_shared([road, obj], grid) if with_cells else [None, None]
+    per_layer: Sequence[tuple[np.ndarray, np.ndarray] | None] = [None, None]
+    if with_cells:
+        per_layer = rasters if rasters is not None else rasterize_shared([road, obj], grid)
     return EvidentialMap(
         header=header(stamp_ns, road.frame_id),
         cav_id=cav_id,
         sensor_pose=pose_from_matrix(t_map_from_sensor),
         grid=grid_to_msg(grid),
-        road=field_to_layer(road, "road", g, rasters[0]),
-        object=field_to_layer(obj, "object", g, rasters[1]),
+        road=field_to_layer(road, "road", g, per_layer[0]),
+        object=field_to_layer(obj, "object", g, per_layer[1]),
         processing_time=float(processing_time),
     )
 

@@ -231,7 +231,7 @@ class CavNode:
 
     def publish_outputs(self, stamp_ns: int, pose: np.ndarray, pred: Any, elapsed: float) -> None:
         from gevbev_core.data.types import Boxes3D
-        from gevbev_core.evidential.field import EvidenceField
+        from gevbev_core.evidential.field import EvidenceField, rasterize_shared
         from gevbev_ros.bridge.boxes import box_markers, to_box_array
         from gevbev_ros.bridge.evidential import map_to_msg
         from gevbev_ros.bridge.keypoints import keypoints_to_pointcloud2
@@ -240,7 +240,17 @@ class CavNode:
         if pred.keypoints is not None and self.pub_kpts.get_subscription_count():
             # before the map: the ego's ego_node refines with them once the map has arrived
             self.pub_kpts.publish(wire_bytes(keypoints_to_pointcloud2(pred.keypoints, stamp_ns)))
-        if isinstance(pred.road, EvidenceField) and isinstance(pred.object, EvidenceField):
+        viewer = self.params.publish_viewer_layers and (
+            self.pub_conf.get_subscription_count() or self.pub_unc.get_subscription_count()
+        )
+        gaussian = isinstance(pred.road, EvidenceField) and isinstance(pred.object, EvidenceField)
+        # Both layers' observed cells, once, for the map message and the viewer grids.
+        rasters = (
+            rasterize_shared([pred.road, pred.object], self.grid)
+            if gaussian and (self.params.publish_cells or viewer)
+            else None
+        )
+        if gaussian:
             msg = map_to_msg(
                 self.params.cav_id,
                 stamp_ns,
@@ -250,27 +260,31 @@ class CavNode:
                 obj=pred.object,
                 processing_time=elapsed,
                 with_cells=self.params.publish_cells,
+                rasters=rasters,
             )
             self.pub_map.publish(wire_bytes(msg))
         det = pred.detections
         boxes = Boxes3D(det.boxes, self.frame_id)
         self.pub_props.publish(wire_bytes(to_box_array(boxes, stamp_ns, det.scores)))
         if self.params.publish_viewer_layers:
-            # rasterizing the road field again for the viewer (~10 ms): only for a viewer
-            if self.pub_conf.get_subscription_count() or self.pub_unc.get_subscription_count():
-                self.publish_viewer(stamp_ns, pred)
+            if viewer:
+                self.publish_viewer(stamp_ns, pred, rasters[0] if rasters else None)
             if self.pub_boxes.get_subscription_count():
                 self.pub_boxes.publish(
                     box_markers(boxes, stamp_ns, "detections", (1, 0.2, 0.2, 0.6))
                 )
 
-    def publish_viewer(self, stamp_ns: int, pred: Any) -> None:
+    def publish_viewer(
+        self, stamp_ns: int, pred: Any, road_raster: tuple[np.ndarray, np.ndarray] | None
+    ) -> None:
+        """Road confidence and uncertainty grids (percent, -1 where unobserved); road_raster:
+        the road field's rasterize on self.grid when already drawn."""
         from gevbev_core.evidential.dirichlet import probs_uncertainty
         from gevbev_core.evidential.field import EvidenceField
         from gevbev_ros.bridge.grid import to_occupancy_grid
 
         if isinstance(pred.road, EvidenceField):  # observed cells only
-            cells, ev = pred.road.rasterize(self.grid)
+            cells, ev = road_raster if road_raster is not None else pred.road.rasterize(self.grid)
             p, u = probs_uncertainty(ev)
         else:  # the bev ablation's softmax field gives probabilities and uncertainty
             cells, p, u = pred.road.rasterize(self.grid)

@@ -7,6 +7,7 @@ import pytest
 
 from gevbev_core.data.types import GridSpec
 from gevbev_core.evidential import EvidenceField, rasterize_shared
+from gevbev_core.evidential.field import BOUNDARY_TOL
 from gevbev_core.evidential.lattice import rasterize_on_lattice
 from tests.gevbev_core.evidential.test_field import slow_draw
 
@@ -90,3 +91,42 @@ def test_empty_field_has_no_observed_cell():
     grid = GridSpec(0.4, 10, 10, -2.0, -2.0)
     ((idx, ev),) = rasterize_shared([EvidenceField.empty("cav")], grid)
     assert idx.shape == (0,) and ev.shape == (0, 2)
+
+
+def test_lattice_tolerance_is_below_the_within_nu_margin():
+    """A centre counts as on the lattice only when it is off by less than the "within nu"
+    margin (nu x BOUNDARY_TOL): then stencil and pair path agree on every pair at nu."""
+    rng = np.random.default_rng(8)
+    grid = GridSpec(0.4, 20, 20, -4.0, -4.0)
+    (f,) = lattice_fields(rng, grid, 80)[:1]
+    margin = f.nu * BOUNDARY_TOL
+    for shift, on in ((0.2 * margin, True), (3.0 * margin, False)):
+        moved = EvidenceField(f.centers + np.float32(shift), f.evidence, f.sigmas, "cav")
+        fast = rasterize_on_lattice([moved], grid)
+        assert (fast is not None) == on, shift
+        idx, ev = moved.rasterize(grid)
+        pair_ev, pair_obs = moved.draw_observed(grid.cell_centers())
+        np.testing.assert_array_equal(idx, np.flatnonzero(pair_obs))
+        np.testing.assert_allclose(ev, pair_ev[idx], rtol=1e-4, atol=1e-6)
+
+
+def test_absurd_sigmas_give_finite_evidence_on_both_paths():
+    grid = GridSpec(0.4, 10, 10, -2.0, -2.0)
+    centres = grid.cell_centers()[[11, 12, 55]]
+    sigmas = np.array([[1e-25] * 4, [1e30] * 4, [0.5] * 4])
+    f = EvidenceField(centres, np.array([[2.0, 1.0], [3.0, 4.0], [1.0, 1.0]]), sigmas, "cav")
+    idx, ev = f.rasterize(grid)
+    assert rasterize_on_lattice([f], grid) is not None
+    pair_ev, pair_obs = f.draw_observed(grid.cell_centers())
+    assert np.isfinite(ev).all() and np.isfinite(pair_ev).all()
+    np.testing.assert_array_equal(idx, np.flatnonzero(pair_obs))
+    # The huge-sigma centre adds its full evidence everywhere within nu, on both paths.
+    far = int(np.flatnonzero(np.hypot(*(grid.cell_centers() - centres[1]).T) < 1.5)[0])
+    assert ev[np.searchsorted(idx, far)][1] >= 4.0 and pair_ev[far][1] >= 4.0
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf, 1e39])
+def test_non_finite_centres_are_refused(bad):
+    c = np.array([[0.2, 0.2], [bad, 0.2]])
+    with pytest.raises(ValueError, match="finite"):
+        EvidenceField(c, np.ones((2, 2)), np.ones((2, 4)), "cav")

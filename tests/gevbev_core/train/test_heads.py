@@ -12,7 +12,7 @@ import torch
 from gevbev_core.data.synth import generate
 from gevbev_core.errors import ConfigError
 from gevbev_core.model.gevbev import GevBEV, ModelConfig
-from gevbev_core.train.heads import HeadsConfig, train_heads
+from gevbev_core.train.heads import HeadsConfig, train_heads, with_fresh_heads
 from gevbev_core.train.loop import load_checkpoint, save_checkpoint
 
 HEADS = ("road_head.", "object_head.")
@@ -58,15 +58,10 @@ def test_heads_train_on_a_frozen_model(scene: Path, tmp_path: Path, variant: str
     for key, value in before.items():
         if not key.startswith(HEADS):  # backbone, detection: bit for bit (BN stats too)
             assert torch.equal(after[key], value), key
-    # The heads were trained (and for bev re-created with another output layout).
-    changed = [k for k in after if k.startswith(HEADS) and k.endswith("weight")]
-    assert changed
-    assert any(
-        k not in before
-        or before[k].shape != after[k].shape
-        or not torch.equal(before[k], after[k])
-        for k in changed
-    )
+    # The heads were trained: they left their fresh initialisation.
+    fresh = with_fresh_heads(init, variant, HeadsConfig().seed)[0].state_dict()
+    weights = [k for k in after if k.startswith(HEADS) and k.endswith("weight")]
+    assert weights and any(not torch.equal(fresh[k], after[k]) for k in weights)
 
 
 def test_heads_refuse_unknown_variants_and_models_without_free_space(
