@@ -38,7 +38,8 @@ def half_inv_var(sigmas: NDArray[np.floating]) -> F32:
 
 
 def _as_f32(x: NDArray[np.floating], cols: int, what: str) -> F32:
-    arr = np.ascontiguousarray(x, np.float32)
+    with np.errstate(over="ignore"):  # beyond float32 becomes inf: refused by the checks
+        arr = np.ascontiguousarray(x, np.float32)
     if arr.ndim != 2 or arr.shape[1] != cols:
         raise ValueError(f"EvidenceField.{what} must be [N, {cols}], got {arr.shape}")
     return arr
