@@ -149,7 +149,14 @@ def run_demo(config: DemoConfig) -> dict[str, Any]:
             if code != 0 and not (config.kill and name == f"cav_{config.kill[0]}")
         }
         if bad:
-            raise DemoError(f"processes exited with errors: {bad}")
+            by_name = {c.name: c for c in group.children}
+            tails = "\n".join(
+                f"--- {name} (exit {code}), last lines:\n"
+                + "\n".join(list(by_name[name].lines)[-25:])
+                for name, code in bad.items()
+                if name in by_name
+            )
+            raise DemoError(f"processes exited with errors: {bad}\n{tails}")
         meter_data = json.loads(meter_json.read_text())
     finals = [_final(n.lines) for n in nodes]
     finals = [f for f in finals if f]  # a killed node leaves none

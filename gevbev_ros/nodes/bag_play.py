@@ -173,23 +173,24 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parse_args(sys.argv[1:] if argv is None else argv)
     apply_ros_environment()
     import rclpy
-    from rclpy.executors import ExternalShutdownException
+
+    from gevbev_ros.spin import until_shutdown
 
     rclpy.init()
     node = rclpy.create_node("bag_play")
     player = BagPlayer(node, args)
     try:
-        if args.wait_subscribers > 0:
-            player.wait_for_subscribers()
-        while True:
-            player.play_once()
-            if not args.loop:
-                break
-        player.drain()
-        summary = ", ".join(f"{t}: {n}" for t, n in sorted(player.counts.items()))
-        print(f"bag_play: done, {sum(player.counts.values())} messages ({summary})", flush=True)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
+        with until_shutdown(node):
+            if args.wait_subscribers > 0:
+                player.wait_for_subscribers()
+            while True:
+                player.play_once()
+                if not args.loop:
+                    break
+            player.drain()
+            summary = ", ".join(f"{t}: {n}" for t, n in sorted(player.counts.items()))
+            done = sum(player.counts.values())
+            print(f"bag_play: done, {done} messages ({summary})", flush=True)
     finally:
         player.close()
         node.destroy_node()

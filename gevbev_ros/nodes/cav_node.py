@@ -433,9 +433,9 @@ class CavNode:
 def main(argv: Sequence[str] | None = None) -> int:
     apply_ros_environment()
     import rclpy
-    from rclpy.executors import ExternalShutdownException
 
     from gevbev_ros.params import declare
+    from gevbev_ros.spin import until_shutdown
 
     rclpy.init(args=list(argv) if argv is not None else sys.argv)
     node = rclpy.create_node("cav_node")
@@ -450,9 +450,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     node.get_logger().info(f"cav_node {params.cav_id} ready")
     print(f"cav_node {params.cav_id}: ready", flush=True)
     try:
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
+        with until_shutdown(node):
+            rclpy.spin(node)
     finally:
         cav.close()
         cav.summary(publish=False)  # the context may already be shut down (Ctrl-C)

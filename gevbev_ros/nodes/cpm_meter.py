@@ -100,7 +100,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parse_args(sys.argv[1:] if argv is None else argv)
     apply_ros_environment()
     import rclpy
-    from rclpy.executors import ExternalShutdownException
+
+    from gevbev_ros.spin import until_shutdown
 
     rclpy.init(args=sys.argv if argv is None else None)
     node = rclpy.create_node("cpm_meter")
@@ -109,18 +110,21 @@ def main(argv: Sequence[str] | None = None) -> int:
     print("cpm_meter: ready", flush=True)
     started = last_line = time.monotonic()
     try:
-        while rclpy.ok():
-            rclpy.spin_once(node, timeout_sec=0.1)
-            now = time.monotonic()
-            if args.duration and now - started >= args.duration:
-                break
-            if args.idle_exit and meter.last_message and now - meter.last_message > args.idle_exit:
-                break
-            if now - last_line >= args.summary_period:
-                last_line = now
-                print(meter.live_line(), flush=True)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
+        with until_shutdown(node):
+            while rclpy.ok():
+                rclpy.spin_once(node, timeout_sec=0.1)
+                now = time.monotonic()
+                if args.duration and now - started >= args.duration:
+                    break
+                if (
+                    args.idle_exit
+                    and meter.last_message
+                    and now - meter.last_message > args.idle_exit
+                ):
+                    break
+                if now - last_line >= args.summary_period:
+                    last_line = now
+                    print(meter.live_line(), flush=True)
     finally:
         print(format_table(summarize(meter.records)), flush=True)
         if args.csv:

@@ -595,9 +595,9 @@ def _iou(pred: np.ndarray, gt: np.ndarray) -> float:
 def main(argv: Sequence[str] | None = None) -> int:
     apply_ros_environment()
     import rclpy
-    from rclpy.executors import ExternalShutdownException
 
     from gevbev_ros.params import declare
+    from gevbev_ros.spin import until_shutdown
 
     rclpy.init(args=list(argv) if argv is not None else sys.argv)
     node = rclpy.create_node("ego_node")
@@ -610,9 +610,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     print(f"ego_node {ego.params.ego_id}: ready", flush=True)
     try:
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
+        with until_shutdown(node):
+            rclpy.spin(node)
     finally:
         ego.summary(publish=False)  # the context may already be shut down (Ctrl-C)
         node.destroy_node()
