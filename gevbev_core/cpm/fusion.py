@@ -80,12 +80,24 @@ class GridEvidence:
 
     @staticmethod
     def from_sources(sources: Sequence[EvidenceSource], grid: GridSpec) -> list[GridEvidence]:
-        """from_source of every source, the same values; EvidenceFields that share their
-        centres (the road and object layers of one map) are drawn in one neighbour search."""
+        """from_source of every source, the same values up to float rounding. EvidenceFields
+        on the grid's own cells (the ego's map on the ego's grid) are summed by stencils
+        (evidential/lattice.py); others that share their centres (the road and object layers
+        of one map) are drawn in one neighbour search."""
         # imported here: the evidential package loads torch, which the ego's modules avoid
         from gevbev_core.evidential.field import EvidenceField, draw_observed_shared
+        from gevbev_core.evidential.lattice import rasterize_on_lattice
 
         fields = [s for s in sources if isinstance(s, EvidenceField)]
+        on_lattice = rasterize_on_lattice(fields, grid) if len(fields) == len(sources) else None
+        if on_lattice is not None:
+            out = []
+            for idx, cell_ev in on_lattice:
+                ev = np.zeros((grid.num_cells, 2), np.float32)
+                obs = np.zeros(grid.num_cells, np.bool_)
+                ev[idx], obs[idx] = cell_ev, True
+                out.append(GridEvidence(ev, obs))
+            return out
         if len(fields) < 2 or len(fields) != len(sources):
             return [GridEvidence.from_source(s, grid) for s in sources]
         q = grid.cell_centers().astype(np.float32)

@@ -263,12 +263,18 @@ def test_grid_evidence_from_sources_equals_from_source_each() -> None:
         return EvidenceField(centres, ev, rng.uniform(0.1, 1.5, (120, 4)).astype(np.float32), "e")
 
     road, obj = layer(), layer()
-    got = GridEvidence.from_sources([road, obj], GRID)
+    got = GridEvidence.from_sources([road, obj], GRID)  # on GRID's cells: the stencil path
     for g, f in zip(got, (road, obj), strict=True):
+        ref = GridEvidence.from_source(f, GRID)
+        np.testing.assert_allclose(g.evidence, ref.evidence, rtol=1e-5, atol=1e-6)
+        np.testing.assert_array_equal(g.observed, ref.observed)
+    # Off the grid's cells (another CAV's map): the shared neighbour search, exactly.
+    off = [EvidenceField(f.centers + 0.1, f.evidence, f.sigmas, "e") for f in (road, obj)]
+    for g, f in zip(GridEvidence.from_sources(off, GRID), off, strict=True):
         ref = GridEvidence.from_source(f, GRID)
         np.testing.assert_array_equal(g.evidence, ref.evidence)
         np.testing.assert_array_equal(g.observed, ref.observed)
     slow = GaussianField(np.array([[0.0, 0.0]]), np.array([[1.0, 2.0]]))  # not a field
     mixed = GridEvidence.from_sources([road, slow], GRID)
-    np.testing.assert_array_equal(mixed[0].evidence, got[0].evidence)
+    np.testing.assert_allclose(mixed[0].evidence, got[0].evidence, rtol=1e-5, atol=1e-6)
     np.testing.assert_array_equal(mixed[1].observed, GridEvidence.from_source(slow, GRID).observed)
