@@ -12,65 +12,67 @@ from typing import Any
 __all__ = ["add_cpm_sweep", "add_eval", "add_train"]
 
 
-def _cmd_train(args: argparse.Namespace) -> int:
+def _train_job(job: Callable[[], object]) -> int:
+    """Run a training job; a GevbevError (bad data, config, checkpoint) is printed as
+    `gevbev train: ...` and gives exit code 1."""
     from gevbev_core.errors import GevbevError
+
+    try:
+        job()
+    except GevbevError as exc:
+        print(f"gevbev train: {exc}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _cmd_train(args: argparse.Namespace) -> int:
     from gevbev_core.model.gevbev import ModelConfig
     from gevbev_core.train.loop import TrainConfig, train
 
-    if args.stage == "two":
-        return _train_stage_two(args)
-    if args.stage == "heads":
-        return _train_heads(args)
-    model = ModelConfig.for_variant(args.variant, paper_backbone=args.paper_backbone)
-    config = TrainConfig(
-        epochs=args.epochs,
-        batch_size=args.batch_size,
-        lr=args.lr,
-        seed=args.seed,
-        workers=args.workers,
-        max_steps=args.max_steps,
-        threads=args.threads,
-        device=args.device,
-    )
-    try:
-        train(args.data, args.out, model, config)
-    except GevbevError as exc:
-        print(f"gevbev train: {exc}", file=sys.stderr)
-        return 1
-    return 0
+    if args.stage != "one":
+        if args.init is None:
+            print(f"gevbev train: --stage {args.stage} needs --init CKPT", file=sys.stderr)
+            return 2
+        return _train_stage_two(args) if args.stage == "two" else _train_heads(args)
+
+    def job() -> object:
+        model = ModelConfig.for_variant(args.variant, paper_backbone=args.paper_backbone)
+        config = TrainConfig(
+            epochs=args.epochs,
+            batch_size=args.batch_size,
+            lr=args.lr,
+            seed=args.seed,
+            workers=args.workers,
+            max_steps=args.max_steps,
+            threads=args.threads,
+            device=args.device,
+        )
+        return train(args.data, args.out, model, config)
+
+    return _train_job(job)
 
 
 def _train_stage_two(args: argparse.Namespace) -> int:
-    from gevbev_core.errors import GevbevError
     from gevbev_core.train.stage_two import StageTwoConfig, train_stage_two
 
-    if args.init is None:
-        print("gevbev train: --stage two needs --init STAGE_ONE_CKPT", file=sys.stderr)
-        return 2
-    config = StageTwoConfig(
-        steps=args.max_steps or 2000,
-        batch_size=args.batch_size,
-        lr=args.lr,
-        seed=args.seed,
-        threads=args.threads,
-        every=args.every,
-    )
-    try:
-        train_stage_two(args.data, args.init, args.out, config)
-    except GevbevError as exc:
-        print(f"gevbev train: {exc}", file=sys.stderr)
-        return 1
-    return 0
+    def job() -> object:
+        config = StageTwoConfig(
+            steps=args.max_steps or 2000,
+            batch_size=args.batch_size,
+            lr=args.lr,
+            seed=args.seed,
+            threads=args.threads,
+            every=args.every,
+        )
+        return train_stage_two(args.data, args.init, args.out, config)
+
+    return _train_job(job)
 
 
 def _train_heads(args: argparse.Namespace) -> int:
-    from gevbev_core.errors import GevbevError
     from gevbev_core.train.heads import HeadsConfig, train_heads
 
-    if args.init is None:
-        print("gevbev train: --stage heads needs --init TRAINED_CKPT", file=sys.stderr)
-        return 2
-    try:
+    def job() -> object:
         config = HeadsConfig(
             steps=args.max_steps or 600,
             batch_size=args.batch_size,
@@ -80,11 +82,9 @@ def _train_heads(args: argparse.Namespace) -> int:
             threads=args.threads,
             device=args.device,
         )
-        train_heads(args.data, args.init, args.out, args.variant, config)
-    except GevbevError as exc:
-        print(f"gevbev train: {exc}", file=sys.stderr)
-        return 1
-    return 0
+        return train_heads(args.data, args.init, args.out, args.variant, config)
+
+    return _train_job(job)
 
 
 def add_train(sub: argparse._SubParsersAction) -> None:

@@ -23,7 +23,13 @@ from torch.utils.data import DataLoader
 from gevbev_core.errors import ConfigError
 from gevbev_core.model.gevbev import GevBEV
 from gevbev_core.train.data import collate, list_items
-from gevbev_core.train.loop import TrainItems, load_checkpoint, save_checkpoint, train_device
+from gevbev_core.train.loop import (
+    TrainItems,
+    adamw_multistep,
+    load_checkpoint,
+    save_checkpoint,
+    train_device,
+)
 
 __all__ = ["HEAD_VARIANTS", "HeadsConfig", "train_heads", "with_fresh_heads"]
 
@@ -101,11 +107,7 @@ def train_heads(
         p.requires_grad_(False)
     for p in params:
         p.requires_grad_(True)
-    optimizer = torch.optim.AdamW(
-        params, lr=config.lr, betas=config.betas, weight_decay=config.weight_decay
-    )
-    bounds = [int(m * config.steps) for m in config.milestones]
-    scheduler = torch.optim.lr_scheduler.MultiStepLR(optimizer, bounds, gamma=config.gamma)
+    optimizer, scheduler = adamw_multistep(params, config, config.steps)
     items = list_items(data)
     dataset = TrainItems(items, model.config, config.seed)
     model.eval()

@@ -5,10 +5,10 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 import torch
@@ -21,6 +21,7 @@ from gevbev_core.train.data import Item, TrainSample, collate, list_items, load_
 __all__ = [
     "TrainConfig",
     "TrainItems",
+    "adamw_multistep",
     "load_checkpoint",
     "save_checkpoint",
     "train",
@@ -71,6 +72,34 @@ class TrainItems(Dataset[TrainSample]):
     def __getitem__(self, i: int) -> TrainSample:
         rng = np.random.default_rng([self.seed, self.epoch, i])
         return load_item(self.items[i], self.model, rng, augment=True)
+
+
+class OptimConfig(Protocol):
+    """What every training stage's config says about its optimisation."""
+
+    @property
+    def lr(self) -> float: ...
+    @property
+    def weight_decay(self) -> float: ...
+    @property
+    def betas(self) -> tuple[float, float]: ...
+    @property
+    def milestones(self) -> tuple[float, ...]: ...
+    @property
+    def gamma(self) -> float: ...
+
+
+def adamw_multistep(
+    params: Iterable[torch.nn.Parameter], config: OptimConfig, total_steps: int
+) -> tuple[torch.optim.AdamW, torch.optim.lr_scheduler.MultiStepLR]:
+    """AdamW over params (config's lr, weight decay, betas) and lr x gamma at the milestone
+    fractions of total_steps: the optimisation of every training stage."""
+    optimizer = torch.optim.AdamW(
+        params, lr=config.lr, betas=config.betas, weight_decay=config.weight_decay
+    )
+    bounds = [int(m * total_steps) for m in config.milestones]
+    scheduler = torch.optim.lr_scheduler.MultiStepLR(optimizer, bounds, gamma=config.gamma)
+    return optimizer, scheduler
 
 
 def train_device(name: str) -> torch.device:
@@ -124,11 +153,7 @@ def train(
     if config.max_steps:
         total_steps = min(total_steps, config.max_steps)
     model = GevBEV(model_config).to(device)
-    optimizer = torch.optim.AdamW(
-        model.parameters(), lr=config.lr, betas=config.betas, weight_decay=config.weight_decay
-    )
-    bounds = [int(m * total_steps) for m in config.milestones]
-    scheduler = torch.optim.lr_scheduler.MultiStepLR(optimizer, bounds, gamma=config.gamma)
+    optimizer, scheduler = adamw_multistep(model.parameters(), config, total_steps)
     step, history = 0, []
     if out.exists():
         _, state = load_checkpoint(out, device)

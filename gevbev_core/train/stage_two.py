@@ -23,7 +23,7 @@ from gevbev_core.model.keypoints import keypoint_rows
 from gevbev_core.model.roi_head import RoiHeadConfig
 from gevbev_core.model.voxelize import PointBatch
 from gevbev_core.train.data import as_ego, find_scenarios
-from gevbev_core.train.loop import load_checkpoint, save_checkpoint
+from gevbev_core.train.loop import adamw_multistep, load_checkpoint, save_checkpoint
 
 __all__ = ["CavCache", "EgoSample", "StageTwoConfig", "cache_frame", "train_stage_two"]
 
@@ -220,11 +220,7 @@ def train_stage_two(
         f"max {max(n_kpt)}; cached in {cache_s / 60:.1f} min"
     )
     params = list(head.parameters())
-    optimizer = torch.optim.AdamW(
-        params, lr=config.lr, betas=config.betas, weight_decay=config.weight_decay
-    )
-    bounds = [int(m * config.steps) for m in config.milestones]
-    scheduler = torch.optim.lr_scheduler.MultiStepLR(optimizer, bounds, gamma=config.gamma)
+    optimizer, scheduler = adamw_multistep(params, config, config.steps)
     rng = np.random.default_rng(config.seed)
     head.train()
     history: list[dict[str, float]] = []

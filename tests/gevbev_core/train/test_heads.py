@@ -9,29 +9,12 @@ from pathlib import Path
 import pytest
 import torch
 
-from gevbev_core.data.synth import generate
 from gevbev_core.errors import ConfigError
 from gevbev_core.model.gevbev import GevBEV, ModelConfig
 from gevbev_core.train.heads import HeadsConfig, train_heads, with_fresh_heads
 from gevbev_core.train.loop import load_checkpoint, save_checkpoint
 
 HEADS = ("road_head.", "object_head.")
-
-
-@pytest.fixture(scope="module")
-def scene(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    (scenario,) = generate(
-        tmp_path_factory.mktemp("heads"),
-        scenarios=1,
-        frames=1,
-        cavs=2,
-        seed=4712,
-        beams=32,
-        split="train",
-        points_format="bin",
-        progress=False,
-    )
-    return scenario
 
 
 def _init(tmp_path: Path, config: ModelConfig) -> tuple[Path, dict[str, torch.Tensor]]:

@@ -6,29 +6,11 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-import pytest
 import torch
 
-from gevbev_core.data.synth import generate
 from gevbev_core.model.gevbev import GevBEV, ModelConfig
 from gevbev_core.train.data import collate, list_items, load_item
 from gevbev_core.train.loop import TrainConfig, load_checkpoint, save_checkpoint, train
-
-
-@pytest.fixture(scope="module")
-def scene(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    (scenario,) = generate(
-        tmp_path_factory.mktemp("train"),
-        scenarios=1,
-        frames=1,
-        cavs=2,
-        seed=4711,
-        beams=32,
-        split="train",
-        points_format="bin",
-        progress=False,
-    )
-    return scenario
 
 
 def _loss(model: GevBEV, points, targets) -> float:
