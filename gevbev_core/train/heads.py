@@ -24,6 +24,7 @@ from gevbev_core.errors import ConfigError
 from gevbev_core.model.gevbev import GevBEV
 from gevbev_core.train.data import collate, list_items
 from gevbev_core.train.loop import (
+    OptimSettings,
     TrainItems,
     adamw_multistep,
     load_checkpoint,
@@ -37,22 +38,16 @@ HEAD_VARIANTS = ("gevbev", "evibev", "bev")
 
 
 @dataclass(frozen=True, kw_only=True)
-class HeadsConfig:
+class HeadsConfig(OptimSettings):
     """steps of batch_size samples; AdamW as the main training; lr x gamma at the milestone
     fractions; the KL weight (evidential variants) rises linearly from 0 to 1 over the run;
     the road and object losses are weighted by the model's ModelConfig.weights."""
 
     steps: int = 600
     batch_size: int = 2
-    lr: float = 1e-3
-    weight_decay: float = 0.01
-    betas: tuple[float, float] = (0.95, 0.999)
     milestones: tuple[float, ...] = (0.6, 0.9)
-    gamma: float = 0.1
-    seed: int = 0
     workers: int = 1
     log_every: int = 50
-    threads: int = 2
     device: str = "auto"
 
     def __post_init__(self) -> None:

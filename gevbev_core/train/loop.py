@@ -8,7 +8,7 @@ import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 import torch
@@ -19,6 +19,7 @@ from gevbev_core.model.gevbev import GevBEV, ModelConfig
 from gevbev_core.train.data import Item, TrainSample, collate, list_items, load_item
 
 __all__ = [
+    "OptimSettings",
     "TrainConfig",
     "TrainItems",
     "adamw_multistep",
@@ -30,9 +31,23 @@ __all__ = [
 
 
 @dataclass(frozen=True, kw_only=True)
-class TrainConfig:
-    """Optimisation (paper: AdamW lr 1e-3, weight decay 0.01, betas (0.95, 0.999), lr x 0.1
-    at epochs 20 and 45 of 50 -> milestones as fractions 0.4 and 0.9 of the run).
+class OptimSettings:
+    """What every training stage shares: AdamW (paper: lr 1e-3, weight decay 0.01, betas
+    (0.95, 0.999)), lr x gamma at the milestone fractions of the run, the seed and the torch
+    CPU threads."""
+
+    lr: float = 1e-3
+    weight_decay: float = 0.01
+    betas: tuple[float, float] = (0.95, 0.999)
+    milestones: tuple[float, ...] = (0.4, 0.9)
+    gamma: float = 0.1
+    seed: int = 0
+    threads: int = 2
+
+
+@dataclass(frozen=True, kw_only=True)
+class TrainConfig(OptimSettings):
+    """Stage one (paper: lr x 0.1 at epochs 20 and 45 of 50 -> milestones 0.4 and 0.9).
 
     annealing_epochs: KL weight lambda_t = min(1, epoch / annealing_epochs); None = epochs
     (the paper anneals over its whole 50-epoch run). max_steps caps the run (0: no cap).
@@ -40,18 +55,11 @@ class TrainConfig:
 
     epochs: int = 10
     batch_size: int = 2
-    lr: float = 1e-3
-    weight_decay: float = 0.01
-    betas: tuple[float, float] = (0.95, 0.999)
-    milestones: tuple[float, ...] = (0.4, 0.9)
-    gamma: float = 0.1
     annealing_epochs: float | None = None
-    seed: int = 0
     workers: int = 1
     max_steps: int = 0
     log_every: int = 20
     checkpoint_every: int = 200
-    threads: int = 2
     device: str = "auto"
 
     def __post_init__(self) -> None:
@@ -74,23 +82,8 @@ class TrainItems(Dataset[TrainSample]):
         return load_item(self.items[i], self.model, rng, augment=True)
 
 
-class OptimConfig(Protocol):
-    """What every training stage's config says about its optimisation."""
-
-    @property
-    def lr(self) -> float: ...
-    @property
-    def weight_decay(self) -> float: ...
-    @property
-    def betas(self) -> tuple[float, float]: ...
-    @property
-    def milestones(self) -> tuple[float, ...]: ...
-    @property
-    def gamma(self) -> float: ...
-
-
 def adamw_multistep(
-    params: Iterable[torch.nn.Parameter], config: OptimConfig, total_steps: int
+    params: Iterable[torch.nn.Parameter], config: OptimSettings, total_steps: int
 ) -> tuple[torch.optim.AdamW, torch.optim.lr_scheduler.MultiStepLR]:
     """AdamW over params (config's lr, weight decay, betas) and lr x gamma at the milestone
     fractions of total_steps: the optimisation of every training stage."""

@@ -23,7 +23,12 @@ from gevbev_core.model.keypoints import keypoint_rows
 from gevbev_core.model.roi_head import RoiHeadConfig
 from gevbev_core.model.voxelize import PointBatch
 from gevbev_core.train.data import as_ego, find_scenarios
-from gevbev_core.train.loop import adamw_multistep, load_checkpoint, save_checkpoint
+from gevbev_core.train.loop import (
+    OptimSettings,
+    adamw_multistep,
+    load_checkpoint,
+    save_checkpoint,
+)
 
 __all__ = ["CavCache", "EgoSample", "StageTwoConfig", "cache_frame", "train_stage_two"]
 
@@ -32,19 +37,13 @@ F64 = NDArray[np.float64]
 
 
 @dataclass(frozen=True, kw_only=True)
-class StageTwoConfig:
+class StageTwoConfig(OptimSettings):
     """Optimisation of the RoI head (AdamW as stage one; lr x 0.1 at the milestones)."""
 
     steps: int = 3000
     batch_size: int = 4
-    lr: float = 1e-3
-    weight_decay: float = 0.01
-    betas: tuple[float, float] = (0.95, 0.999)
     milestones: tuple[float, ...] = (0.6, 0.9)
-    gamma: float = 0.1
-    seed: int = 0
     log_every: int = 100
-    threads: int = 2
     every: int = 1  # every k-th frame of each scenario
 
     def __post_init__(self) -> None:
