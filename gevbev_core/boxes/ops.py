@@ -198,8 +198,8 @@ def _intersection_area(pa: F64, pb: F64) -> F64:
     return np.asarray(np.where(n >= 3, area, 0.0), np.float64)
 
 
-def _overlap_pairs(a: F64, b: F64) -> tuple[NDArray[np.intp], NDArray[np.intp], F64]:
-    """Pairs (i, j) whose BEV footprints can overlap, and their intersection areas."""
+def _candidate_pairs(a: F64, b: F64) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
+    """Pairs (i, j) whose BEV footprints can overlap: their enclosing rectangles touch."""
     ra = 0.5 * np.hypot(a[:, 3], a[:, 4])
     rb = 0.5 * np.hypot(b[:, 3], b[:, 4])
     reach = float(ra.max() + rb.max()) * (1 + 1e-9) + 1e-9
@@ -207,23 +207,30 @@ def _overlap_pairs(a: F64, b: F64) -> tuple[NDArray[np.intp], NDArray[np.intp], 
     ba, bb = enclosing_aabb_bev(a), enclosing_aabb_bev(b)
     keep = (ba[i, 0] <= bb[j, 2]) & (bb[j, 0] <= ba[i, 2])
     keep &= (ba[i, 1] <= bb[j, 3]) & (bb[j, 1] <= ba[i, 3])
-    i, j = i[keep], j[keep]
-    ca, cb = box_corners_bev(a), box_corners_bev(b)
-    # Chunks keep the [K, 24, 2] temporaries cache-sized.
-    inter = np.concatenate(
+    return i[keep], j[keep]
+
+
+def _pair_areas(ca: F64, cb: F64, i: NDArray[np.intp], j: NDArray[np.intp]) -> F64:
+    """Float64[K] overlap areas of corners ca[i] and cb[j] [*, 4, 2], in cache-sized chunks."""
+    return np.concatenate(
         [np.zeros(0)]
         + [
             _intersection_area(ca[i[s : s + _PAIR_CHUNK]], cb[j[s : s + _PAIR_CHUNK]])
             for s in range(0, len(i), _PAIR_CHUNK)
         ]
     )
-    return i, j, inter
 
 
-def _iou(a: F64, b: F64, three_d: bool) -> tuple[NDArray[np.intp], NDArray[np.intp], F64]:
-    if len(a) == 0 or len(b) == 0:
-        return np.zeros(0, np.intp), np.zeros(0, np.intp), np.zeros(0)
-    i, j, inter = _overlap_pairs(a, b)
+def _overlap_pairs(a: F64, b: F64) -> tuple[NDArray[np.intp], NDArray[np.intp], F64]:
+    """Pairs (i, j) whose BEV footprints can overlap, and their intersection areas."""
+    i, j = _candidate_pairs(a, b)
+    return i, j, _pair_areas(box_corners_bev(a), box_corners_bev(b), i, j)
+
+
+def _pair_iou(
+    a: F64, b: F64, i: NDArray[np.intp], j: NDArray[np.intp], inter: F64, *, three_d: bool
+) -> F64:
+    """IoU float64[K] of the pairs (i, j) from their BEV intersection areas."""
     size_a, size_b = a[i, 3] * a[i, 4], b[j, 3] * b[j, 4]
     if three_d:
         lo = np.maximum(a[i, 2] - a[i, 5] / 2, b[j, 2] - b[j, 5] / 2)
@@ -232,7 +239,14 @@ def _iou(a: F64, b: F64, three_d: bool) -> tuple[NDArray[np.intp], NDArray[np.in
         size_a, size_b = size_a * a[i, 5], size_b * b[j, 5]
     union = size_a + size_b - inter
     iou = np.where(union > 0, inter / np.where(union > 0, union, 1.0), 0.0)
-    return i, j, np.clip(iou, 0.0, 1.0)
+    return np.asarray(np.clip(iou, 0.0, 1.0), np.float64)
+
+
+def _iou(a: F64, b: F64, three_d: bool) -> tuple[NDArray[np.intp], NDArray[np.intp], F64]:
+    if len(a) == 0 or len(b) == 0:
+        return np.zeros(0, np.intp), np.zeros(0, np.intp), np.zeros(0)
+    i, j, inter = _overlap_pairs(a, b)
+    return i, j, _pair_iou(a, b, i, j, inter, three_d=three_d)
 
 
 def boxes_iou_bev(boxes_a: Fl, boxes_b: Fl) -> F64:
@@ -267,19 +281,28 @@ def nms_bev(boxes: Fl, scores: Fl, iou_threshold: float) -> NDArray[np.int64]:
     if len(b) == 0:
         return np.zeros(0, np.int64)
     sb = b[order]
-    i, j, iou = _iou(sb, sb, three_d=False)
-    sel = (iou > iou_threshold) & (j > i)
+    # Candidates by enclosing rectangles (cheap); exact overlaps only for the pairs of a kept
+    # box with a later box that is still in, which is what the greedy order looks at.
+    i, j = _candidate_pairs(sb, sb)
+    sel = j > i
     i, j = i[sel], j[sel]
     srt = np.argsort(i, kind="stable")
     i, j = i[srt], j[srt]
     starts = np.searchsorted(i, np.arange(len(sb) + 1))
+    corners = box_corners_bev(sb)
     suppressed = np.zeros(len(sb), bool)
     keep: list[int] = []
     for k in range(len(sb)):  # over boxes, not points: the greedy order is sequential
         if suppressed[k]:
             continue
         keep.append(k)
-        suppressed[j[starts[k] : starts[k + 1]]] = True
+        later = j[starts[k] : starts[k + 1]]
+        later = later[~suppressed[later]]
+        if len(later):
+            ks = np.full(len(later), k, np.intp)
+            inter = _pair_areas(corners, corners, ks, later)
+            iou = _pair_iou(sb, sb, ks, later, inter, three_d=False)
+            suppressed[later[iou > iou_threshold]] = True
     return order[np.array(keep, np.int64)].astype(np.int64)
 
 
