@@ -9,7 +9,8 @@ and the map is a sum of shifted dense images, one per offset (di, dj) of the dis
 
 with O_k the evidence, nhx_k / nhy_k = -0.5 / sigma^2 of the centre there (0 evidence where
 there is no centre). That is the exact sum of EvidenceField.draw evaluated on whole arrays
-instead of per pair; the 2 x 9 distinct Gaussian factors are computed once per centre.
+instead of per pair; the Gaussian factors of each distinct |offset| along x and y (2 x 6 at
+0.4 m cells and nu = 2 m) are computed once per centre.
 """
 
 from __future__ import annotations
