@@ -1,4 +1,4 @@
-"""The model commands of the gevbev CLI: train (stage one or two), eval, cpm-sweep."""
+"""The model commands of the gevbev CLI: train (stage one, two or heads), eval, cpm-sweep."""
 
 from __future__ import annotations
 
@@ -12,79 +12,47 @@ from typing import Any
 __all__ = ["add_cpm_sweep", "add_eval", "add_train"]
 
 
-def _train_job(job: Callable[[], object]) -> int:
-    """Run a training job; a GevbevError (bad data, config, checkpoint) is printed as
+def _cmd_train(args: argparse.Namespace) -> int:
+    """One stage of training; a GevbevError (bad data, config, checkpoint) is printed as
     `gevbev train: ...` and gives exit code 1."""
     from gevbev_core.errors import GevbevError
+    from gevbev_core.model.gevbev import ModelConfig
+    from gevbev_core.train.heads import HeadsConfig, train_heads
+    from gevbev_core.train.loop import TrainConfig, train
+    from gevbev_core.train.stage_two import StageTwoConfig, train_stage_two
 
+    if args.stage != "one" and args.init is None:
+        print(f"gevbev train: --stage {args.stage} needs --init CKPT", file=sys.stderr)
+        return 2
+    common: dict[str, Any] = {
+        "batch_size": args.batch_size,
+        "lr": args.lr,
+        "seed": args.seed,
+        "threads": args.threads,
+    }
     try:
-        job()
+        if args.stage == "two":
+            config = StageTwoConfig(steps=args.max_steps or 2000, every=args.every, **common)
+            train_stage_two(args.data, args.init, args.out, config)
+        elif args.stage == "heads":
+            heads = HeadsConfig(
+                steps=args.max_steps or 600, workers=args.workers, device=args.device, **common
+            )
+            train_heads(args.data, args.init, args.out, args.variant, heads)
+        else:
+            model = ModelConfig.for_variant(args.variant, paper_backbone=args.paper_backbone)
+            one = TrainConfig(
+                epochs=args.epochs,
+                workers=args.workers,
+                max_steps=args.max_steps,
+                device=args.device,
+                **common,
+            )
+            train(args.data, args.out, model, one)
     except GevbevError as exc:
         print(f"gevbev train: {exc}", file=sys.stderr)
         return 1
     return 0
-
-
-def _cmd_train(args: argparse.Namespace) -> int:
-    from gevbev_core.model.gevbev import ModelConfig
-    from gevbev_core.train.loop import TrainConfig, train
-
-    if args.stage != "one":
-        if args.init is None:
-            print(f"gevbev train: --stage {args.stage} needs --init CKPT", file=sys.stderr)
-            return 2
-        return _train_stage_two(args) if args.stage == "two" else _train_heads(args)
-
-    def job() -> object:
-        model = ModelConfig.for_variant(args.variant, paper_backbone=args.paper_backbone)
-        config = TrainConfig(
-            epochs=args.epochs,
-            batch_size=args.batch_size,
-            lr=args.lr,
-            seed=args.seed,
-            workers=args.workers,
-            max_steps=args.max_steps,
-            threads=args.threads,
-            device=args.device,
-        )
-        return train(args.data, args.out, model, config)
-
-    return _train_job(job)
-
-
-def _train_stage_two(args: argparse.Namespace) -> int:
-    from gevbev_core.train.stage_two import StageTwoConfig, train_stage_two
-
-    def job() -> object:
-        config = StageTwoConfig(
-            steps=args.max_steps or 2000,
-            batch_size=args.batch_size,
-            lr=args.lr,
-            seed=args.seed,
-            threads=args.threads,
-            every=args.every,
-        )
-        return train_stage_two(args.data, args.init, args.out, config)
-
-    return _train_job(job)
-
-
-def _train_heads(args: argparse.Namespace) -> int:
-    from gevbev_core.train.heads import HeadsConfig, train_heads
-
-    def job() -> object:
-        config = HeadsConfig(
-            steps=args.max_steps or 600,
-            batch_size=args.batch_size,
-            lr=args.lr,
-            seed=args.seed,
-            workers=args.workers,
-            threads=args.threads,
-            device=args.device,
-        )
-        return train_heads(args.data, args.init, args.out, args.variant, config)
-
-    return _train_job(job)
 
 
 def add_train(sub: argparse._SubParsersAction) -> None:
