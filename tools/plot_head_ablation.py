@@ -15,8 +15,6 @@ import argparse
 import json
 from pathlib import Path
 
-import numpy as np
-
 REPO = Path(__file__).resolve().parent.parent
 DEFAULT = {
     "shipped gevbev": REPO / "docs" / "results" / "eval.json",
@@ -27,8 +25,10 @@ DEFAULT = {
 
 
 def main(argv: list[str] | None = None) -> int:
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
+    import sys
+
+    sys.path.insert(0, str(REPO))
+    from gevbev_core.eval.plots import plot_calibration_results
 
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("runs", nargs="*", help="NAME=EVAL_JSON (default: the ablation)")
@@ -37,29 +37,8 @@ def main(argv: list[str] | None = None) -> int:
     )
     args = p.parse_args(argv)
     runs = dict(r.split("=", 1) for r in args.runs) if args.runs else DEFAULT
-    fig = Figure(figsize=(11, 4.6), dpi=100)
-    FigureCanvasAgg(fig)
-    axes = fig.subplots(1, 2)
-    u = np.linspace(0, 1, 11)
-    for ax, layer in zip(axes, ("road", "object"), strict=True):
-        ax.plot(u, 1 - u / 2, "--", color="black", lw=1, label="ideal 1 - u/2")
-        for name, path in runs.items():
-            result = json.loads(Path(path).read_text())
-            cal = result["calibration"][layer]
-            acc = [np.nan if a is None else a for a in cal["accuracy"]]
-            off = result[layer]["calibration_offset"]
-            ax.plot(cal["u"], acc, "o-", ms=4, label=f"{name} (offset {off:.3f})")
-        ax.set_xlim(0, 1)
-        ax.set_ylim(0, 1.02)
-        ax.set_xlabel("uncertainty u")
-        ax.set_ylabel("class-balanced accuracy")
-        ax.set_title(f"{layer}: fused calibration, 60 test frames")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=8, loc="lower left")
-    fig.tight_layout()
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(args.out)
-    print(args.out)
+    results = {name: json.loads(Path(path).read_text()) for name, path in runs.items()}
+    print(plot_calibration_results(results, args.out))
     return 0
 
 

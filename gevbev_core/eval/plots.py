@@ -163,31 +163,63 @@ def plot_frame(frame: FrameMaps, out_dir: Path, *, kind: str = "fused") -> list[
     return paths
 
 
-def plot_calibration(metrics: Metrics, path: Path) -> Path:
-    """Accuracy vs uncertainty per layer (fused and ego-only) with the ideal acc = 1 - u/2."""
+#: One calibration curve: label, bin centres u, accuracy per bin (nan: empty), average offset.
+Curve = tuple[str, NDArray[np.float64], NDArray[np.float64], float]
+
+
+def _calibration_figure(
+    curves: dict[str, list[Curve]], titles: dict[str, str], path: Path
+) -> Path:
+    """Accuracy vs uncertainty, one panel per layer, with the ideal acc = 1 - u/2."""
     fig = Figure(figsize=(10, 4.6), dpi=100)
-    axes = fig.subplots(1, 2)
-    curves = {"fused": metrics.fused.curves(), "ego-only": metrics.ego_only.curves()}
-    for ax, name in zip(axes, LAYERS, strict=True):
-        u = np.linspace(0, 1, 11)
+    axes = fig.subplots(1, len(curves))
+    u = np.linspace(0, 1, 11)
+    for ax, (layer, layer_curves) in zip(axes, curves.items(), strict=True):
         ax.plot(u, 1 - u / 2, "--", color="black", lw=1, label="ideal 1 - u/2")
-        for (kind, cv), style in zip(curves.items(), ("o-", "s:"), strict=True):
-            c = cv[name]
-            ax.plot(
-                c.bin_centers,
-                c.accuracy,
-                style,
-                label=f"{kind} (offset {c.average_offset:.3f})",
-            )
+        for label, centres, acc, offset in layer_curves:
+            ax.plot(centres, acc, "o-", ms=4, label=f"{label} (offset {offset:.3f})")
         ax.set_xlim(0, 1)
         ax.set_ylim(0, 1.02)
         ax.set_xlabel("uncertainty u")
         ax.set_ylabel("class-balanced accuracy")
-        ax.set_title(f"{name}: calibration")
+        ax.set_title(titles[layer])
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8, loc="lower left")
     fig.tight_layout()
     return _save(fig, Path(path))
+
+
+def plot_calibration(metrics: Metrics, path: Path) -> Path:
+    """Accuracy vs uncertainty per layer (fused and ego-only) with the ideal acc = 1 - u/2."""
+    kinds = {"fused": metrics.fused.curves(), "ego-only": metrics.ego_only.curves()}
+    curves = {
+        name: [
+            (kind, cv[name].bin_centers, cv[name].accuracy, cv[name].average_offset)
+            for kind, cv in kinds.items()
+        ]
+        for name in LAYERS
+    }
+    return _calibration_figure(curves, {n: f"{n}: calibration" for n in LAYERS}, path)
+
+
+def plot_calibration_results(results: dict[str, dict[str, Any]], path: Path) -> Path:
+    """The fused calibration curves of several `gevbev eval` JSON results (name -> result)
+    in one figure, per layer."""
+    curves = {
+        name: [
+            (
+                label,
+                np.asarray(r["calibration"][name]["u"], np.float64),
+                np.array(r["calibration"][name]["accuracy"], np.float64),  # None -> nan
+                float(r[name]["calibration_offset"]),
+            )
+            for label, r in results.items()
+        ]
+        for name in LAYERS
+    }
+    frames = {r["frames"] for r in results.values()}
+    n = f", {frames.pop()} frames" if len(frames) == 1 else ""
+    return _calibration_figure(curves, {k: f"{k}: fused calibration{n}" for k in LAYERS}, path)
 
 
 def plot_loc_noise(results: Sequence[dict[str, Any]], path: Path) -> Path:
