@@ -18,7 +18,7 @@ import random
 import statistics
 import sys
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -31,7 +31,7 @@ def main() -> int:
     sys.path.insert(0, str(REPO))
     from rosbags.rosbag2 import Reader
 
-    from gevbev_ros.demo import start_cav_node, start_ego_node, wait_ready
+    from gevbev_ros.demo import node_final, start_cav_node, start_ego_node, wait_ready
     from gevbev_ros.procs import ProcessGroup
     from gevbev_ros.rosenv import apply_ros_environment, ros_environment
     from gevbev_ros.weights import DEFAULT_WEIGHTS
@@ -57,10 +57,11 @@ def main() -> int:
         latencies = _drive(frames, ego, coops)
     finally:
         group.stop_all()
-    answer_ms = [ms for node in nodes[1:] for ms in _final(node.lines).get("answer_ms", [])]
+    finals = [node_final(node.lines) for node in nodes[1:]]
+    answer_ms = [ms for final in finals for ms in final.get("answer_ms", [])]
     stages: dict[str, list[float]] = {}
-    for node in nodes[1:]:
-        for name, values in _final(node.lines).get("answer_stages_ms", {}).items():
+    for final in finals:
+        for name, values in final.get("answer_stages_ms", {}).items():
             stages.setdefault(name, []).extend(values)
     result: dict[str, object] = {
         "frames": len(latencies),
@@ -85,15 +86,6 @@ def main() -> int:
     )
     print(write_record("bench_cpm_latency", "CPM round-trip latency", [result], notes))
     return 0
-
-
-def _final(lines: Iterable[str]) -> dict[str, Any]:
-    """The JSON of a cav_node's "cav_node final: {...}" line ({} if it has none)."""
-    prefix = "cav_node final: "
-    for line in reversed(list(lines)):
-        if line.startswith(prefix):
-            return dict(json.loads(line[len(prefix) :]))
-    return {}
 
 
 def _drive(frames: dict[int, dict[str, bytes]], ego: str, coops: list[str]) -> list[float]:

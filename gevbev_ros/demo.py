@@ -158,7 +158,7 @@ def run_demo(config: DemoConfig) -> dict[str, Any]:
             )
             raise DemoError(f"processes exited with errors: {bad}\n{tails}")
         meter_data = json.loads(meter_json.read_text())
-    finals = [_final(n.lines) for n in nodes]
+    finals = [node_final(n.lines) for n in nodes]
     finals = [f for f in finals if f]  # a killed node leaves none
     result = summarize(meter_data["messages"], finals, frames=frames, cavs=cavs)
     result.update(
@@ -226,7 +226,8 @@ def _wait_idle(meter: Any, config: DemoConfig, started: float) -> None:
 _METER_LINE = re.compile(r"cpm_meter: (\d+) msgs")
 
 
-def _final(lines: Any) -> dict[str, Any]:
+def node_final(lines: Any) -> dict[str, Any]:
+    """The JSON of a cav_node's last "cav_node final: {...}" output line ({} if none)."""
     for line in reversed(list(lines)):
         if "cav_node final: " in line:
             data: dict[str, Any] = json.loads(line.split("cav_node final: ", 1)[1])
