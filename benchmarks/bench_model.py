@@ -92,6 +92,9 @@ def run(
             fr, fo = fields_r[0], fields_o[0]
             if isinstance(fr, EvidenceField) and isinstance(fo, EvidenceField):
                 rasterize_shared([fr, fo], grid)
+            else:  # the bev variant's softmax fields
+                fr.rasterize(grid)
+                fo.rasterize(grid)
             t = lap("evidence map 0.4 m", t)
             # the standalone voxelize pass only splits the stages; the backbone repeats it
             times.setdefault("total", []).append(1000 * (t - t_start) - times["voxelize"][-1])
