@@ -20,7 +20,6 @@ import argparse
 import json
 import sys
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import torch
@@ -29,11 +28,6 @@ REPO = Path(__file__).resolve().parent.parent
 GROUND_Z = -1.6
 ROAD_HEIGHT_SPLIT = -1.825
 BANDS = ((0, 5), (5, 10), (10, 15), (15, 20), (20, 30), (30, 50), (50, 80))
-
-
-def _cells(grid: Any, xy: np.ndarray) -> np.ndarray:
-    cell, inside = grid.cell_of(xy)
-    return np.where(inside, cell, -1)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -65,7 +59,7 @@ def main(argv: list[str] | None = None) -> int:
         for kind in ("ego_only", "fused"):
             own = maps.cav_index == 0 if kind == "ego_only" else np.ones(len(maps.points), bool)
             pts = maps.points[own]
-            cell = _cells(grid, pts[:, :2].astype(np.float64))
+            cell = grid.cell_of(pts[:, :2].astype(np.float64))[0]
             ok = cell >= 0
             hit = np.zeros(grid.num_cells, bool)
             hit[cell[ok]] = True
@@ -86,7 +80,7 @@ def main(argv: list[str] | None = None) -> int:
         sample = build_sample(frame, crop=CropRange())
         own = sample.cav_index == 0
         pts, inten = sample.points[own], sample.intensity[own]
-        cell = _cells(grid, pts[:, :2].astype(np.float64))
+        cell = grid.cell_of(pts[:, :2].astype(np.float64))[0]
         g = (cell >= 0) & (pts[:, 2] < GROUND_Z) & (inten >= 0)
         n = np.bincount(cell[g], minlength=grid.num_cells)
         z = np.bincount(cell[g], weights=pts[g, 2], minlength=grid.num_cells)

@@ -124,10 +124,10 @@ class FrameContext:
         fused = late_fusion(
             [p.detections.boxes for p in preds], [p.detections.scores for p in preds], list(tfs)
         )
-        kpts = [
+        kpts = [  # moved only when stage two will refine with them
             p.keypoints.transformed(t, truth.frame_id)
             for p, t in zip(preds, tfs, strict=True)
-            if p.keypoints is not None
+            if p.keypoints is not None and self.refine is not None
         ]
         return FrameMaps(
             scenario=frame.scenario,

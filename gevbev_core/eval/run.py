@@ -157,6 +157,7 @@ def _run(
     meters = [Metrics() for _ in levels]
     stages = dict.fromkeys(("load", "model", "maps", "metrics", "plots"), 0.0)
     plotted: set[int] = set()
+    refine = model.roi_head.refine if model.roi_head is not None else None
     for si, scenario, fi in iter_frames(frames, threads=threads, progress=progress, desc="eval"):
         t0 = time.perf_counter()
         frame = scenario.read_frame(fi)
@@ -165,7 +166,6 @@ def _run(
         t2 = time.perf_counter()
         stages["load"] += t1 - t0
         stages["model"] += t2 - t1
-        refine = model.roi_head.refine if model.roi_head is not None else None
         ctx = frame_context(frame, preds, res, CropRange(), refine)
         stages["maps"] += time.perf_counter() - t2
         for level, meter in zip(levels, meters, strict=True):
