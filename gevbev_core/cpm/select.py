@@ -23,6 +23,7 @@ __all__ = [
     "Strategy",
     "answer_layer",
     "draw_observed",
+    "is_rigid",
     "make_request",
     "make_response",
     "planar",
@@ -57,7 +58,8 @@ def _check(cond: bool, what: str) -> None:
         raise ValueError(what)
 
 
-def _is_rigid(t: F64) -> bool:
+def is_rigid(t: F64) -> bool:
+    """Whether t is a finite 4x4 rigid transform (orthonormal rotation, det +1)."""
     t = np.asarray(t)
     if t.shape != (4, 4) or not np.all(np.isfinite(t)):
         return False
@@ -122,7 +124,7 @@ def road_cells_in_frame(hd_map: BevRaster, grid: GridSpec, t_map_from_ego: F64) 
     Centres outside the map raster are not road.
     """
     _check(hd_map.frame_id == "map", f"road_cells_in_frame: hd_map is in {hd_map.frame_id!r}")
-    _check(_is_rigid(t_map_from_ego), "road_cells_in_frame: t_map_from_ego must be rigid 4x4")
+    _check(is_rigid(t_map_from_ego), "road_cells_in_frame: t_map_from_ego must be rigid 4x4")
     rot, shift = planar(t_map_from_ego)
     xy_map = grid.cell_centers() @ rot.T + shift
     idx, inside = hd_map.grid.cell_of(xy_map)
@@ -152,7 +154,7 @@ class CpmRequestData:
     deadline_ns: int | None = None
 
     def __post_init__(self) -> None:
-        _check(_is_rigid(self.t_map_from_ego), "CpmRequestData.t_map_from_ego must be rigid 4x4")
+        _check(is_rigid(self.t_map_from_ego), "CpmRequestData.t_map_from_ego must be rigid 4x4")
         _check(0 <= self.seq < 2**32, f"CpmRequestData.seq {self.seq} must fit uint32")
         for name in ("road_mask", "object_mask"):
             m = getattr(self, name)
@@ -207,7 +209,7 @@ class CpmResponseData:
     object: LayerEvidence
 
     def __post_init__(self) -> None:
-        _check(_is_rigid(self.t_map_from_sender), "CpmResponseData.t_map_from_sender: rigid 4x4")
+        _check(is_rigid(self.t_map_from_sender), "CpmResponseData.t_map_from_sender: rigid 4x4")
         _check(0.0 < self.u_coop <= 1.0, f"CpmResponseData.u_coop {self.u_coop} not in (0, 1]")
 
     def layer(self, name: str) -> LayerEvidence:
@@ -289,7 +291,7 @@ def make_response(
     t_map_from_coop: float64[4, 4], the coop's sensor frame -> "map"; the requested cell
     centres go ego -> map -> coop, t_coop_from_ego = inv(t_map_from_coop) @ t_map_from_ego.
     """
-    _check(_is_rigid(t_map_from_coop), "make_response: t_map_from_coop must be rigid 4x4")
+    _check(is_rigid(t_map_from_coop), "make_response: t_map_from_coop must be rigid 4x4")
     # imported here: the evidential package loads torch, which the ego's modules avoid
     from gevbev_core.evidential.field import EvidenceField
 

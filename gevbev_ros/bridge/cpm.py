@@ -16,7 +16,13 @@ from gevbev_core.cpm.encoding import (
     validate_float32,
 )
 from gevbev_core.cpm.keypoint_encoding import decode_keypoints, encode_keypoints
-from gevbev_core.cpm.select import CpmRequestData, CpmResponseData, LayerEvidence, Strategy
+from gevbev_core.cpm.select import (
+    CpmRequestData,
+    CpmResponseData,
+    LayerEvidence,
+    Strategy,
+    is_rigid,
+)
 from gevbev_core.errors import CpmDecodeError
 from gevbev_core.model.keypoints import Keypoints
 from gevbev_ros.bridge.arrays import from_seq, to_seq
@@ -40,6 +46,8 @@ def _pose(msg: Any, where: str) -> np.ndarray:
         raise CpmDecodeError(f"{where}: {exc}") from exc
     if not np.isfinite(t).all():
         raise CpmDecodeError(f"{where}: non-finite pose")
+    if not is_rigid(t):
+        raise CpmDecodeError(f"{where}: not a rigid 4x4 transform")
     return t
 
 
@@ -189,19 +197,16 @@ def response_from_msg(msg: Any, request: CpmRequestData) -> CpmResponseData:
     u = float(msg.u_coop)
     if not 0.0 < u <= 1.0:
         raise CpmDecodeError(f"CpmResponse.u_coop {u} not in (0, 1]")
-    try:
-        return CpmResponseData(
-            sender_id=msg.sender_id,
-            ego_id=msg.ego_id,
-            request_seq=int(msg.request_seq),
-            stamp_ns=ns_from_time(msg.header.stamp),
-            t_map_from_sender=_pose(msg.sender_pose, "CpmResponse.sender_pose"),
-            u_coop=u,
-            road=cells_from_msg(msg.road, request.road_mask, "CpmResponse.road"),
-            object=cells_from_msg(msg.object, request.object_mask, "CpmResponse.object"),
-        )
-    except ValueError as exc:  # e.g. a finite but not rigid sender_pose
-        raise CpmDecodeError(f"CpmResponse from {msg.sender_id!r}: {exc}") from None
+    return CpmResponseData(
+        sender_id=msg.sender_id,
+        ego_id=msg.ego_id,
+        request_seq=int(msg.request_seq),
+        stamp_ns=ns_from_time(msg.header.stamp),
+        t_map_from_sender=_pose(msg.sender_pose, "CpmResponse.sender_pose"),
+        u_coop=u,
+        road=cells_from_msg(msg.road, request.road_mask, "CpmResponse.road"),
+        object=cells_from_msg(msg.object, request.object_mask, "CpmResponse.object"),
+    )
 
 
 def proposals_from_msg(msg: Any) -> tuple[np.ndarray, np.ndarray]:
