@@ -73,14 +73,7 @@ def predict_frame(model: GevBEV, frame: ScenarioFrame) -> list[Prediction]:
     PointBatch; fields and boxes in each CAV's sensor frame."""
     samples = cav_samples(frame, model)
     device = next(model.parameters()).device
-    points = PointBatch(
-        torch.from_numpy(np.concatenate([s.points for s in samples])).to(device),
-        torch.from_numpy(np.concatenate([s.intensity for s in samples])).to(device),
-        torch.from_numpy(
-            np.concatenate([np.full(len(s), b, np.int64) for b, s in enumerate(samples)])
-        ).to(device),
-        len(samples),
-    )
+    points = PointBatch.from_clouds([(s.points, s.intensity) for s in samples], device)
     return model.predict(points, [c.points.frame_id for c in frame.cavs])
 
 

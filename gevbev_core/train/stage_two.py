@@ -84,14 +84,7 @@ def cache_frame(model: GevBEV, frame: ScenarioFrame) -> list[EgoSample]:
         raise ConfigError("cache_frame: the model has no RoI head")
     cfg = model.roi_head.config
     samples = cav_samples(frame, model)
-    points = PointBatch(
-        torch.from_numpy(np.concatenate([s.points for s in samples])),
-        torch.from_numpy(np.concatenate([s.intensity for s in samples])),
-        torch.from_numpy(
-            np.concatenate([np.full(len(s), b, np.int64) for b, s in enumerate(samples)])
-        ),
-        len(samples),
-    )
+    points = PointBatch.from_clouds([(s.points, s.intensity) for s in samples])
     feats = model.backbone(points)
     dets = model.det_head.decode(model.det_head(feats.p4))
     caches = {}
