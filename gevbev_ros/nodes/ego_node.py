@@ -390,7 +390,11 @@ class EgoNode:
         # the fused map is out: boxes, logs, IoU and stats do not delay it
         rows = [sizes[i] for i in result.stats.used_index]  # (message, bytes) of the fused
         if primary:
-            self.publish_fused_boxes(job, [m for m, _ in rows])
+            try:  # the boxes are their own output: a failure there keeps the stats below
+                self.publish_fused_boxes(job, [m for m, _ in rows])
+            except Exception as exc:
+                self.counters.add("failed_box_fusions")
+                self.log.error(f"boxes of request {job.request.seq}: {exc}")
         for line in bad:
             self.log.warning(line)
         self.counters.add("responses_late", result.stats.late)
