@@ -390,8 +390,13 @@ class EgoNode:
         # the fused map is out: boxes, logs, IoU and stats do not delay it
         rows = [sizes[i] for i in result.stats.used_index]  # (message, bytes) of the fused
         if primary:
+            t_ego_inv = np.linalg.inv(job.request.t_map_from_ego)
+            fused_from = [  # (message, T_ego_from_sender) of the fused responses
+                (sizes[i][0], t_ego_inv @ decoded[i].t_map_from_sender)
+                for i in result.stats.used_index
+            ]
             try:  # the boxes are their own output: a failure there keeps the stats below
-                self.publish_fused_boxes(job, [m for m, _ in rows])
+                self.publish_fused_boxes(job, fused_from)
             except Exception as exc:
                 self.counters.add("failed_box_fusions")
                 self.log.error(f"boxes of request {job.request.seq}: {exc}")
@@ -456,16 +461,15 @@ class EgoNode:
             part.cell_evidence = to_seq(layer.evidence[cells].ravel(), np.float32)
         self.pub_fused.publish(wire_bytes(msg))
 
-    def publish_fused_boxes(self, job: Pending, responses: list[Any]) -> None:
+    def publish_fused_boxes(self, job: Pending, responses: list[tuple[Any, np.ndarray]]) -> None:
         """Late fusion of the ego's stage-one boxes of this frame and of the proposals inside
-        `responses` (the messages whose evidence fuse() used), then stage two: refined with
-        the keypoints of the ego and of those responses."""
+        `responses` ((message, T_ego_from_sender) of the responses whose evidence fuse()
+        used), then stage two: refined with the keypoints of the ego and of those responses."""
         from gevbev_core.data.types import Boxes3D
         from gevbev_core.errors import CpmDecodeError
         from gevbev_core.model.det_head import late_fusion
         from gevbev_ros.bridge.boxes import to_box_array
         from gevbev_ros.bridge.cpm import proposals_from_msg
-        from gevbev_ros.bridge.geometry import matrix_from_pose
         from gevbev_ros.bridge.wire import wire_bytes
 
         frame = f"cav_{self.params.ego_id}/lidar"
@@ -475,12 +479,10 @@ class EgoNode:
             boxes.append(own[1].data)
             scores.append(own[2])
             transforms.append(np.eye(4))
-        t_ego_inv = np.linalg.inv(job.request.t_map_from_ego)
-        for msg in responses:
+        for msg, t in responses:
             try:
                 b, sc = proposals_from_msg(msg)
-                t = t_ego_inv @ matrix_from_pose(msg.sender_pose)
-            except (CpmDecodeError, ValueError) as exc:
+            except CpmDecodeError as exc:
                 self.counters.add("bad_proposals")
                 self.log.error(f"proposals from {msg.sender_id!r}: {exc}")
                 continue
@@ -492,7 +494,7 @@ class EgoNode:
             return
         out_boxes, out_scores = fused.boxes, fused.scores
         if self.roi_head is not None:
-            kp = self.keypoints_for(job, frame, t_ego_inv, responses)
+            kp = self.keypoints_for(job, frame, responses)
             refined = self.roi_head.refine(fused.boxes, fused.scores, kp)
             out_boxes, out_scores = refined.boxes, refined.scores
             job.keypoints_used, job.boxes_refined = len(kp), int(refined.refined.sum())
@@ -500,14 +502,13 @@ class EgoNode:
         self.pub_boxes.publish(wire_bytes(to_box_array(out, job.stamp_ns, out_scores)))
 
     def keypoints_for(
-        self, job: Pending, frame: str, t_ego_inv: np.ndarray, responses: list[Any]
+        self, job: Pending, frame: str, responses: list[tuple[Any, np.ndarray]]
     ) -> Any:
         """The ego's own keypoints of the frame and those of the fused responses that carry a
         stage-two part, in the ego frame (stage-two input)."""
         from gevbev_core.errors import CpmDecodeError
         from gevbev_core.model.keypoints import Keypoints
         from gevbev_ros.bridge.cpm import keypoints_from_msg
-        from gevbev_ros.bridge.geometry import matrix_from_pose
 
         assert self.roi_head is not None
         channels = self.roi_head.config.keypoint_channels
@@ -521,12 +522,11 @@ class EgoNode:
             self.log.error(f"own keypoints have {own.channels} features, the head {channels}")
         else:
             parts.append(Keypoints(own.xyz, own.features, frame))
-        for msg in responses:
+        for msg, t in responses:
             if not (len(msg.keypoint_xyz) or len(msg.keypoint_packed)):
                 continue  # no stage-two part (not asked for, or the sender has no stage two)
             try:
                 xyz, feats = keypoints_from_msg(msg, channels=channels)
-                t = t_ego_inv @ matrix_from_pose(msg.sender_pose)
             except (CpmDecodeError, ValueError) as exc:
                 self.counters.add("bad_keypoints")
                 self.log.error(f"keypoints from {msg.sender_id!r}: {exc}")
