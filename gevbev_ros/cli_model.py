@@ -30,14 +30,13 @@ def _cmd_train(args: argparse.Namespace) -> int:
         "seed": args.seed,
         "threads": args.threads,
     }
+    steps = {"steps": args.max_steps} if args.max_steps else {}  # else the config's default
     try:
         if args.stage == "two":
-            config = StageTwoConfig(steps=args.max_steps or 2000, every=args.every, **common)
+            config = StageTwoConfig(every=args.every, **steps, **common)
             train_stage_two(args.data, args.init, args.out, config)
         elif args.stage == "heads":
-            heads = HeadsConfig(
-                steps=args.max_steps or 600, workers=args.workers, device=args.device, **common
-            )
+            heads = HeadsConfig(workers=args.workers, device=args.device, **steps, **common)
             train_heads(args.data, args.init, args.out, args.variant, heads)
         else:
             model = ModelConfig.for_variant(args.variant, paper_backbone=args.paper_backbone)

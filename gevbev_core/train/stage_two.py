@@ -40,7 +40,7 @@ F64 = NDArray[np.float64]
 class StageTwoConfig(OptimSettings):
     """Optimisation of the RoI head (AdamW as stage one; lr x 0.1 at the milestones)."""
 
-    steps: int = 3000
+    steps: int = 2000
     batch_size: int = 4
     milestones: tuple[float, ...] = (0.6, 0.9)
     log_every: int = 100
