@@ -129,24 +129,15 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     from gevbev_core.eval.run import evaluate, loc_noise_sweep
 
     def job(model: Any) -> object:
+        common: dict[str, Any] = {
+            "res": args.res,
+            "max_frames": args.max_frames,
+            "plots_dir": args.plots,
+            "threads": args.threads,
+        }
         if args.loc_noise_sweep:
-            return loc_noise_sweep(
-                args.data,
-                model,
-                res=args.res,
-                max_frames=args.max_frames,
-                plots_dir=args.plots,
-                threads=args.threads,
-            )
-        return evaluate(
-            args.data,
-            model,
-            res=args.res,
-            max_frames=args.max_frames,
-            loc_noise=args.loc_noise,
-            plots_dir=args.plots,
-            threads=args.threads,
-        )
+            return loc_noise_sweep(args.data, model, **common)
+        return evaluate(args.data, model, loc_noise=args.loc_noise, **common)
 
     result = _with_model("eval", args.ckpt, job, args.head_precision)
     if result is None:
