@@ -9,7 +9,6 @@ All run on their own DDS domain over loopback and are stopped cleanly at the end
 from __future__ import annotations
 
 import json
-import random
 import re
 import tempfile
 import time
@@ -21,7 +20,7 @@ import numpy as np
 
 from gevbev_ros.meter import STAGE_TWO
 from gevbev_ros.procs import Child, ProcessGroup
-from gevbev_ros.rosenv import REPO_ROOT, ros_environment
+from gevbev_ros.rosenv import REPO_ROOT, random_domain_id, ros_environment
 
 SAMPLE_BAG = REPO_ROOT / "bags" / "sample"
 LAYERS = ("road", "object")
@@ -81,7 +80,7 @@ def run_demo(config: DemoConfig) -> dict[str, Any]:
         raise DemoError(f"CAVs {cavs}: need >= 2 of the bag's CAVs {bag_cavs}")
     ego = cavs[0]
     frames = bag_frames(config.bag, f"/cav_{ego}/lidar/points")
-    domain = config.domain_id if config.domain_id is not None else random.randint(1, 100)
+    domain = config.domain_id if config.domain_id is not None else random_domain_id()
     env = ros_environment(domain_id=domain)
     env["PYTHONUNBUFFERED"] = "1"
     group = ProcessGroup(env, echo=config.echo)

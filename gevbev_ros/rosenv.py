@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import random
 import sys
 from collections.abc import Mapping
 from pathlib import Path
@@ -38,6 +39,22 @@ def share_dir() -> Path:
 def config_path(name: str) -> Path:
     """A file shipped in config/ (DDS profile, node parameter YAML)."""
     return share_dir() / "config" / name
+
+
+def random_domain_id(rng: random.Random | None = None) -> int:
+    """A DDS domain id drawn from GEVBEV_DOMAIN_RANGE ("LO-HI", inclusive; default 1-100).
+
+    Several test runs or demos on one host each take their own range so they never share a
+    domain (loopback discovery still reaches every process of the host on the same id).
+    """
+    text = os.environ.get("GEVBEV_DOMAIN_RANGE", "1-100")
+    try:
+        lo, hi = (int(v) for v in text.split("-"))
+    except ValueError:
+        raise ValueError(f"GEVBEV_DOMAIN_RANGE={text!r}: expected LO-HI, e.g. 101-130") from None
+    if not 0 <= lo <= hi <= 232:
+        raise ValueError(f"GEVBEV_DOMAIN_RANGE={text!r}: needs 0 <= LO <= HI <= 232 (Fast DDS)")
+    return (rng or random.Random()).randint(lo, hi)
 
 
 def ros_environment(

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from gevbev_ros.rosenv import ros_environment
+from gevbev_ros.rosenv import random_domain_id, ros_environment
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -19,7 +19,7 @@ REPO = Path(__file__).resolve().parents[2]
 @pytest.fixture
 def ros_env() -> dict[str, str]:
     """Environment for child processes: shipped DDS profile, loopback, a fresh domain id."""
-    env = ros_environment(domain_id=random.Random(os.getpid() ^ id(object())).randint(1, 100))
+    env = ros_environment(domain_id=random_domain_id(random.Random(os.getpid() ^ id(object()))))
     env["PYTHONUNBUFFERED"] = "1"
     return env
 
