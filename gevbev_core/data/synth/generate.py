@@ -60,18 +60,54 @@ class SynthScenario:
         return [str(int(self.traffic.ids[i])) for i in self.traffic.cavs]
 
 
-def scenario_seed(seed: int, index: int) -> int:
-    """The seed of scenario `index` of a generate() run."""
-    return int(np.random.SeedSequence([seed, index]).generate_state(1)[0])
+#: The splits of `gevbev synth` (OPV2V's names), in the order of their seed blocks.
+SPLITS = ("train", "validate", "test")
+#: Each split owns one block of this many town seeds: split k's seeds are in
+#: [k * SEED_BLOCK, (k + 1) * SEED_BLOCK).
+SEED_BLOCK = 2**32
+_NAME_START = dt.datetime(2021, 8, 16, 8, 0, 0)
 
 
-def scenario_names(seed: int, count: int) -> list[str]:
-    """OPV2V-style names ("2021_08_18_19_48_05"), increasing, derived from the seed."""
-    rng = np.random.default_rng(np.random.SeedSequence([seed, 0x5CE2]))
-    t = dt.datetime(2021, 8, 16, 8, 0, 0) + dt.timedelta(seconds=int(rng.integers(0, 20 * 86400)))
+def _split_index(split: str) -> int:
+    if split not in SPLITS:
+        raise ConfigError(f"split must be one of {SPLITS}, got {split!r}")
+    return SPLITS.index(split)
+
+
+def _check_seed(seed: int, index: int) -> None:
+    if seed < 0 or index < 0:
+        raise ConfigError(f"seed and scenario index must be >= 0, got seed {seed}, index {index}")
+
+
+def scenario_seed(split: str, seed: int, index: int) -> int:
+    """The town seed of scenario `index` of split `split` generated with `seed`.
+
+    Split k of SPLITS draws its seeds from its own block [k * SEED_BLOCK, (k + 1) * SEED_BLOCK)
+    (offset + a 32-bit hash of (seed, index)), so a train, a validate and a test town never
+    share a seed, whatever seed and index. The train block keeps the seeds of the scheme
+    before splits had blocks, so training sets made then (the shipped weights') regenerate
+    unchanged.
+    """
+    k = _split_index(split)
+    _check_seed(seed, index)
+    return k * SEED_BLOCK + int(np.random.SeedSequence([seed, index]).generate_state(1)[0])
+
+
+def scenario_names(seed: int, count: int, split: str = "train") -> list[str]:
+    """OPV2V-style names ("2021_08_18_19_48_05"), increasing, derived from the seed.
+
+    The seconds of every name are congruent to SPLITS.index(split) modulo 3, so names of
+    different splits never coincide either (consecutive names are >= 3 minutes apart).
+    """
+    k = _split_index(split)
+    _check_seed(seed, 0)
+    tag = [seed, 0x5CE2] if k == 0 else [seed, 0x5CE2, k]
+    rng = np.random.default_rng(np.random.SeedSequence(tag))
+    t = _NAME_START + dt.timedelta(seconds=int(rng.integers(0, 20 * 86400)))
     out = []
     for _ in range(count):
-        out.append(t.strftime("%Y_%m_%d_%H_%M_%S"))
+        named = t + dt.timedelta(seconds=k - t.second % 3)
+        out.append(named.strftime("%Y_%m_%d_%H_%M_%S"))
         t += dt.timedelta(seconds=int(rng.integers(180, 3600)))
     return out
 
@@ -92,7 +128,8 @@ def _gnss(rng: np.random.Generator, frames: int, cavs: int) -> F64:
 def make_scenario(
     seed: int, *, frames: int, cavs: int, beams: int = 64, name: str | None = None
 ) -> SynthScenario:
-    """Town, traffic and sensor set-up of one scenario (deterministic in `seed`)."""
+    """Town, traffic and sensor set-up of one scenario (deterministic in `seed`, a town seed
+    such as scenario_seed gives)."""
     if frames < 1:
         raise ConfigError(f"frames must be >= 1, got {frames}")
     if not 1 <= cavs <= 5:
@@ -193,7 +230,9 @@ def generate(
 ) -> list[Path]:
     """Write `scenarios` OPV2V-format scenarios to out_dir/<split>/<name>/; their folders.
 
-    Each holds data_protocol.yaml, the HD map and <cav_id>/<ts:06d>.{pcd|bin,yaml,_bev.png}
+    Scenario i's town seed is scenario_seed(split, seed, i), its name scenario_names(seed,
+    scenarios, split)[i]: towns and names of different splits never coincide. Each holds
+    data_protocol.yaml, the HD map and <cav_id>/<ts:06d>.{pcd|bin,yaml,_bev.png}
     for `frames` 10 Hz frames of `cavs` CAVs. Same arguments, same bytes.
     """
     if scenarios < 1:
@@ -202,7 +241,7 @@ def generate(
         raise ConfigError(f"points format must be 'pcd' or 'bin', got {points_format!r}")
     if beams not in (32, 64):
         raise ConfigError(f"beams must be 32 or 64, got {beams}")
-    names = scenario_names(seed, scenarios)
+    names = scenario_names(seed, scenarios, split)
     bar = None
     if progress:
         from tqdm import tqdm
@@ -216,7 +255,7 @@ def generate(
     )
     try:
         for i, name in enumerate(names):
-            sseed = scenario_seed(seed, i)
+            sseed = scenario_seed(split, seed, i)
             sc = make_scenario(sseed, frames=frames, cavs=cavs, beams=beams, name=name)
             d = Path(out_dir) / split / name
             write_data_protocol(
@@ -226,7 +265,7 @@ def generate(
                 background_vehicles=len(sc.traffic.ids) - cavs,
                 seed=sseed,
                 lidar=lidar,
-                description=f"gevbev synthetic world, seed {seed}, scenario {i}",
+                description=f"gevbev synthetic world, split {split}, seed {seed}, scenario {i}",
             )
             write_hd_map(d, hd_map(sc.town))
             for k in range(frames):

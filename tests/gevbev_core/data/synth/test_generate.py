@@ -53,7 +53,7 @@ def test_read_back_equals_generated(tiny: Path) -> None:
     reader = Opv2vScenario(scen)
     from gevbev_core.data.synth.generate import scenario_seed
 
-    sc = make_scenario(scenario_seed(11, 0), frames=2, cavs=2, beams=32, name=scen.name)
+    sc = make_scenario(scenario_seed("train", 11, 0), frames=2, cavs=2, beams=32, name=scen.name)
     assert list(reader.cav_ids) == sc.cav_ids()
     for k, ts in enumerate(reader.frame_indices):
         want = render_frame(sc, k)
