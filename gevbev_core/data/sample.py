@@ -15,6 +15,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 from numpy.typing import NDArray
 
+from gevbev_core.boxes.ego import ego_box_index
 from gevbev_core.data.augment import FreeSpaceConfig, affine_points, free_space_points
 from gevbev_core.data.types import F32, F64, BevRaster, Boxes3D, CavFrame, ScenarioFrame
 from gevbev_core.errors import ConfigError
@@ -342,11 +343,9 @@ def _gt_boxes(
     keep[first] = True
     keep |= ids < 0
     data, ids, labels = data[keep], ids[keep], labels[keep]
-    if len(data):
-        d = np.hypot(*(data[:, :2] - frame.ego.true_ego_pose[:2, 3]).T)
-        j = int(np.argmin(d))
-        if d[j] <= ego_match_radius:
-            data, ids, labels = (np.delete(a, j, axis=0) for a in (data, ids, labels))
+    j = ego_box_index(data[:, :2], frame.ego.true_ego_pose[:2, 3], ego_match_radius)
+    if j is not None:
+        data, ids, labels = (np.delete(a, j, axis=0) for a in (data, ids, labels))
     boxes = Boxes3D(data, "map", ids, labels).transformed(ego_from_map, fid)
     return boxes.select(crop.contains_xy(boxes.data))
 

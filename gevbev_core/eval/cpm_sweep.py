@@ -159,8 +159,8 @@ class CpmSweepMeter:
     (fuse). Bytes are those of the answers, summed over the cooperative CAVs
     (response_bytes: paper 8 B / cell, FLOAT32, COMPACT). The share-all baseline answers
     share_all_request. IoUs pool over frames as the evaluation does (road on the cells with
-    road GT, objects on all cells); iou_all_compact fuses the answers after the COMPACT
-    quantisation (compact_roundtrip).
+    road GT, objects on all cells but the ego's footprint); iou_all_compact fuses the answers
+    after the COMPACT quantisation (compact_roundtrip).
     """
 
     def __init__(
@@ -209,7 +209,8 @@ class CpmSweepMeter:
         grid = ctx.grid
         truth = build_sample(frame, crop=ctx.crop)
         gt = {"road": ctx.road_gt, "object": object_gt(truth.boxes.data, grid)}
-        valid = {"road": ctx.road_valid, "object": np.ones(grid.num_cells, np.bool_)}
+        # Objects: every cell but the ego's footprint (boxes.ego), as the evaluation scores them.
+        valid = {"road": ctx.road_valid, "object": ~ctx.ego_cells}
         # The ego's own evidence: the draws of frame_context are GridEvidence.from_source's.
         ego_ev = {
             name: GridEvidence(

@@ -8,6 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from gevbev_core.boxes.ego import drop_ego, drop_ego_per_cav, ego_box, ego_cells
 from gevbev_core.data.sample import CropRange, build_sample
 from gevbev_core.data.types import GridSpec, ScenarioFrame
 from gevbev_core.eval.fuse import CavDraw, LayerMap, draw_cav, fuse_draws
@@ -58,10 +59,12 @@ class FrameMaps:
     """One frame, everything in the ego's sensor frame `frame_id` on `grid` (M cells).
 
     road_gt / road_valid / object_gt bool[M]: GT and the cells evaluated for road (objects:
-    all cells); gt_boxes float64[G, 7] (every CAV's visible vehicles, the ego's own removed,
-    centres inside the range); points float32[N, 3] and cav_index int64[N]: all CAVs' real
-    points where the fusion believes them; t_ego_from_cav float64[K, 4, 4] the transforms the
-    fusion used (localization noise included).
+    all cells but the ego's footprint); gt_boxes float64[G, 7] (every CAV's visible vehicles,
+    the ego's own removed, centres inside the range); ego_box float64[7]: the ego vehicle's box
+    (boxes.ego.ego_box), ego_cells bool[M]: the cells whose centre lies in it (excluded from
+    the object layer's scores, prediction and GT alike); points float32[N, 3] and cav_index
+    int64[N]: all CAVs' real points where the fusion believes them; t_ego_from_cav
+    float64[K, 4, 4] the transforms the fusion used (localization noise included).
     """
 
     scenario: str
@@ -73,6 +76,8 @@ class FrameMaps:
     road_valid: B
     object_gt: B
     gt_boxes: F64
+    ego_box: F64
+    ego_cells: B
     ego_only: MapSet
     fused: MapSet
     points: F32
@@ -90,7 +95,8 @@ class FrameMaps:
 @dataclass(frozen=True)
 class FrameContext:
     """What of a frame does not depend on the localization noise: the predictions, the grid,
-    the road GT, the ego's draws and ego-only maps (frame_context). maps() adds the rest."""
+    the road GT, the ego's box and footprint cells, the ego's draws and ego-only maps
+    (frame_context). maps() adds the rest."""
 
     frame: ScenarioFrame
     predictions: tuple[Prediction, ...]
@@ -98,6 +104,8 @@ class FrameContext:
     cells: F64
     road_gt: B
     road_valid: B
+    ego_box: F64
+    ego_cells: B
     ego_draws: dict[str, CavDraw]
     ego_only: MapSet
     crop: CropRange
@@ -121,9 +129,14 @@ class FrameContext:
                 for p, t in zip(preds[1:], tfs[1:], strict=True)
             ]
             layers[name] = fuse_draws(draws)
-        fused = late_fusion(
-            [p.detections.boxes for p in preds], [p.detections.scores for p in preds], list(tfs)
+        # The ego's car as the cooperative CAVs see it is dropped from their boxes as received.
+        boxes, scores = drop_ego_per_cav(
+            [p.detections.boxes for p in preds],
+            [p.detections.scores for p in preds],
+            list(tfs),
+            self.ego_box,
         )
+        fused = late_fusion(boxes, scores, list(tfs))
         kpts = [  # moved only when stage two will refine with them
             p.keypoints.transformed(t, truth.frame_id)
             for p, t in zip(preds, tfs, strict=True)
@@ -139,6 +152,8 @@ class FrameContext:
             road_valid=self.road_valid,
             object_gt=object_gt(truth.boxes.data, self.grid),
             gt_boxes=truth.boxes.data,
+            ego_box=self.ego_box,
+            ego_cells=self.ego_cells,
             ego_only=self.ego_only,
             fused=_box_stages(
                 layers["road"],
@@ -149,6 +164,7 @@ class FrameContext:
                 refine=self.refine,
                 crop=self.crop,
                 frame_id=truth.frame_id,
+                ego=self.ego_box,
             ),
             points=truth.points,
             cav_index=truth.cav_index,
@@ -167,9 +183,12 @@ def _box_stages(
     refine: Refiner | None,
     crop: CropRange,
     frame_id: str,
+    ego: F64,
 ) -> MapSet:
     """MapSet of the stage-one boxes, refined by stage two when there is a refiner (keypoints:
-    the contributing CAVs', already in frame_id)."""
+    the contributing CAVs', already in frame_id). Boxes that are the ego's car (boxes.ego) are
+    dropped before and after stage two."""
+    boxes, scores = drop_ego(boxes, scores, ego)
     s1 = _in_range(crop, boxes, scores)
     if refine is None:
         return MapSet(road, obj, *s1)
@@ -177,7 +196,8 @@ def _box_stages(
         return MapSet(road, obj, *s1, *s1)
     kp = Keypoints.concat(keypoints, frame_id, keypoints[0].channels)
     refined = refine(boxes, scores, kp)
-    return MapSet(road, obj, *_in_range(crop, refined.boxes, refined.scores), *s1)
+    s2 = drop_ego(refined.boxes, refined.scores, ego)
+    return MapSet(road, obj, *_in_range(crop, *s2), *s1)
 
 
 def _in_range(crop: CropRange, boxes: F64, scores: F64) -> tuple[F64, F64]:
@@ -208,6 +228,7 @@ def frame_context(
     grid = eval_grid(res)
     cells = grid.cell_centers()
     gt, valid = road_gt(frame.ego.road, grid)
+    own = ego_box(frame)
     ego = predictions[0]
     eye = np.eye(4)
     draws = {name: draw_cav(getattr(ego, name), cells, eye) for name in LAYERS}
@@ -220,9 +241,21 @@ def frame_context(
         refine=refine,
         crop=crop,
         frame_id=ego.frame_id,
+        ego=own,
     )
     return FrameContext(
-        frame, tuple(predictions), grid, cells, gt, valid, draws, ego_only, crop, refine
+        frame,
+        tuple(predictions),
+        grid,
+        cells,
+        gt,
+        valid,
+        own,
+        ego_cells(cells, own),
+        draws,
+        ego_only,
+        crop,
+        refine,
     )
 
 
@@ -240,7 +273,8 @@ def frame_maps(
 
     Ego-only: the ego's fields at the cell centres, the ego's boxes. Fused: each CAV's field
     at the cell centres moved into its frame with inv(T_ego_from_cav), evidence summed
-    (fuse_draws); boxes late-fused (late_fusion) into the ego frame. loc_noise (m, deg):
+    (fuse_draws); boxes late-fused (late_fusion) into the ego frame, the ego's own car
+    dropped from every CAV's boxes (boxes.ego). loc_noise (m, deg):
     Gaussian x, y and yaw errors of the cooperative CAVs' poses used for these transforms
     (needs rng). Boxes (GT and predicted) count when their centre is inside `crop` (default:
     the paper's +-50 m).

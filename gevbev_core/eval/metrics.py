@@ -66,8 +66,9 @@ def _pct(x: float) -> float | None:
 class KindMeters:
     """Meters of one way of perceiving (ego-only or fused) over frames.
 
-    Per layer: BevIouMeter over the evaluated cells, CalibrationMeter over the evaluated
-    observed cells (class-balanced per bin, method.md section 6). Detection: DetectionApMeter
+    Per layer: BevIouMeter over the evaluated cells (road: cells with road GT; objects: all
+    cells but the ego's footprint), CalibrationMeter over the evaluated observed cells
+    (class-balanced per bin, method.md section 6). Detection: DetectionApMeter
     of the boxes against the GT boxes. JIoU: see Metrics.
     """
 
@@ -82,7 +83,8 @@ class KindMeters:
     softmax: bool = False
 
     def add(self, maps: MapSet, frame: FrameMaps) -> None:
-        valid = {"road": frame.road_valid, "object": np.ones(frame.grid.num_cells, np.bool_)}
+        # Objects: every cell but the ego's footprint (boxes.ego), for prediction and GT alike.
+        valid = {"road": frame.road_valid, "object": ~frame.ego_cells}
         gt = {"road": frame.road_gt, "object": frame.object_gt}
         for name in LAYERS:
             lm, v = maps.layer(name), valid[name]

@@ -8,7 +8,10 @@ the request), fuses the evidence by summation and publishes /ego/fused_map (Evid
 raster part) for the primary mode, /ego/fused_boxes (late fusion of the ego's stage-one
 boxes and the proposals inside the fused responses, refined by stage two)
 and /ego/stats (gevbev_msgs/FusionStats per mode: bytes per sender and layer, late / missing,
-latency, and IoU against the ground-truth topics when they are published). Late, duplicate or
+latency, and IoU against the ground-truth topics when they are published). The ego's own car
+(a box of ego_length x ego_width m centred ego_offset_x m ahead of its LiDAR) is dropped from
+every sender's boxes before late fusion and from the refined boxes, and its footprint cells
+are left out of the online object IoU (gevbev_core.boxes.ego). Late, duplicate or
 malformed responses are counted and dropped; the node goes on.
 """
 
@@ -48,6 +51,15 @@ class EgoNodeParams:
     stage_two: bool = param(
         True, "ask the primary mode's responses for keypoints and refine the fused boxes"
     )
+    ego_length: float = param(
+        4.41, "length (m) of the ego's own car: dropped from the fused boxes", lo=0.5, hi=30.0
+    )
+    ego_width: float = param(
+        1.98, "width (m) of the ego's own car: dropped from the fused boxes", lo=0.3, hi=5.0
+    )
+    ego_offset_x: float = param(
+        0.0, "how far (m) the centre of the ego's car lies ahead of its LiDAR", lo=-15.0, hi=15.0
+    )
 
 
 @dataclass
@@ -81,6 +93,7 @@ class EgoNode:
         from nav_msgs.msg import OccupancyGrid
         from sensor_msgs.msg import PointCloud2
 
+        from gevbev_core.boxes.ego import ego_cells
         from gevbev_core.data.types import GridSpec
         from gevbev_ros.bridge.msgtypes import default_qos
         from gevbev_ros.weights import load_roi_head
@@ -94,6 +107,11 @@ class EgoNode:
         self.log = node.get_logger()
         self.grid = GridSpec.centered(params.grid_extent, params.grid_resolution)
         self.cell_centers = self.grid.cell_centers()
+        # the ego's own car in its sensor frame (BEV: z and height do not enter the rule)
+        self.ego_box = np.array(
+            [params.ego_offset_x, 0.0, 0.0, params.ego_length, params.ego_width, 1.6, 0.0]
+        )
+        self.ego_cells = ego_cells(self.cell_centers, self.ego_box)
         self.gt_cache: dict[int, dict[str, np.ndarray]] = {}  # stamp -> GT masks on the grid
         self.road_cache: tuple[int, Any, np.ndarray] | None = None  # (stamp, map, road cells)
         self.expected = [c for c in params.cavs if c and c != params.ego_id]
@@ -465,6 +483,7 @@ class EgoNode:
         """Late fusion of the ego's stage-one boxes of this frame and of the proposals inside
         `responses` ((message, T_ego_from_sender) of the responses whose evidence fuse()
         used), then stage two: refined with the keypoints of the ego and of those responses."""
+        from gevbev_core.boxes.ego import drop_ego, drop_ego_per_cav
         from gevbev_core.data.types import Boxes3D
         from gevbev_core.errors import CpmDecodeError
         from gevbev_core.model.det_head import late_fusion
@@ -489,14 +508,16 @@ class EgoNode:
             boxes.append(b)
             scores.append(sc)
             transforms.append(t)
-        fused = late_fusion(boxes, scores, transforms) if boxes else None
-        if fused is None:
+        if not boxes:
             return
+        # the ego's own car, as the cooperative CAVs see it, is not an object of its scene
+        boxes, scores = drop_ego_per_cav(boxes, scores, transforms, self.ego_box)
+        fused = late_fusion(boxes, scores, transforms)
         out_boxes, out_scores = fused.boxes, fused.scores
         if self.roi_head is not None:
             kp = self.keypoints_for(job, frame, responses)
             refined = self.roi_head.refine(fused.boxes, fused.scores, kp)
-            out_boxes, out_scores = refined.boxes, refined.scores
+            out_boxes, out_scores = drop_ego(refined.boxes, refined.scores, self.ego_box)
             job.keypoints_used, job.boxes_refined = len(kp), int(refined.refined.sum())
         out = Boxes3D(out_boxes, frame)
         self.pub_boxes.publish(wire_bytes(to_box_array(out, job.stamp_ns, out_scores)))
@@ -535,7 +556,8 @@ class EgoNode:
         return Keypoints.concat(parts, frame, channels)
 
     def ious(self, job: Pending, result: Any) -> dict[str, float]:
-        """Fused and ego-only IoU_all (%) per layer against /gt/road and /gt/objects."""
+        """Fused and ego-only IoU_all (%) per layer against /gt/road and /gt/objects (objects:
+        the ego's footprint cells left out, prediction and GT alike)."""
         nan = float("nan")
         out = {
             "iou_road": nan,
@@ -550,8 +572,9 @@ class EgoNode:
             pos_f = fused.observed & (fused.p[:, 0] > fused.p[:, 1])
             e = ego.evidence
             pos_e = ego.observed & (e[:, 0] > e[:, 1])
-            out[f"iou_{name}"] = _iou(pos_f, gt)
-            out[f"iou_{name}_ego_only"] = _iou(pos_e, gt)
+            keep = ~self.ego_cells if name == "object" else np.ones(len(gt), bool)
+            out[f"iou_{name}"] = _iou(pos_f[keep], gt[keep])
+            out[f"iou_{name}_ego_only"] = _iou(pos_e[keep], gt[keep])
         return out
 
     def ground_truth(self, job: Pending) -> dict[str, np.ndarray]:

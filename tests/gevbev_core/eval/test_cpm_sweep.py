@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from gevbev_core.boxes.ego import ego_box, ego_cells
 from gevbev_core.cpm import (
     CpmRequestData,
     GridEvidence,
@@ -264,7 +265,8 @@ def _slow_record(
         )
     fused = fuse(req, ev["road"], ev["object"], responses)
     gt = _gt(frame)
-    valid = {"road": road_gt(ego.road, GRID)[1], "object": np.ones(GRID.num_cells, bool)}
+    # objects: all cells but the ego's footprint (boxes.ego)
+    valid = {"road": road_gt(ego.road, GRID)[1], "object": ~ego_cells(CELLS, ego_box(frame))}
     out = {}
     for n in ("road", "object"):
         layer = fused.road if n == "road" else fused.object

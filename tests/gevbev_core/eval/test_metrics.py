@@ -35,7 +35,8 @@ def test_ego_predicting_the_gt_scores_100(frame: ScenarioFrame):
             assert part["iou_frame_mean"][layer]["iou_all"] == pytest.approx(100.0)
             # Every cell has u = 2 / (E + 2) < 0.1 and is right: bin 0, accuracy 1, ideal 0.975.
             cal = part["calibration"][layer]
-            assert cal["counts"][0] == maps.grid.num_cells and sum(cal["counts"][1:]) == 0
+            scored = maps.grid.num_cells - (maps.ego_cells.sum() if layer == "object" else 0)
+            assert cal["counts"][0] == scored and sum(cal["counts"][1:]) == 0
             assert cal["accuracy"][0] == pytest.approx(1.0)
             assert part[layer]["calibration_offset"] == pytest.approx(0.025)
         assert part["detection"] == {"ap30": 100.0, "ap50": 100.0, "ap70": 100.0}
