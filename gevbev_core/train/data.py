@@ -19,7 +19,16 @@ from gevbev_core.model.gevbev import ModelConfig, TargetBatch
 from gevbev_core.model.targets import Targets, object_targets, road_targets
 from gevbev_core.model.voxelize import PointBatch
 
-__all__ = ["Item", "TrainSample", "as_ego", "collate", "find_scenarios", "list_items", "load_item"]
+__all__ = [
+    "Item",
+    "TrainSample",
+    "as_ego",
+    "collate",
+    "find_scenarios",
+    "frame_sample",
+    "list_items",
+    "load_item",
+]
 
 
 @dataclass(frozen=True)
@@ -81,19 +90,19 @@ def as_ego(frame: ScenarioFrame, cav_id: str) -> ScenarioFrame:
     return ScenarioFrame(frame.scenario, frame.frame_index, frame.stamp_ns, (*first, *rest))
 
 
-def load_item(
-    item: Item,
+def frame_sample(
+    frame: ScenarioFrame,
+    cav_id: str,
     config: ModelConfig,
     rng: np.random.Generator,
     *,
     augment: bool,
     geometric: GeometricConfig | None = None,
 ) -> TrainSample:
-    """The single-CAV sample of `item` (free space per the config), augmented when training,
-    with its road and object targets. GT boxes are every vehicle any CAV sees (the ego's own
-    vehicle removed)."""
-    frame = as_ego(_scenario(item.scenario_dir).read_frame(item.frame_index), item.cav_id)
-    full = build_sample(frame, free_space=config.free_space)
+    """The single-CAV sample of CAV `cav_id` in `frame` (free space per the config), augmented
+    when training, with its road and object targets. GT boxes are every vehicle any CAV sees
+    (the ego's own vehicle removed)."""
+    full = build_sample(as_ego(frame, cav_id), free_space=config.free_space)
     own = full.cav_index == 0
     real = own & (full.intensity >= 0)  # the <= 3 points rule counts this CAV's real points
     sample = Sample(
@@ -117,6 +126,19 @@ def load_item(
     if augment:
         sample, _ = augment_geometric(sample, rng, geometric or GeometricConfig())
     return TrainSample(sample, road_targets(sample, rng), object_targets(sample, rng))
+
+
+def load_item(
+    item: Item,
+    config: ModelConfig,
+    rng: np.random.Generator,
+    *,
+    augment: bool,
+    geometric: GeometricConfig | None = None,
+) -> TrainSample:
+    """frame_sample of `item`, read from its scenario folder."""
+    frame = _scenario(item.scenario_dir).read_frame(item.frame_index)
+    return frame_sample(frame, item.cav_id, config, rng, augment=augment, geometric=geometric)
 
 
 def collate(
