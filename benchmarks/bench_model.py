@@ -20,9 +20,16 @@ import torch
 
 
 def _cloud(beams: int, seed: int) -> Any:
+    import inspect
+
     from gevbev_core.data.synth.generate import make_scenario, render_frame
 
-    scenario = make_scenario(seed, frames=1, cavs=2, beams=beams)
+    # The same cloud for every code version: the material sensor's (102k points at 64 beams),
+    # which v1's make_scenario (no lidar argument) always makes; CARLA's sensor gives ~56k.
+    sensor: dict[str, Any] = {}
+    if "lidar" in inspect.signature(make_scenario).parameters:
+        sensor["lidar"] = "material"
+    scenario = make_scenario(seed, frames=1, cavs=2, beams=beams, **sensor)
     return render_frame(scenario, 0)[0].points
 
 

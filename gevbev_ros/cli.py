@@ -65,6 +65,7 @@ def _cmd_synth(args: argparse.Namespace) -> int:
         cavs=args.cavs,
         seed=args.seed,
         beams=args.beams,
+        lidar=args.lidar,
         split=args.split,
         points_format=args.points,
         progress=not args.quiet,
@@ -86,6 +87,14 @@ def _add_synth(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--cavs", type=int, default=3, choices=range(2, 6), metavar="2..5")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--beams", type=int, default=64, choices=(32, 64))
+    p.add_argument(
+        "--lidar",
+        default="carla",
+        choices=("carla", "material"),
+        help="sensor model: CARLA's ray-cast LiDAR as OPV2V recorded it (intensity from "
+        "distance alone; default) or the material model of a real sensor (intensity from "
+        "reflectivity and incidence, e.g. V2V4Real)",
+    )
     p.add_argument("--split", default="train", choices=("train", "validate", "test"))
     p.add_argument("--points", default="pcd", choices=("pcd", "bin"), help="point file format")
     p.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -441,7 +441,9 @@ def write_cav_frame(
 
 @dataclass(frozen=True)
 class LidarSetup:
-    """The LiDAR block of data_protocol.yaml (OPV2V's 64-beam CARLA ray-cast LiDAR)."""
+    """The LiDAR block of data_protocol.yaml. Defaults: OPV2V's 64-beam CARLA ray-cast LiDAR
+    as OPV2V records it (gevbev_core.data.synth.lidar.CarlaLidar). None: not written;
+    sensor_model is gevbev's addition (which synthetic sensor model made the points)."""
 
     channels: int = 64
     range: float = 120.0
@@ -450,7 +452,10 @@ class LidarSetup:
     upper_fov: float = 2.0
     lower_fov: float = -25.0
     dropoff_general_rate: float = 0.1
+    dropoff_intensity_limit: float | None = 0.7
+    dropoff_zero_intensity: float | None = 0.15
     noise_stddev: float = 0.02
+    sensor_model: str | None = None
 
 
 def write_data_protocol(
@@ -466,9 +471,8 @@ def write_data_protocol(
     """Write <scenario_dir>/data_protocol.yaml.
 
     Keys written (a plausible subset of OPV2V's): description; world {town, seed, sync_mode,
-    fixed_delta_seconds}; vehicle_base.sensing.perception {lidar {channels, range,
-    points_per_second, rotation_frequency, upper_fov, lower_fov, dropoff_general_rate,
-    noise_stddev}, camera {num}}; scenario {town, single_cav_list [{id}], background_traffic
+    fixed_delta_seconds}; vehicle_base.sensing.perception {lidar {LidarSetup's fields that are
+    not None}, camera {num}}; scenario {town, single_cav_list [{id}], background_traffic
     {vehicle_num}}.
     """
     d = Path(scenario_dir)
@@ -479,7 +483,11 @@ def write_data_protocol(
         "vehicle_base": {
             "sensing": {
                 "perception": {
-                    "lidar": {k: getattr(lidar, k) for k in lidar.__dataclass_fields__},
+                    "lidar": {
+                        k: getattr(lidar, k)
+                        for k in lidar.__dataclass_fields__
+                        if getattr(lidar, k) is not None
+                    },
                     "camera": {"num": len(_CAMERA_MOUNTS)},
                 }
             }

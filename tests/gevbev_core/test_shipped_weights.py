@@ -31,6 +31,7 @@ def scene(tmp_path_factory: pytest.TempPathFactory) -> Path:
         cavs=3,
         seed=777_001,
         beams=64,
+        lidar="material",  # the shipped weights were trained on the material sensor
         split="test",
         points_format="bin",
         progress=False,

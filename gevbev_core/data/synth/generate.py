@@ -11,7 +11,7 @@ import numpy as np
 
 from gevbev_core.data.bev_png import write_hd_map
 from gevbev_core.data.opv2v import LidarSetup, write_cav_frame, write_data_protocol
-from gevbev_core.data.synth.lidar import LidarSpec, raycast, to_points
+from gevbev_core.data.synth.lidar import SENSOR_MODELS, LidarSpec, SensorModel, raycast, to_points
 from gevbev_core.data.synth.raster import road_raster, vehicle_raster
 from gevbev_core.data.synth.town import Town, make_town
 from gevbev_core.data.synth.traffic import Traffic, simulate, vehicle_primitives
@@ -126,15 +126,22 @@ def _gnss(rng: np.random.Generator, frames: int, cavs: int) -> F64:
 
 
 def make_scenario(
-    seed: int, *, frames: int, cavs: int, beams: int = 64, name: str | None = None
+    seed: int,
+    *,
+    frames: int,
+    cavs: int,
+    beams: int = 64,
+    lidar: SensorModel = "carla",
+    name: str | None = None,
 ) -> SynthScenario:
     """Town, traffic and sensor set-up of one scenario (deterministic in `seed`, a town seed
-    such as scenario_seed gives)."""
+    such as scenario_seed gives); lidar: the sensor model (synth.lidar: CARLA's ray-cast LiDAR,
+    as OPV2V, or the material model)."""
     if frames < 1:
         raise ConfigError(f"frames must be >= 1, got {frames}")
     if not 1 <= cavs <= 5:
         raise ConfigError(f"cavs must be in 1..5, got {cavs}")
-    spec = LidarSpec.beams(beams)
+    spec = LidarSpec.beams(beams, lidar)
     town = make_town(seed)
     traffic = simulate(town, seed, frames, cavs)
     rng = np.random.default_rng(np.random.SeedSequence([seed, 0x5E7]))
@@ -210,6 +217,40 @@ def render_frame(sc: SynthScenario, k: int) -> tuple[CavFrame, ...]:
     return tuple(out)
 
 
+def lidar_setup(spec: LidarSpec) -> LidarSetup:
+    """The data_protocol.yaml LiDAR block of a sensor: CARLA's attributes as OPV2V records
+    them, or the material model's layout (its drop-off follows no CARLA attribute)."""
+    a = spec.carla
+    if a is not None:
+        return LidarSetup(
+            channels=a.channels,
+            range=a.range,
+            points_per_second=a.points_per_second,
+            rotation_frequency=a.rotation_frequency,
+            upper_fov=a.upper_fov,
+            lower_fov=a.lower_fov,
+            dropoff_general_rate=a.dropoff_general_rate,
+            dropoff_intensity_limit=a.dropoff_intensity_limit,
+            dropoff_zero_intensity=a.dropoff_zero_intensity,
+            noise_stddev=a.noise_stddev,
+            sensor_model="carla",
+        )
+    hz = 1e9 / FRAME_PERIOD_NS
+    return LidarSetup(
+        channels=len(spec.elevations_deg),
+        range=spec.max_range,
+        points_per_second=round(len(spec.elevations_deg) * spec.columns * hz),
+        rotation_frequency=hz,
+        upper_fov=float(spec.elevations_deg.max()),
+        lower_fov=float(spec.elevations_deg.min()),
+        dropoff_general_rate=spec.dropout,
+        dropoff_intensity_limit=None,
+        dropoff_zero_intensity=None,
+        noise_stddev=spec.range_sigma,
+        sensor_model="material",
+    )
+
+
 def hd_map(town: Town) -> BevRaster:
     """The town's road raster at 0.2 m in "map" (the ground truth for "road")."""
     grid, mask = town.road_raster_grid(0.2)
@@ -224,6 +265,7 @@ def generate(
     cavs: int,
     seed: int,
     beams: int = 64,
+    lidar: SensorModel = "carla",
     split: str = "train",
     points_format: Literal["pcd", "bin"] = "pcd",
     progress: bool = True,
@@ -233,7 +275,8 @@ def generate(
     Scenario i's town seed is scenario_seed(split, seed, i), its name scenario_names(seed,
     scenarios, split)[i]: towns and names of different splits never coincide. Each holds
     data_protocol.yaml, the HD map and <cav_id>/<ts:06d>.{pcd|bin,yaml,_bev.png}
-    for `frames` 10 Hz frames of `cavs` CAVs. Same arguments, same bytes.
+    for `frames` 10 Hz frames of `cavs` CAVs, sensed by the `lidar` model (CARLA's ray-cast
+    LiDAR by default, as OPV2V was recorded). Same arguments, same bytes.
     """
     if scenarios < 1:
         raise ConfigError(f"scenarios must be >= 1, got {scenarios}")
@@ -241,6 +284,8 @@ def generate(
         raise ConfigError(f"points format must be 'pcd' or 'bin', got {points_format!r}")
     if beams not in (32, 64):
         raise ConfigError(f"beams must be 32 or 64, got {beams}")
+    if lidar not in SENSOR_MODELS:
+        raise ConfigError(f"lidar must be one of {SENSOR_MODELS}, got {lidar!r}")
     names = scenario_names(seed, scenarios, split)
     bar = None
     if progress:
@@ -248,15 +293,13 @@ def generate(
 
         bar = tqdm(total=scenarios * frames, unit="frame", desc="synth", dynamic_ncols=True)
     out: list[Path] = []
-    lidar = LidarSetup(
-        channels=beams,
-        upper_fov=2.0 if beams == 64 else 10.67,
-        lower_fov=-24.8 if beams == 64 else -30.67,
-    )
+    setup = lidar_setup(LidarSpec.beams(beams, lidar))
     try:
         for i, name in enumerate(names):
             sseed = scenario_seed(split, seed, i)
-            sc = make_scenario(sseed, frames=frames, cavs=cavs, beams=beams, name=name)
+            sc = make_scenario(
+                sseed, frames=frames, cavs=cavs, beams=beams, lidar=lidar, name=name
+            )
             d = Path(out_dir) / split / name
             write_data_protocol(
                 d,
@@ -264,7 +307,7 @@ def generate(
                 cav_ids=sc.cav_ids(),
                 background_vehicles=len(sc.traffic.ids) - cavs,
                 seed=sseed,
-                lidar=lidar,
+                lidar=setup,
                 description=f"gevbev synthetic world, split {split}, seed {seed}, scenario {i}",
             )
             write_hd_map(d, hd_map(sc.town))

@@ -1,9 +1,32 @@
-"""Spinning LiDAR model: exact vectorised ray casting with per-primitive (beam, column) culling."""
+"""Spinning LiDAR model: exact vectorised ray casting with per-primitive (beam, column) culling,
+and two sensor models turning hits into points: CARLA's ray-cast LiDAR and a material model."""
+
+# Two sensor models (SensorModel):
+# - "carla": CARLA's sensor.lidar.ray_cast, the sensor OPV2V was recorded with (CARLA
+#   RayCastLidar.cpp / RayCastSemanticLidar.cpp, Docs/ref_sensors.md). Lasers at
+#   upper_fov - i (upper_fov - lower_fov) / (channels - 1); round(points_per_second *
+#   delta_seconds / channels) rays per laser and tick over rotation_frequency * horizontal_fov *
+#   delta_seconds degrees; a ray is dropped before it is cast with probability
+#   dropoff_general_rate; intensity I = exp(-atmosphere_attenuation_rate * d), d the distance
+#   of the hit from the sensor (no material, no incidence angle); then range noise
+#   N(0, noise_stddev) along the ray; then a hit with I <= dropoff_intensity_limit is kept with
+#   probability alpha I + beta, alpha = dropoff_zero_intensity / dropoff_intensity_limit,
+#   beta = 1 - dropoff_zero_intensity (the code's rule; the header comment's alpha
+#   (1 - zero) / limit is not what runs). CarlaLidar's defaults are OPV2V's recorded
+#   attributes (data_protocol.yaml of OPV2V scenario 2021_08_18_19_48_05, kept in OpenCDA as
+#   opencda/scenario_testing/config_yaml/opv2v_data_protocol_2021_08_18_19_48_05.yaml) and,
+#   where OPV2V does not set one, CARLA's default (LidarDescription.h: horizontal_fov 360,
+#   atmosphere_attenuation_rate 0.004 per m); fixed_delta_seconds 0.05 is OPV2V's world tick.
+# - "material": a real sensor's look (e.g. V2V4Real's): intensity from the surface's
+#   reflectivity and incidence angle, range- and intensity-dependent dropout, HDL-64E / HDL-32E
+#   style beam layouts. Intensity separates road from grass here; a CARLA recording has no
+#   such cue.
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import cached_property
+from typing import Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -13,6 +36,9 @@ from gevbev_core.data.types import F32, F64
 from gevbev_core.errors import ConfigError
 
 _EPS = 1e-9
+#: Sensor models: CARLA's ray-cast LiDAR (OPV2V) or the material model (a real sensor).
+SensorModel = Literal["carla", "material"]
+SENSOR_MODELS: tuple[SensorModel, ...] = ("carla", "material")
 
 
 def hdl64_elevations() -> F64:
@@ -26,10 +52,78 @@ def hdl32_elevations() -> F64:
 
 
 @dataclass(frozen=True)
+class CarlaLidar:
+    """Attributes of CARLA's ray-cast LiDAR (blueprint sensor.lidar.ray_cast; metres, degrees,
+    Hz) and the world tick delta_seconds (s). Defaults: OPV2V's sensor (module comment)."""
+
+    channels: int = 64
+    range: float = 120.0
+    points_per_second: int = 1_300_000
+    rotation_frequency: float = 20.0
+    upper_fov: float = 2.0
+    lower_fov: float = -25.0
+    horizontal_fov: float = 360.0
+    atmosphere_attenuation_rate: float = 0.004
+    dropoff_general_rate: float = 0.1
+    dropoff_intensity_limit: float = 0.7
+    dropoff_zero_intensity: float = 0.15
+    noise_stddev: float = 0.02
+    delta_seconds: float = 0.05
+
+    def __post_init__(self) -> None:
+        if self.channels < 1 or self.range <= 0 or self.points_per_laser < 1:
+            raise ConfigError(
+                f"CarlaLidar: need channels >= 1, range > 0 and points_per_second * "
+                f"delta_seconds >= channels, got {self}"
+            )
+        if self.horizontal_fov != 360.0 or self.rotation_frequency * self.delta_seconds != 1.0:
+            raise ConfigError(
+                "CarlaLidar: only a full 360 deg sweep per tick is rendered (horizontal_fov "
+                f"360, rotation_frequency * delta_seconds = 1, as OPV2V); got {self}"
+            )
+        if not (self.dropoff_intensity_limit > 0 and 0 <= self.dropoff_zero_intensity <= 1):
+            raise ConfigError(
+                f"CarlaLidar: need dropoff_intensity_limit > 0 and dropoff_zero_intensity in "
+                f"[0, 1], got {self}"
+            )
+
+    @property
+    def points_per_laser(self) -> int:
+        """Rays per laser and tick: points_per_second * delta_seconds / channels, rounded half
+        away from zero (CARLA's FMath::RoundHalfFromZero)."""
+        return int(np.floor(self.points_per_second * self.delta_seconds / self.channels + 0.5))
+
+    def elevations(self) -> F64:
+        """Float64[channels] laser elevations (deg), upper_fov first, evenly spaced."""
+        if self.channels == 1:
+            return np.array([self.upper_fov])
+        step = (self.upper_fov - self.lower_fov) / (self.channels - 1)
+        return self.upper_fov - step * np.arange(self.channels, dtype=np.float64)
+
+    @staticmethod
+    def beams(n: int) -> CarlaLidar:
+        """OPV2V's 64-channel sensor, or a 32-channel one with the HDL-32E's vertical field of
+        view (+10.67 to -30.67 deg) and the same rays per laser (horizontal resolution)."""
+        if n == 64:
+            return CarlaLidar()
+        if n == 32:
+            opv2v = CarlaLidar()
+            return CarlaLidar(
+                channels=32,
+                upper_fov=10.67,
+                lower_fov=-30.67,
+                points_per_second=round(32 * opv2v.points_per_laser / opv2v.delta_seconds),
+            )
+        raise ConfigError(f"LiDAR beams must be 32 or 64, got {n}")
+
+
+@dataclass(frozen=True)
 class LidarSpec:
     """A 360 deg spinning LiDAR: elevations float64[B] (deg), `columns` azimuth steps.
 
     Column c looks at azimuth -pi + c * 2 pi / columns in the sensor frame (REP-103).
+    carla: CARLA's attributes when the sensor is CARLA's ray-cast LiDAR (to_points then follows
+    CARLA's rules; range_sigma, dropout and min_range are unused), None: the material model.
     """
 
     elevations_deg: F64
@@ -38,15 +132,39 @@ class LidarSpec:
     min_range: float = 1.0
     range_sigma: float = 0.02
     dropout: float = 0.02
+    carla: CarlaLidar | None = None
+
+    @property
+    def model(self) -> SensorModel:
+        return "material" if self.carla is None else "carla"
 
     @staticmethod
-    def beams(n: int) -> LidarSpec:
-        """The 64-beam (HDL-64E-like) or 32-beam (HDL-32E-like) sensor."""
+    def beams(n: int, model: SensorModel = "material") -> LidarSpec:
+        """The 64- or 32-beam sensor of a model: CARLA's (CarlaLidar.beams) or the material
+        model's HDL-64E-like / HDL-32E-like one."""
+        if model == "carla":
+            return LidarSpec.from_carla(CarlaLidar.beams(n))
+        if model != "material":
+            raise ConfigError(f"LiDAR model must be one of {SENSOR_MODELS}, got {model!r}")
         if n == 64:
             return LidarSpec(hdl64_elevations())
         if n == 32:
             return LidarSpec(hdl32_elevations())
         raise ConfigError(f"LiDAR beams must be 32 or 64, got {n}")
+
+    @staticmethod
+    def from_carla(attributes: CarlaLidar) -> LidarSpec:
+        """The ray layout of CARLA's sensor: its lasers, points_per_laser columns over 360 deg
+        (CARLA's horizontal angles, mirrored into REP-103, are the same set), its range."""
+        return LidarSpec(
+            attributes.elevations(),
+            columns=attributes.points_per_laser,
+            max_range=attributes.range,
+            min_range=0.0,
+            range_sigma=attributes.noise_stddev,
+            dropout=attributes.dropoff_general_rate,
+            carla=attributes,
+        )
 
     @cached_property
     def _directions(self) -> F64:
@@ -306,6 +424,50 @@ class Scan:
 
 
 def to_points(hits: RayHits, spec: LidarSpec, rng: np.random.Generator) -> Scan:
+    """The returned points of a sweep under the spec's sensor model (module comment)."""
+    if spec.carla is not None:
+        return _carla_points(hits, spec, spec.carla, rng)
+    return _material_points(hits, spec, rng)
+
+
+def _scan(
+    hits: RayHits,
+    spec: LidarSpec,
+    rays: tuple[NDArray[np.intp], NDArray[np.intp]],
+    t: F64,
+    intensity: F64,
+) -> Scan:
+    """The Scan of the rays (beams, columns) with returned ranges t and intensities."""
+    b, c = rays
+    d = spec.directions()[b, c]
+    return Scan(
+        (d * t[:, None]).astype(np.float32),
+        intensity.astype(np.float32),
+        hits.owner[b, c],
+        b.astype(np.int64),
+        c.astype(np.int64),
+    )
+
+
+def _carla_points(hits: RayHits, spec: LidarSpec, a: CarlaLidar, rng: np.random.Generator) -> Scan:
+    """CARLA's ray-cast LiDAR: general drop-off of rays, intensity exp(-a d), range noise
+    along the ray, intensity drop-off (RayCastLidar.cpp)."""
+    cast = np.ones(hits.t.shape, bool)
+    if a.dropoff_general_rate > np.finfo(np.float32).eps:
+        cast = rng.random(hits.t.shape) >= a.dropoff_general_rate
+    b, c = np.nonzero(cast & np.isfinite(hits.t) & (hits.t <= a.range))
+    t = hits.t[b, c]
+    inten = np.exp(-a.atmosphere_attenuation_rate * t)
+    if a.noise_stddev > np.finfo(np.float32).eps:
+        t = t + rng.normal(0.0, a.noise_stddev, len(t))
+    alpha = a.dropoff_zero_intensity / a.dropoff_intensity_limit
+    beta = 1.0 - a.dropoff_zero_intensity
+    u = rng.random(len(t))
+    keep = (inten > a.dropoff_intensity_limit) | (u < alpha * inten + beta)
+    return _scan(hits, spec, (b[keep], c[keep]), t[keep], inten[keep])
+
+
+def _material_points(hits: RayHits, spec: LidarSpec, rng: np.random.Generator) -> Scan:
     """Points with range noise, beam dropout and intensity = reflectivity x cos(incidence).
 
     Intensity also fades slowly with range and carries multiplicative and additive noise;
@@ -321,11 +483,4 @@ def to_points(hits: RayHits, spec: LidarSpec, rng: np.random.Generator) -> Scan:
     keep = rng.random(len(t)) >= p_drop
     b, c, t, inten = b[keep], c[keep], t[keep], inten[keep]
     t = t + rng.normal(0, spec.range_sigma, len(t))
-    d = spec.directions()[b, c]
-    return Scan(
-        (d * t[:, None]).astype(np.float32),
-        inten.astype(np.float32),
-        hits.owner[b, c],
-        b.astype(np.int64),
-        c.astype(np.int64),
-    )
+    return _scan(hits, spec, (b, c), t, inten)

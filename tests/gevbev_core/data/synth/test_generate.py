@@ -37,6 +37,21 @@ def test_layout_and_determinism(tiny: Path, tmp_path: Path) -> None:
     proto = read_data_protocol(scen)
     assert proto is not None
     assert [c["id"] for c in proto["scenario"]["single_cav_list"]] == cavs
+    # The default sensor is CARLA's ray-cast LiDAR, its attributes written as OPV2V records them.
+    lidar = proto["vehicle_base"]["sensing"]["perception"]["lidar"]
+    assert lidar == {
+        "channels": 32,
+        "range": 120.0,
+        "points_per_second": 650_240,
+        "rotation_frequency": 20.0,
+        "upper_fov": 10.67,
+        "lower_fov": -30.67,
+        "dropoff_general_rate": 0.1,
+        "dropoff_intensity_limit": 0.7,
+        "dropoff_zero_intensity": 0.15,
+        "noise_stddev": 0.02,
+        "sensor_model": "carla",
+    }
     again = tmp_path / "b"
     generate(again, scenarios=1, frames=2, cavs=2, seed=11, beams=32, progress=False)
     a, b = _tree(tiny), _tree(again)
@@ -46,6 +61,19 @@ def test_layout_and_determinism(tiny: Path, tmp_path: Path) -> None:
              split="test", progress=False)  # fmt: skip
     (o,) = (other / "test").iterdir()
     assert o.name != scen.name and list(o.rglob("*.bin")) and not list(o.rglob("*.pcd"))
+    material = tmp_path / "d"
+    generate(material, scenarios=1, frames=1, cavs=2, seed=11, beams=32, lidar="material",
+             progress=False)  # fmt: skip
+    (m,) = (material / "train").iterdir()
+    proto_m = read_data_protocol(m)
+    assert proto_m is not None
+    lidar_m = proto_m["vehicle_base"]["sensing"]["perception"]["lidar"]
+    assert lidar_m["sensor_model"] == "material" and "dropoff_intensity_limit" not in lidar_m
+    assert lidar_m["channels"] == 32 and lidar_m["points_per_second"] == 32 * 1800 * 10
+    # Same town and traffic, another sensor: other points.
+    assert m.name == scen.name
+    first = sorted((m / cavs[0]).glob("*.pcd"))[0].name
+    assert (m / cavs[0] / first).read_bytes() != (scen / cavs[0] / first).read_bytes()
 
 
 def test_read_back_equals_generated(tiny: Path) -> None:
@@ -87,6 +115,9 @@ def test_bad_arguments() -> None:
         make_scenario(1, frames=1, cavs=2, beams=16)
     with pytest.raises(ConfigError, match="cavs"):
         make_scenario(1, frames=1, cavs=9)
+    with pytest.raises(ConfigError, match="lidar"):
+        generate(Path("/nonexistent"), scenarios=1, frames=1, cavs=2, seed=0,
+                 lidar="solid", progress=False)  # type: ignore[arg-type]  # fmt: skip
     with pytest.raises(ConfigError, match="format"):
         generate(Path("/nonexistent"), scenarios=1, frames=1, cavs=2, seed=0,
                  points_format="ply", progress=False)  # type: ignore[arg-type]  # fmt: skip

@@ -5,10 +5,12 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 
-from gevbev_core.data.synth.lidar import LidarSpec, raycast, to_points
+from gevbev_core.data.synth.lidar import CarlaLidar, LidarSpec, RayHits, Scan, raycast, to_points
 from gevbev_core.data.synth.scene import GRASS, ROAD, GroundMap, PrimitiveBuilder, Primitives
 from gevbev_core.data.types import GridSpec, PointCloud
+from gevbev_core.errors import ConfigError
 
 
 def _flat_ground(material: int = ROAD) -> GroundMap:
@@ -160,3 +162,119 @@ def test_intensity_range_and_materials() -> None:
     # Cosine law: steeper incidence (near) returns brighter than grazing (far).
     r = np.linalg.norm(road.xyz[:, :2], axis=1)
     assert road.intensity[r < 8].mean() > 2 * road.intensity[(r > 40) & (r < 60)].mean()
+
+
+# ------------------------------------------------------------------ CARLA's ray-cast LiDAR
+
+
+def _half_grass_half_road() -> GroundMap:
+    g = GridSpec.centered(300.0, 1.0)
+    m = np.full((g.height, g.width), ROAD, np.uint8)
+    m[:, : g.width // 2] = GRASS  # x < 0: grass, x >= 0: road
+    return GroundMap(g, m)
+
+
+def _carla_scan(spec: LidarSpec, ground: GroundMap, seed: int = 0) -> tuple[RayHits, Scan]:
+    hits = raycast(np.array([0.0, 0.0, 1.9]), 0.0, spec, Primitives(), ground)
+    return hits, to_points(hits, spec, np.random.default_rng(seed))
+
+
+def test_carla_beam_layout_matches_its_attributes() -> None:
+    spec = LidarSpec.beams(64, "carla")
+    a = spec.carla
+    assert a is not None and a == CarlaLidar()  # OPV2V's recorded sensor
+    # CARLA: lasers evenly from upper_fov down to lower_fov; round(pps * dt / channels) rays
+    # per laser and tick over the full 360 deg at rotation_frequency * delta_seconds = 1.
+    np.testing.assert_allclose(spec.elevations_deg, 2.0 - np.arange(64) * 27.0 / 63, atol=1e-12)
+    assert spec.columns == 1016 == round(1_300_000 * 0.05 / 64)
+    assert spec.max_range == 120.0
+    d = spec.directions()
+    az = np.unwrap(np.arctan2(d[10, :, 1], d[10, :, 0]))
+    np.testing.assert_allclose(np.diff(az), 2 * np.pi / 1016, atol=1e-12)
+    s32 = LidarSpec.beams(32, "carla")
+    assert s32.carla is not None and s32.carla.points_per_second == 650_240
+    np.testing.assert_allclose(s32.elevations_deg[[0, -1]], [10.67, -30.67], atol=1e-12)
+    assert s32.columns == spec.columns and len(s32.elevations_deg) == 32
+    # Every returned point lies on its laser's ray (the range noise is along the ray).
+    _, scan = _carla_scan(spec, _half_grass_half_road())
+    el = np.degrees(np.arctan2(scan.xyz[:, 2], np.hypot(scan.xyz[:, 0], scan.xyz[:, 1])))
+    np.testing.assert_allclose(el, spec.elevations_deg[scan.beam], atol=1e-3)
+
+
+def test_carla_intensity_is_a_function_of_distance_only() -> None:
+    spec = LidarSpec.beams(64, "carla")
+    hits, scan = _carla_scan(spec, _half_grass_half_road())
+    t = hits.t[scan.beam, scan.column]  # true distance of each returned point
+    np.testing.assert_allclose(scan.intensity, np.exp(-0.004 * t), rtol=1e-6)
+    r = np.linalg.norm(scan.xyz, axis=1)
+    np.testing.assert_allclose(r - t, 0.0, atol=5 * 0.02 + 1e-4)  # noise_stddev 0.02
+    assert abs(float(np.std(r - t)) - 0.02) < 0.001
+    # The same distance on grass and on road gives the same intensities.
+    grass, road = scan.xyz[:, 0] < 0, scan.xyz[:, 0] > 0
+    _, sm = _carla_scan(_material_like(spec), _half_grass_half_road())
+    tm = np.linalg.norm(sm.xyz, axis=1)
+    for lo, hi in ((3, 6), (6, 10), (10, 20), (20, 40)):
+        band = (t >= lo) & (t < hi)
+        assert (band & grass).sum() > 200 and (band & road).sum() > 200
+        ig, ir = scan.intensity[band & grass], scan.intensity[band & road]
+        assert abs(np.median(ig) - np.median(ir)) < 2e-3, (lo, hi)
+        assert abs(ig.mean() - ir.mean()) < 2e-3, (lo, hi)
+        # The material model at the same places does tell grass from road.
+        bm = (tm >= lo) & (tm < hi)
+        mg, mr = sm.intensity[bm & (sm.xyz[:, 0] < 0)], sm.intensity[bm & (sm.xyz[:, 0] > 0)]
+        assert mg.mean() > 1.3 * mr.mean(), (lo, hi)  # reflectivity 0.34 vs 0.20
+
+
+def _material_like(spec: LidarSpec) -> LidarSpec:
+    """The material model on the CARLA sensor's ray layout."""
+    return LidarSpec(spec.elevations_deg, columns=spec.columns, max_range=spec.max_range)
+
+
+def test_carla_general_dropoff_drops_its_rate_of_rays() -> None:
+    spec = LidarSpec.beams(64, "carla")
+    hits, scan = _carla_scan(spec, _half_grass_half_road(), seed=3)
+    # Ground hits nearer than 89 m have intensity > dropoff_intensity_limit 0.7: only the
+    # general drop-off (rate 0.1, before the ray is cast) removes them.
+    near = np.isfinite(hits.t) & (hits.t < 85.0)
+    returned = np.zeros(hits.t.shape, bool)
+    returned[scan.beam, scan.column] = True
+    n = int(near.sum())
+    kept = returned[near].mean()
+    assert n > 30_000
+    assert abs(kept - 0.9) < 4 * np.sqrt(0.09 / n), kept
+    assert not returned[~np.isfinite(hits.t)].any()  # no hit, no point (sky, beyond range)
+
+
+def test_carla_intensity_dropoff_follows_the_documented_rule() -> None:
+    # Strong drop-off parameters and lasers looking just below the horizon, so that hits from
+    # 27 m to beyond range carry intensities on both sides of the limit.
+    a = CarlaLidar(
+        upper_fov=-1.0,
+        lower_fov=-4.0,
+        dropoff_general_rate=0.0,
+        dropoff_intensity_limit=0.9,
+        dropoff_zero_intensity=0.8,
+    )
+    spec = LidarSpec.from_carla(a)
+    hits, scan = _carla_scan(spec, _half_grass_half_road(), seed=5)
+    returned = np.zeros(hits.t.shape, bool)
+    returned[scan.beam, scan.column] = True
+    inten = np.exp(-0.004 * hits.t)
+    hit = np.isfinite(hits.t)
+    assert returned[hit & (inten > 0.9)].all()  # above the limit: always kept
+    p_keep = 0.8 / 0.9 * inten + (1 - 0.8)  # alpha I + beta
+    for lo, hi in ((0.62, 0.7), (0.7, 0.8), (0.8, 0.9)):
+        band = hit & (inten > lo) & (inten <= hi)
+        n = int(band.sum())
+        want = float(p_keep[band].mean())
+        assert n > 2000, (lo, hi)
+        assert abs(returned[band].mean() - want) < 4 * np.sqrt(want * (1 - want) / n), (lo, hi)
+
+
+def test_carla_attributes_are_checked() -> None:
+    with pytest.raises(ConfigError, match="360"):
+        CarlaLidar(rotation_frequency=10.0)
+    with pytest.raises(ConfigError, match="dropoff"):
+        CarlaLidar(dropoff_intensity_limit=0.0)
+    with pytest.raises(ConfigError, match="model"):
+        LidarSpec.beams(64, "solid")  # type: ignore[arg-type]

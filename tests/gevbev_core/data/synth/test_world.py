@@ -98,7 +98,8 @@ def test_frame_contents(scenario: SynthScenario, frame0: tuple[CavFrame, ...]) -
     assert [f.cav_id for f in frame0] == scenario.cav_ids()
     for j, f in enumerate(frame0):
         vi = tr.cavs[j]
-        assert 80_000 <= len(f.points) <= 120_000
+        rays = scenario.lidar.columns * len(scenario.lidar.elevations_deg)
+        assert 0.7 * rays <= len(f.points) <= 0.9 * rays  # sky; CARLA's general drop-off 0.1
         np.testing.assert_allclose(f.lidar_pose[:3, 3], [st[vi, 0], st[vi, 1], LIDAR_HEIGHT])
         np.testing.assert_allclose(f.true_ego_pose[:2, 3], st[vi, :2])
         gnss = np.linalg.norm(f.noisy_ego_pose[:2, 3] - f.true_ego_pose[:2, 3])
