@@ -135,6 +135,10 @@ def _cmd_eval(args: argparse.Namespace) -> int:
             "plots_dir": args.plots,
             "threads": args.threads,
         }
+        # unset: evaluate's own defaults (the CLI imports no torch before a command runs)
+        for key in ("score_threshold", "bootstrap"):
+            if getattr(args, key) is not None:
+                common[key] = getattr(args, key)
         if args.loc_noise_sweep:
             return loc_noise_sweep(args.data, model, **common)
         return evaluate(args.data, model, loc_noise=args.loc_noise, **common)
@@ -154,22 +158,46 @@ def _print_eval(r: dict[str, Any]) -> None:
     def fmt(v: object) -> str:
         return "  n/a" if v is None else f"{v:5.1f}" if isinstance(v, float) else str(v)
 
-    print(f"{r['variant']} on {r['frames']} frames at {r['res']} m:")
-    print(f"{'':18}{'fused':>22}{'ego only':>22}")
+    def ci(part: dict[str, Any], key: str) -> str:
+        lo_hi = part.get(key)
+        if not lo_hi or None in lo_hi:
+            return fmt(part.get(key[: -len("_ci95")]))
+        return f"{fmt(part[key[: -len('_ci95')]])} [{lo_hi[0]:.1f}, {lo_hi[1]:.1f}]"
+
+    boot = r["protocol"]["bootstrap"]["samples"]
+    print(
+        f"{r['variant']} on {r['frames']} frames of split {r['split']} at {r['res']} m "
+        f"(pooled over frames; [95 % bootstrap interval over frames, B = {boot}]):"
+    )
+    print(f"{'':22}{'fused':>24}{'ego only':>24}")
+    e = r["ego_only"]
     for layer in ("road", "object"):
         for key in ("iou_all", "iou_obs"):
-            fused, ego = fmt(r[layer][key]), fmt(r["ego_only"][layer][key])
-            print(f"{layer + ' ' + key:18}{fused:>22}{ego:>22}")
-        off = r[layer]["calibration_offset"]
-        off_e = r["ego_only"][layer]["calibration_offset"]
-        print(f"{layer + ' calib. offset':18}{_fmt_off(off):>22}{_fmt_off(off_e):>22}")
-    det, det_e = r["detection"], r["ego_only"]["detection"]
+            name = f"{layer} {key}"
+            print(f"{name:22}{ci(r[layer], key + '_ci95'):>24}{ci(e[layer], key + '_ci95'):>24}")
+        for key, what in (
+            ("iou_all_frame_mean", "iou_all frame mean"),
+            ("iou_all_ceiling", "iou_all ceiling"),
+        ):
+            print(f"{layer + ' ' + what:22}{fmt(r[layer][key]):>24}{fmt(e[layer][key]):>24}")
+        for key, what in (
+            ("calibration_offset", "calib. offset"),
+            ("calibration_offset_weighted", "calib. off. weighted"),
+        ):
+            off, off_e = _fmt_off(r[layer][key]), _fmt_off(e[layer][key])
+            print(f"{layer + ' ' + what:22}{off:>24}{off_e:>24}")
+    det, det_e = r["detection"], e["detection"]
     for key in ("ap30", "ap50", "ap70"):
-        print(f"{'AP ' + key[2:] + ' %':18}{fmt(det[key]):>22}{fmt(det_e[key]):>22}")
+        name = f"AP {key[2:]} % global"
+        print(f"{name:22}{ci(det, key + '_ci95'):>24}{ci(det_e, key + '_ci95'):>24}")
+    for key in ("ap30", "ap50", "ap70"):
+        one, one_e = fmt(det["opencood_default"][key]), fmt(det_e["opencood_default"][key])
+        print(f"{'AP ' + key[2:] + ' % OpenCOOD':22}{one:>24}{one_e:>24}")
     if "stage_one" in det:  # the boxes above are stage two's; its input, stage one:
         for key in ("ap30", "ap50", "ap70"):
             one, one_e = fmt(det["stage_one"][key]), fmt(det_e["stage_one"][key])
-            print(f"{'AP ' + key[2:] + ' % stage 1':18}{one:>22}{one_e:>22}")
+            print(f"{'AP ' + key[2:] + ' % stage 1':22}{one:>24}{one_e:>24}")
+    print(f"boxes with stage-one score > {r['protocol']['detection']['score_threshold']}")
 
 
 def _fmt_off(v: object) -> str:
@@ -202,6 +230,21 @@ def add_eval(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     p.add_argument(
+        "--score-threshold",
+        type=float,
+        default=None,
+        help="stage-one score (sigmoid(cls)) above which boxes enter the PR curves (default: "
+        "the evaluation's EVAL_SCORE_THRESHOLD, as low as OpenCOOD's configs; the nodes keep "
+        "the model's own)",
+    )
+    p.add_argument(
+        "--bootstrap",
+        type=int,
+        default=None,
+        help="resampled sets of frames behind the 95 %% intervals (default: "
+        "BOOTSTRAP_SAMPLES; 0: none)",
+    )
+    p.add_argument(
         "--head-precision",
         default="fp32",
         choices=("fp32", "bf16"),
@@ -211,7 +254,7 @@ def add_eval(sub: argparse._SubParsersAction) -> None:
 
 
 def _cmd_cpm_sweep(args: argparse.Namespace) -> int:
-    from gevbev_core.eval.cpm_sweep import cpm_sweep, plot_cpm_sweep
+    from gevbev_core.eval.cpm_sweep import HD_MAP_SOURCE, cpm_sweep, plot_cpm_sweep
 
     records = _with_model(
         "cpm-sweep",
@@ -227,15 +270,22 @@ def _cmd_cpm_sweep(args: argparse.Namespace) -> int:
         plot_cpm_sweep(records, args.plot)
     print(
         f"{'layer':<7}{'strategy':<9}{'u_ego':>6}{'paper B':>11}{'compact B':>11}"
-        f"{'share-all B':>13}{'IoU_all':>9}{'share-all IoU':>15}"
+        f"{'share-all B':>13}{'IoU_all':>9}{'share-all IoU':>15}{'on map':>8}"
     )
     for r in records:
-        iou = "n/a" if r["iou_all"] is None else f"{r['iou_all']:.1f}"
-        iou_sa = "n/a" if r["iou_all_share_all"] is None else f"{r['iou_all_share_all']:.1f}"
+        iou, iou_sa, iou_map = (
+            "n/a" if r[k] is None else f"{r[k]:.1f}"
+            for k in ("iou_all", "iou_all_share_all", "iou_all_share_all_on_map")
+        )
         print(
             f"{r['layer']:<7}{r['strategy']:<9}{r['u_ego']:>6.1f}{r['bytes_paper']:>11,.0f}"
             f"{r['bytes_compact']:>11,.0f}{r['bytes_share_all']:>13,.0f}{iou:>9}{iou_sa:>15}"
+            f"{iou_map:>8}"
         )
+    print(
+        f"strategy road: the HD map is the {HD_MAP_SOURCE} (an oracle); 'on map' = share-all "
+        "restricted to the same map cells"
+    )
     return 0
 
 

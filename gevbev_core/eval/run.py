@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
@@ -17,25 +18,35 @@ from gevbev_core.data.types import ScenarioFrame
 from gevbev_core.errors import ConfigError, DataFormatError
 from gevbev_core.eval.frame import FrameMaps, frame_context
 from gevbev_core.eval.metrics import Metrics
+from gevbev_core.metrics.bootstrap import BOOTSTRAP_SAMPLES
 from gevbev_core.model.gevbev import GevBEV, Prediction
 from gevbev_core.model.voxelize import PointBatch
 from gevbev_core.train.data import as_ego
 
 __all__ = [
+    "EVAL_SCORE_THRESHOLD",
     "LOC_NOISE_ROTATIONS",
     "LOC_NOISE_TRANSLATIONS",
     "cav_samples",
+    "data_split",
     "evaluate",
     "frame_list",
     "iter_frames",
     "loc_noise_sweep",
     "predict_frame",
     "scenario_folders",
+    "score_threshold_of",
 ]
 
 #: The paper's localization-noise study: sigma 0..0.5 m and 0..1 deg, paired level by level.
 LOC_NOISE_TRANSLATIONS = (0.0, 0.1, 0.2, 0.3, 0.4, 0.5)
 LOC_NOISE_ROTATIONS = (0.0, 0.2, 0.4, 0.6, 0.8, 1.0)
+#: Stage-one score (sigmoid(cls)) above which boxes enter the evaluation's PR curves. The
+#: nodes keep the model's own threshold (0.5); a PR curve cut there would lose its low-score
+#: tail. OpenCOOD's configs use 0.2.
+EVAL_SCORE_THRESHOLD = 0.2
+#: OPV2V's split folder names (<root>/<split>/<scenario>).
+_SPLITS = ("train", "validate", "test")
 
 
 def _is_scenario(d: Path) -> bool:
@@ -58,6 +69,30 @@ def scenario_folders(data: Path) -> list[Path]:
             f"{data}: no OPV2V scenario folders inside (<scenario>/<cav>/<frame>.yaml)"
         )
     return found
+
+
+def data_split(data: Path) -> str:
+    """The split of the scenarios under `data` (a split or a scenario folder): the name of the
+    folder holding them when it is "train", "validate" or "test" (OPV2V's layout, which
+    `gevbev synth` writes), else "unknown"."""
+    parents = {p.parent.name for p in scenario_folders(Path(data))}
+    return parents.pop() if len(parents) == 1 and parents <= set(_SPLITS) else "unknown"
+
+
+@contextmanager
+def score_threshold_of(model: GevBEV, threshold: float | None) -> Iterator[float]:
+    """The model's stage-one detector keeps boxes with sigmoid(cls) > threshold while the
+    block runs (None: its own); yields the threshold in force."""
+    head = model.det_head
+    old = head.config
+    if threshold is None:
+        yield old.score_threshold
+        return
+    head.config = dataclasses.replace(old, score_threshold=float(threshold))
+    try:
+        yield head.config.score_threshold
+    finally:
+        head.config = old
 
 
 def cav_samples(frame: ScenarioFrame, model: GevBEV) -> list[Sample]:
@@ -136,9 +171,12 @@ def _run(
     progress: bool,
     seed: int,
     threads: int | None,
-) -> tuple[list[Metrics], dict[str, float], int]:
-    """Meters per noise level; each frame is predicted once and fused once per level (the
-    per-CAV predictions do not depend on the poses)."""
+    score_threshold: float | None,
+    bootstrap: int,
+) -> tuple[list[Metrics], dict[str, float], int, float]:
+    """Meters per noise level, stages' seconds, frames and the stage-one score threshold in
+    force; each frame is predicted once and fused once per level (the per-CAV predictions do
+    not depend on the poses)."""
     if res <= 0:
         raise ConfigError(f"evaluate: res must be > 0, got {res}")
     if max_frames is not None and max_frames < 1:
@@ -146,35 +184,42 @@ def _run(
     for t, r in levels:
         if t < 0 or r < 0:
             raise ConfigError(f"evaluate: loc_noise sigmas must be >= 0, got ({t}, {r})")
+    if score_threshold is not None and not 0.0 <= score_threshold < 1.0:
+        raise ConfigError(f"evaluate: score_threshold must be in [0, 1), got {score_threshold}")
+    if bootstrap < 0:
+        raise ConfigError(f"evaluate: bootstrap must be >= 0 (0: no intervals), got {bootstrap}")
     frames = frame_list(data, max_frames)
     meters = [Metrics() for _ in levels]
     stages = dict.fromkeys(("load", "model", "maps", "metrics", "plots"), 0.0)
-    plotted: set[int] = set()
     refine = model.roi_head.refine if model.roi_head is not None else None
-    for si, scenario, fi in iter_frames(frames, threads=threads, progress=progress, desc="eval"):
-        t0 = time.perf_counter()
-        frame = scenario.read_frame(fi)
-        t1 = time.perf_counter()
-        preds = predict_frame(model, frame)
-        t2 = time.perf_counter()
-        stages["load"] += t1 - t0
-        stages["model"] += t2 - t1
-        ctx = frame_context(frame, preds, res, CropRange(), refine)
-        stages["maps"] += time.perf_counter() - t2
-        for level, meter in zip(levels, meters, strict=True):
-            t3 = time.perf_counter()
-            rng = np.random.default_rng([seed, si, fi])
-            maps = ctx.maps(level, rng)
-            t4 = time.perf_counter()
-            meter.add(maps)
-            t5 = time.perf_counter()
-            stages["maps"] += t4 - t3
-            stages["metrics"] += t5 - t4
-            if plots_dir is not None and len(levels) == 1 and si not in plotted:
-                _plot_frame(maps, plots_dir)
-                plotted.add(si)
-                stages["plots"] += time.perf_counter() - t5
-    return meters, stages, len(frames)
+    plotted: set[int] = set()
+    with score_threshold_of(model, score_threshold) as thr:
+        for si, scenario, fi in iter_frames(
+            frames, threads=threads, progress=progress, desc="eval"
+        ):
+            t0 = time.perf_counter()
+            frame = scenario.read_frame(fi)
+            t1 = time.perf_counter()
+            preds = predict_frame(model, frame)
+            t2 = time.perf_counter()
+            stages["load"] += t1 - t0
+            stages["model"] += t2 - t1
+            ctx = frame_context(frame, preds, res, CropRange(), refine)
+            stages["maps"] += time.perf_counter() - t2
+            for level, meter in zip(levels, meters, strict=True):
+                t3 = time.perf_counter()
+                rng = np.random.default_rng([seed, si, fi])
+                maps = ctx.maps(level, rng)
+                t4 = time.perf_counter()
+                meter.add(maps)
+                t5 = time.perf_counter()
+                stages["maps"] += t4 - t3
+                stages["metrics"] += t5 - t4
+                if plots_dir is not None and len(levels) == 1 and si not in plotted:
+                    _plot_frame(maps, plots_dir)
+                    plotted.add(si)
+                    stages["plots"] += time.perf_counter() - t5
+    return meters, stages, len(frames), thr
 
 
 def _plot_frame(maps: FrameMaps, plots_dir: Path) -> None:
@@ -203,6 +248,8 @@ def evaluate(
     progress: bool = True,
     seed: int = 0,
     threads: int | None = 1,
+    score_threshold: float | None = EVAL_SCORE_THRESHOLD,
+    bootstrap: int = BOOTSTRAP_SAMPLES,
 ) -> dict[str, Any]:
     """Evaluate `model` on every frame of the scenarios under `data` (a split or a scenario
     folder; at most max_frames frames in all): the JSON of `gevbev eval`.
@@ -215,14 +262,20 @@ def evaluate(
     (seed, scenario, frame)). plots_dir: figures of the first frame of each scenario and the
     calibration plot. threads: torch threads during the run, restored afterwards (None: leave
     torch's setting). 1 by default: on the shared 2-core machine 2 threads made the model
-    15x slower (16 s instead of 1 s per 64-beam 3-CAV frame).
+    15x slower (16 s instead of 1 s per 64-beam 3-CAV frame). score_threshold: stage-one
+    boxes with sigmoid(cls) above it enter the PR curves (None: the model's own, 0.5);
+    bootstrap: resampled sets of frames behind the 95 % intervals (0: none).
 
-    Top-level keys: variant, frames, res, loc_noise, road / object {iou_all, iou_obs,
-    calibration_offset}, detection {ap30, ap50, ap70}, calibration (curves), jiou,
-    iou_frame_mean, ego_only (the same per-map keys), seconds.
+    Top-level keys: variant, split (data_split), frames, res, loc_noise, road / object
+    {iou_all, iou_obs, calibration_offset, calibration_offset_weighted, iou_all_frame_mean,
+    iou_obs_frame_mean, iou_all_ceiling, iou_all_ci95, iou_obs_ci95}, detection {ap30, ap50,
+    ap70 (= global), global, opencood_default, ap30_ci95, ap50_ci95, ap70_ci95; stage_one,
+    stage_two with a RoI head}, calibration (curves), jiou, iou_frame_mean, ego_only (the
+    same per-map keys), protocol (how each figure is made), seconds.
     """
     start = time.perf_counter()
-    meters, stages, n = _run(
+    split = data_split(Path(data))
+    meters, stages, n, thr = _run(
         data,
         model,
         [loc_noise],
@@ -232,6 +285,8 @@ def evaluate(
         progress=progress,
         seed=seed,
         threads=threads,
+        score_threshold=score_threshold,
+        bootstrap=bootstrap,
     )
     if plots_dir is not None:
         from gevbev_core.eval.plots import plot_calibration
@@ -245,6 +300,9 @@ def evaluate(
         res=res,
         loc_noise=loc_noise,
         seconds=_seconds(stages, n, total),
+        split=split,
+        score_threshold=thr,
+        bootstrap=bootstrap,
     )
 
 
@@ -260,6 +318,8 @@ def loc_noise_sweep(
     progress: bool = True,
     seed: int = 0,
     threads: int | None = 1,
+    score_threshold: float | None = EVAL_SCORE_THRESHOLD,
+    bootstrap: int = BOOTSTRAP_SAMPLES,
 ) -> list[dict[str, Any]]:
     """evaluate() at the noise levels (translations[i] m, rotations[i] deg), paired level by
     level as in the paper's localization-noise study; one result dict per level. Each frame is
@@ -271,7 +331,8 @@ def loc_noise_sweep(
         )
     levels = [(float(t), float(r)) for t, r in zip(translations, rotations, strict=True)]
     start = time.perf_counter()
-    meters, stages, n = _run(
+    split = data_split(Path(data))
+    meters, stages, n, thr = _run(
         data,
         model,
         levels,
@@ -281,6 +342,8 @@ def loc_noise_sweep(
         progress=progress,
         seed=seed,
         threads=threads,
+        score_threshold=score_threshold,
+        bootstrap=bootstrap,
     )
     total = time.perf_counter() - start
     results = [
@@ -289,6 +352,9 @@ def loc_noise_sweep(
             res=res,
             loc_noise=level,
             seconds=_seconds(stages, n, total),
+            split=split,
+            score_threshold=thr,
+            bootstrap=bootstrap,
         )
         for m, level in zip(meters, levels, strict=True)
     ]

@@ -43,6 +43,8 @@ class BevIouResult:
     iou_all / iou_obs pool the dataset: sum of intersections over sum of unions. The
     *_frame_mean variants average per-frame IoUs over frames with a non-empty union, which
     is what the GevBEV reference code reports (use them to compare with the paper).
+    iou_all_ceiling: the pooled IoU_all of a perfect classifier of the observed cells (right on
+    every observed cell, negative elsewhere): |GT & observed| / |GT|, the sensing limit.
     """
 
     iou_all: float
@@ -50,13 +52,17 @@ class BevIouResult:
     iou_all_frame_mean: float
     iou_obs_frame_mean: float
     frames: int
+    iou_all_ceiling: float = float("nan")
 
 
 @dataclass
 class BevIouMeter:
-    """Accumulates IoU_all (whole grid) and IoU_obs (observed cells only) over frames."""
+    """Accumulates IoU_all (whole grid) and IoU_obs (observed cells only) over frames.
 
-    counts: list[tuple[int, int, int, int]] = field(default_factory=list)
+    counts: per frame (intersection, union, intersection_obs, union_obs, GT & observed, GT).
+    """
+
+    counts: list[tuple[int, int, int, int, int, int]] = field(default_factory=list)
 
     def add(self, pred_pos: B, gt: B, observed: B) -> None:
         """One frame: bool masks of the same shape over the grid's cells.
@@ -75,11 +81,27 @@ class BevIouMeter:
                 int((p | g).sum()),
                 int((p & g).sum()),  # p is inside o already
                 int(((p | g) & o).sum()),
+                int((g & o).sum()),
+                int(g.sum()),
             )
         )
 
+    def _counts(self) -> NDArray[np.float64]:
+        return np.array(self.counts, np.float64).reshape(-1, 6)
+
+    def resampled(self, frame_weights: NDArray[np.integer]) -> tuple[F64, F64]:
+        """Pooled (iou_all float64[B], iou_obs float64[B]) of B resampled sets of frames:
+        frame_weights int[B, F] = how often each of the F frames is drawn (nan: empty union)."""
+        w = np.asarray(frame_weights, np.float64)
+        c = self._counts()
+        if w.ndim != 2 or w.shape[1] != len(c):
+            raise ValueError(f"BevIouMeter.resampled: weights [B, {len(c)}] needed, not {w.shape}")
+        s = w @ c
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return s[:, 0] / s[:, 1], s[:, 2] / s[:, 3]
+
     def result(self) -> BevIouResult:
-        c = np.array(self.counts, np.float64).reshape(-1, 4)
+        c = self._counts()
 
         def pooled(i: int, u: int) -> float:
             return float(c[:, i].sum() / c[:, u].sum()) if c[:, u].sum() > 0 else float("nan")
@@ -88,16 +110,26 @@ class BevIouMeter:
             ok = c[:, u] > 0
             return float((c[ok, i] / c[ok, u]).mean()) if ok.any() else float("nan")
 
-        return BevIouResult(pooled(0, 1), pooled(2, 3), frame_mean(0, 1), frame_mean(2, 3), len(c))
+        return BevIouResult(
+            pooled(0, 1),
+            pooled(2, 3),
+            frame_mean(0, 1),
+            frame_mean(2, 3),
+            len(c),
+            pooled(4, 5),
+        )
 
 
 @dataclass(frozen=True)
 class CalibrationCurve:
-    """Accuracy against uncertainty: bins [k/n, (k+1)/n) (last bin closed at 1).
+    """Accuracy against uncertainty: bins [k/n, (k+1)/n) (last bin closed at 1, so u = 1, a
+    cell observed but without any evidence, counts in the last bin [1 - 1/n, 1]).
 
     bin_centers float64[n]; accuracy float64[n] (nan for empty bins); counts int64[n];
     ideal = 1 - u/2 at the bin centres; average_offset = mean over non-empty bins of
-    |accuracy - ideal| (the paper's Table uncq figure).
+    |accuracy - ideal| (the paper's Table uncq figure); average_offset_weighted = the same
+    weighted by the bins' sample counts (what a sample sees on average); u_one: samples with
+    u == 1 (in the last bin).
     """
 
     bin_centers: F64
@@ -105,6 +137,8 @@ class CalibrationCurve:
     counts: NDArray[np.int64]
     ideal: F64
     average_offset: float
+    average_offset_weighted: float = float("nan")
+    u_one: int = 0
 
 
 @dataclass
@@ -119,6 +153,7 @@ class CalibrationMeter:
     n_bins: int = 10
     balance: str = "bin"
     hist: NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, np.int64))
+    u_one: int = 0
 
     def __post_init__(self) -> None:
         if self.balance not in ("bin", "global"):
@@ -135,6 +170,7 @@ class CalibrationMeter:
         if not (len(p) == len(u) == len(g)):
             raise ValueError("CalibrationMeter.add: pred_fg, unc and gt_fg lengths differ")
         k = np.clip(np.floor(u * self.n_bins).astype(np.int64), 0, self.n_bins - 1)
+        self.u_one += int((u >= 1.0).sum())
         flat = (k * 2 + g) * 2 + (p == g)
         self.hist += np.bincount(flat, minlength=self.n_bins * 4).reshape(self.n_bins, 2, 2)
 
@@ -154,8 +190,10 @@ class CalibrationMeter:
         centers = (np.arange(self.n_bins) + 0.5) / self.n_bins
         ideal = 1.0 - centers / 2
         ok = counts > 0
-        off = float(np.abs(acc[ok] - ideal[ok]).mean()) if ok.any() else float("nan")
-        return CalibrationCurve(centers, acc, counts, ideal, off)
+        gap = np.abs(acc[ok] - ideal[ok])
+        off = float(gap.mean()) if ok.any() else float("nan")
+        off_w = float((gap * counts[ok]).sum() / counts[ok].sum()) if ok.any() else float("nan")
+        return CalibrationCurve(centers, acc, counts, ideal, off, off_w, self.u_one)
 
 
 def calibration_curve(

@@ -39,7 +39,13 @@ def test_ego_predicting_the_gt_scores_100(frame: ScenarioFrame):
             assert cal["counts"][0] == scored and sum(cal["counts"][1:]) == 0
             assert cal["accuracy"][0] == pytest.approx(1.0)
             assert part[layer]["calibration_offset"] == pytest.approx(0.025)
-        assert part["detection"] == {"ap30": 100.0, "ap50": 100.0, "ap70": 100.0}
+        hundred = {"ap30": 100.0, "ap50": 100.0, "ap70": 100.0}
+        det = part["detection"]
+        assert {k: det[k] for k in hundred} == hundred
+        assert det["global"] == det["opencood_default"] == hundred
+        assert det["ap50_ci95"] == [100.0, 100.0]  # one frame: every resample is the same
+        for layer in ("road", "object"):
+            assert part[layer]["iou_all_ci95"] == [pytest.approx(100.0)] * 2
         assert part["jiou"]["pairs"] == len(maps.gt_boxes)
         assert part["jiou"]["mean"] == pytest.approx(1.0)
         assert part["jiou"]["box_iou_mean"] == pytest.approx(1.0)

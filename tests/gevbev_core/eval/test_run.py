@@ -15,6 +15,7 @@ from gevbev_core.data.sample import CropRange, build_sample
 from gevbev_core.data.types import ScenarioFrame
 from gevbev_core.errors import ConfigError, DataFormatError
 from gevbev_core.eval import (
+    EVAL_SCORE_THRESHOLD,
     Metrics,
     cav_samples,
     evaluate,
@@ -32,9 +33,17 @@ from .conftest import perfect_predictions
 
 TOP = {
     "road", "object", "detection", "frames", "variant", "ego_only", "res", "calibration",
-    "jiou", "iou_frame_mean", "loc_noise", "seconds",
+    "jiou", "iou_frame_mean", "loc_noise", "seconds", "split", "protocol",
 }  # fmt: skip
 PER_MAP = {"road", "object", "detection", "calibration", "jiou", "iou_frame_mean"}
+PER_LAYER = {
+    "iou_all", "iou_obs", "calibration_offset", "calibration_offset_weighted",
+    "iou_all_frame_mean", "iou_obs_frame_mean", "iou_all_ceiling", "iou_all_ci95",
+    "iou_obs_ci95",
+}  # fmt: skip
+DETECTION = {
+    "ap30", "ap50", "ap70", "global", "opencood_default", "ap30_ci95", "ap50_ci95", "ap70_ci95",
+}  # fmt: skip
 
 
 def _png(path: Path) -> tuple[int, int]:
@@ -72,11 +81,22 @@ def test_evaluate_json_and_plots(split: Path, model: GevBEV, tmp_path: Path):
     assert set(r["ego_only"]) == PER_MAP
     for part in (r, r["ego_only"]):
         for layer in ("road", "object"):
-            assert set(part[layer]) == {"iou_all", "iou_obs", "calibration_offset"}
-            assert 0 <= part[layer]["iou_obs"] <= 100
-            assert part[layer]["iou_all"] <= part[layer]["iou_obs"] + 1e-9
+            lr = part[layer]
+            assert set(lr) == PER_LAYER
+            assert 0 <= lr["iou_obs"] <= 100
+            assert lr["iou_all"] <= lr["iou_obs"] + 1e-9
+            assert lr["iou_all"] <= lr["iou_all_ceiling"] <= 100
+            for key in ("iou_all", "iou_obs"):
+                lo, hi = lr[f"{key}_ci95"]
+                assert lo <= lr[key] <= hi
+            assert lr["iou_all_frame_mean"] == part["iou_frame_mean"][layer]["iou_all"]
             assert len(part["calibration"][layer]["accuracy"]) == 10
-        assert set(part["detection"]) == {"ap30", "ap50", "ap70"}
+        det = part["detection"]
+        assert set(det) == DETECTION
+        assert det["global"] == {k: det[k] for k in ("ap30", "ap50", "ap70")}
+        assert set(det["opencood_default"]) == {"ap30", "ap50", "ap70"}
+    assert r["split"] == "test" and r["protocol"]["bootstrap"]["samples"] == 1000
+    assert r["protocol"]["detection"]["score_threshold"] == EVAL_SCORE_THRESHOLD
     assert r["frames"] == 2 and r["variant"] == "gevbev" and r["res"] == 0.4
     assert r["loc_noise"] == [0.0, 0.0]
     assert r["seconds"]["per_frame"] > 0 and r["seconds"]["stages"]["model"] > 0
@@ -98,6 +118,10 @@ def test_max_frames_and_config_errors(split: Path, model: GevBEV):
         evaluate(split, model, max_frames=0, progress=False)
     with pytest.raises(ConfigError, match="sigmas"):
         evaluate(split, model, loc_noise=(-0.1, 0.0), progress=False)
+    with pytest.raises(ConfigError, match="score_threshold"):
+        evaluate(split, model, score_threshold=1.0, progress=False)
+    with pytest.raises(ConfigError, match="bootstrap"):
+        evaluate(split, model, bootstrap=-1, progress=False)
     with pytest.raises(ConfigError, match="as many"):
         loc_noise_sweep(split, model, (0.0, 0.1), (0.0,), progress=False)
 
@@ -163,8 +187,31 @@ def test_stage_two_is_evaluated_beside_its_stage_one_input(split: Path):
     for part in ("detection", "ego_only"):
         d2 = r2[part] if part == "detection" else r2[part]["detection"]
         d1 = r1[part] if part == "detection" else r1[part]["detection"]
-        assert set(d2) == {"ap30", "ap50", "ap70", "stage_one", "stage_two"}
+        assert set(d2) == DETECTION | {"stage_one", "stage_two"}
         # Stage one of the two-stage model is exactly the stage-one-only model's output.
-        assert d2["stage_one"] == d1
+        assert d2["stage_one"] == {k: d1[k] for k in ("ap30", "ap50", "ap70")}
         assert d2["stage_two"] == {k: d2[k] for k in ("ap30", "ap50", "ap70")}
     assert r2["road"] == r1["road"] and r2["object"] == r1["object"]
+
+
+def test_split_is_read_from_the_folder_layout(split: Path, tmp_path: Path):
+    from gevbev_core.eval import data_split
+
+    assert data_split(split) == "test"
+    (scenario,) = scenario_folders(split)
+    assert data_split(scenario) == "test"
+    other = tmp_path / "mine"
+    other.mkdir()
+    (other / scenario.name).symlink_to(scenario)
+    assert data_split(other) == "unknown"
+
+
+def test_score_threshold_is_the_evaluations_while_it_runs(model: GevBEV):
+    from gevbev_core.eval import score_threshold_of
+
+    own = model.det_head.config.score_threshold
+    with score_threshold_of(model, 0.05) as thr:
+        assert thr == 0.05 == model.det_head.config.score_threshold
+    assert model.det_head.config.score_threshold == own
+    with score_threshold_of(model, None) as thr:
+        assert thr == own

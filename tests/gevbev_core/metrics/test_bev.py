@@ -40,7 +40,41 @@ def test_iou_all_and_obs_hand_grid_and_accumulation():
     assert r.iou_obs == pytest.approx(2 / 4)
     assert r.iou_all_frame_mean == pytest.approx((2 / 5 + 0) / 2)
     assert r.iou_obs_frame_mean == pytest.approx((2 / 3 + 0) / 2)
+    # Ceiling: GT cells observed / GT cells = (2 of 4 in frame 1) + (1 of 1 in frame 2).
+    assert r.iou_all_ceiling == pytest.approx(3 / 5)
     assert math.isnan(BevIouMeter().result().iou_all)
+
+
+def test_iou_ceiling_is_the_perfect_classifier_of_observed_cells():
+    rng = np.random.default_rng(3)
+    meter, perfect = BevIouMeter(), BevIouMeter()
+    for _ in range(4):
+        gt, obs, pred = (rng.random(400) < q for q in (0.2, 0.6, 0.3))
+        meter.add(pred, gt, obs)
+        perfect.add(gt & obs, gt, obs)
+    r, p = meter.result(), perfect.result()
+    assert r.iou_all_ceiling == pytest.approx(p.iou_all) == pytest.approx(p.iou_all_ceiling)
+    assert p.iou_obs == pytest.approx(1.0) and r.iou_all < r.iou_all_ceiling < 1.0
+
+
+def test_iou_resampled_frames_equal_the_repeated_frames():
+    rng = np.random.default_rng(4)
+    frames = [tuple(rng.random(300) < q for q in (0.3, 0.25, 0.7)) for _ in range(4)]
+    meter = BevIouMeter()
+    for f in frames:
+        meter.add(*f)
+    weights = np.array([[1, 1, 1, 1], [0, 3, 1, 0], [0, 0, 0, 0]])
+    all_b, obs_b = meter.resampled(weights)
+    for row, w in enumerate(weights[:2]):
+        rep = BevIouMeter()
+        for f, k in zip(frames, w, strict=True):
+            for _ in range(k):
+                rep.add(*f)
+        assert all_b[row] == pytest.approx(rep.result().iou_all)
+        assert obs_b[row] == pytest.approx(rep.result().iou_obs)
+    assert math.isnan(all_b[2])
+    with pytest.raises(ValueError, match="weights"):
+        meter.resampled(np.ones((2, 3)))
 
 
 def test_positive_prediction_with_threshold():
@@ -87,6 +121,10 @@ def test_calibration_hand_case():
     np.testing.assert_allclose(c.ideal, 1 - c.bin_centers / 2)
     offs = [abs(0.5 - 0.975), abs(0 - 0.825), abs(2 / 3 - 0.725), abs(1 - 0.525)]
     assert c.average_offset == pytest.approx(np.mean(offs))
+    # Weighted by the bins' counts 3, 1, 3, 1 of the 8 samples.
+    assert c.average_offset_weighted == pytest.approx(np.dot([3, 1, 3, 1], offs) / 8)
+    # u = 1 (an observed cell without evidence) is binned in the last bin, [0.9, 1.0].
+    assert c.u_one == 1 and c.counts[9] == 1
     # Global balance: each class has 4 samples overall, so weights are equal: plain accuracy.
     g = calibration_curve(np.array(pred, bool), np.array(u), np.array(gt, bool), balance="global")
     assert g.accuracy[0] == pytest.approx(2 / 3)
