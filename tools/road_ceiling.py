@@ -1,15 +1,16 @@
 """Where the road map errs, and what a per-cell rule could do on the same cells.
 
-Usage: python tools/road_ceiling.py [--data data/synth/test] [--every 5] [--frames 12]
+Usage: python tools/road_ceiling.py [--data data/synth/validate] [--every 5] [--frames 12]
            [--ckpt CKPT] [--json docs/results/road_ceiling.json]
 
-On every `every`-th test frame (at most `frames`), 0.4 m grid over +-50 m, road-valid cells:
+An analysis tool, on the validate split by default (the test split is for final tables).
+On every `every`-th frame (at most `frames`), 0.4 m grid over +-50 m, road-valid cells:
 1. the model's road accuracy (p_fg > p_bg) on observed cells, ego-only and fused, split by
    what the cell holds: ground points (z < -1.6 m in the ego's sensor frame), only other
    points (cars, poles, walls), no point;
 2. the best per-cell rule on the ego's cells with ground points: "road" when the mean ground
    height is below -1.825 m (road surface -1.90, curbed surfaces -1.75), else by the best
-   mean-intensity threshold of the cell's range band (chosen on the test cells themselves,
+   mean-intensity threshold of the cell's range band (chosen on the evaluated cells themselves,
    so an upper bound of what a local rule can do).
 Prints and writes the counts and accuracies (%).
 """
@@ -40,7 +41,7 @@ def main(argv: list[str] | None = None) -> int:
     from gevbev_ros.weights import DEFAULT_WEIGHTS
 
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--data", type=Path, default=REPO / "data" / "synth" / "test")
+    p.add_argument("--data", type=Path, default=REPO / "data" / "synth" / "validate")
     p.add_argument("--every", type=int, default=5)
     p.add_argument("--frames", type=int, default=12)
     p.add_argument("--ckpt", type=Path, default=DEFAULT_WEIGHTS)

@@ -41,6 +41,7 @@ from gevbev_core.model.keypoints import stage_two_bytes
 
 __all__ = [
     "CPM_THRESHOLDS",
+    "HD_MAP_SOURCE",
     "RECORD_KEYS",
     "STRATEGIES",
     "CellLookup",
@@ -72,12 +73,20 @@ RECORD_KEYS = (
     "iou_all_share_all",
     "iou_obs_share_all",
     "iou_all_compact",
+    "hd_map",
+    "iou_all_share_all_on_map",
+    "bytes_share_all_on_map",
     "requested_cells",
     "answered_cells",
     "bytes_stage_two",
     "bytes_stage_two_compact",
     "frames",
 )
+#: What CPM_road's HD map is: in the synthetic world hd_map.png is the town's road raster, the
+#: very raster the road GT comes from (and without hd_map.png the ego's road GT stands in), so
+#: CPM_road's cared area is an oracle. Each record says so ("hd_map"); the fair baseline is
+#: share-all restricted to the same map cells (iou_all_share_all_on_map).
+HD_MAP_SOURCE = "ground_truth_raster"
 #: A query of a CellLookup must lie this close (m) to a cell centre of its grid.
 _CENTRE_TOL = 1e-3
 
@@ -158,9 +167,11 @@ class CpmSweepMeter:
     answers with make_response (u_coop); the ego fuses its own evidence with the answers
     (fuse). Bytes are those of the answers, summed over the cooperative CAVs
     (response_bytes: paper 8 B / cell, FLOAT32, COMPACT). The share-all baseline answers
-    share_all_request. IoUs pool over frames as the evaluation does (road on the cells with
-    road GT, objects on all cells but the ego's footprint); iou_all_compact fuses the answers
-    after the COMPACT quantisation (compact_roundtrip).
+    share_all_request. Share-all on the map (the baseline of CPM_road): every CAV answers
+    every road cell of the map (the request of strategy "road" at u_ego = 0), so it has the
+    same oracle map as CPM_road (HD_MAP_SOURCE). IoUs pool over frames as the evaluation does
+    (road on the cells with road GT, objects on all cells but the ego's footprint);
+    iou_all_compact fuses the answers after the COMPACT quantisation (compact_roundtrip).
     """
 
     def __init__(
@@ -184,6 +195,7 @@ class CpmSweepMeter:
         self.seconds = 0.0
         self._acc = {(layer, s, t): _Acc() for layer in LAYERS for s in STRATEGIES for t in ts}
         self._share = {layer: _Acc() for layer in LAYERS}
+        self._share_map = {layer: _Acc() for layer in LAYERS}
         self._seq = 0
         # bytes of the cooperative CAVs' proposals + keypoints (float32, COMPACT keypoints)
         self.stage_two = self.stage_two_compact = 0
@@ -283,6 +295,15 @@ class CpmSweepMeter:
         )
         share = share_all_request(base)
         tally(self._share, share, answer(share))
+        on_map = self._request(
+            frame,
+            grid,
+            t_map_from_ego,
+            u_thr=0.0,
+            strategy=Strategy.ROAD,
+            masks={name: make_request(u_ego[name], cared["road"], 0.0) for name in LAYERS},
+        )
+        tally(self._share_map, on_map, answer(on_map))
         for p in predictions[1:]:
             if p.keypoints is not None:
                 kp, n = p.keypoints, len(p.detections)
@@ -330,13 +351,18 @@ class CpmSweepMeter:
     def records(self) -> list[dict[str, Any]]:
         """One dict per (layer, strategy, threshold), keys RECORD_KEYS: bytes and cells are
         means per frame (summed over the cooperative CAVs), IoUs pooled over frames in %
-        (None when undefined), share-all figures repeated on every record of the layer."""
+        (None when undefined), share-all figures repeated on every record of the layer; records
+        of strategy "road" carry hd_map (HD_MAP_SOURCE) and the share-all-on-map figures
+        (None on strategy "all", which uses no map)."""
         n = max(self.frames, 1)
         out = []
         for layer in LAYERS:
             sh = self._share[layer]
             shr = sh.iou.result()
+            sm = self._share_map[layer]
+            smr = sm.iou.result()
             for s in STRATEGIES:
+                road = s == "road"
                 for t in self.thresholds:
                     a = self._acc[(layer, s, t)]
                     r, rc = a.iou.result(), a.iou_compact.result()
@@ -354,6 +380,9 @@ class CpmSweepMeter:
                         "iou_all_share_all": _pct(shr.iou_all),
                         "iou_obs_share_all": _pct(shr.iou_obs),
                         "iou_all_compact": _pct(rc.iou_all),
+                        "hd_map": HD_MAP_SOURCE if road else None,
+                        "iou_all_share_all_on_map": _pct(smr.iou_all) if road else None,
+                        "bytes_share_all_on_map": sm.bytes.paper / n if road else None,
                         "requested_cells": a.requested / n,
                         "answered_cells": a.bytes.num_cells / n,
                         "bytes_stage_two": self.stage_two / n,
@@ -427,7 +456,7 @@ def _series(records: Sequence[dict[str, Any]], layer: str, strategy: str, key: s
 def plot_cpm_sweep(records: Sequence[dict[str, Any]], path: Path) -> Path:
     """PNG of the CPM-size figure: per layer, bytes per frame (log y; paper count and COMPACT
     of CPM_all and CPM_road, share-all as horizontal lines) and IoU_all (right axis, share-all
-    dashed) against u_ego."""
+    dashed, share-all on CPM_road's map dotted) against u_ego."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -444,7 +473,7 @@ def plot_cpm_sweep(records: Sequence[dict[str, Any]], path: Path) -> Path:
         u = _series(records, layer, "all", "u_ego")
         iou_ax = ax.twinx()
         for s, c in (("all", light), ("road", dark)):
-            name = f"CPM_{s}"
+            name = "CPM_all" if s == "all" else "CPM_road (GT map)"
             for key, style, what in (
                 ("bytes_paper", "-", "paper"),
                 ("bytes_compact", ":", "compact"),
@@ -463,6 +492,12 @@ def plot_cpm_sweep(records: Sequence[dict[str, Any]], path: Path) -> Path:
         if share_iou is not None:
             iou_ax.axhline(
                 share_iou, ls="--", color="black", lw=1, label="share-all IoU_all (right)"
+            )
+        on_map = next((r["iou_all_share_all_on_map"] for r in rows if r["strategy"] == "road"),
+                      None)  # fmt: skip
+        if on_map is not None:
+            iou_ax.axhline(
+                on_map, ls=":", color="black", lw=1, label="share-all on GT map IoU_all (right)"
             )
         if np.any(np.isfinite(_series(records, layer, "all", "bytes_paper"))):
             ax.set_yscale("log")

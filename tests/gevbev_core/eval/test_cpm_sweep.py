@@ -153,6 +153,11 @@ def test_records_keys_and_count(graded: list[dict[str, Any]]):
         (layer, s) for layer in ("road", "object") for s in ("all", "road")
     }
     assert all(r["frames"] == 1 for r in graded)
+    for r in graded:  # CPM_road's map is labelled; share-all on that map is its baseline
+        road = r["strategy"] == "road"
+        assert r["hd_map"] == ("ground_truth_raster" if road else None)
+        assert (r["iou_all_share_all_on_map"] is not None) == road
+        assert (r["bytes_share_all_on_map"] is not None) == road
     assert [r["u_ego"] for r in _rows(graded, "road", "all")] == list(THRESHOLDS)
 
 
@@ -215,6 +220,10 @@ def test_zero_threshold_requests_everything_and_equals_share_all(
         assert r_all["bytes_compact"] == r_all["bytes_share_all_compact"]
         assert r_all["iou_all"] == r_all["iou_all_share_all"]
         assert r_all["iou_obs"] == r_all["iou_obs_share_all"]
+        # CPM_road at u_ego = 0 asks every map cell: it is share-all on the map.
+        assert r_road["iou_all"] == r_road["iou_all_share_all_on_map"]
+        assert r_road["bytes_paper"] == r_road["bytes_share_all_on_map"]
+        assert r_road["bytes_paper"] < r_all["bytes_share_all"]
 
 
 def test_share_all_against_an_independent_count(frame1: ScenarioFrame, hd_map: BevRaster):
