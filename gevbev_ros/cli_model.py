@@ -132,6 +132,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         common: dict[str, Any] = {
             "res": args.res,
             "max_frames": args.max_frames,
+            "every": args.every,
             "plots_dir": args.plots,
             "threads": args.threads,
         }
@@ -216,6 +217,7 @@ def add_eval(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--json", type=Path, default=None)
     p.add_argument("--plots", type=Path, default=None, help="folder for PNG figures")
     p.add_argument("--max-frames", type=int, default=None)
+    p.add_argument("--every", type=int, default=1, help="every k-th frame of each scenario")
     p.add_argument(
         "--loc-noise",
         type=_parse_noise,
@@ -260,7 +262,12 @@ def _cmd_cpm_sweep(args: argparse.Namespace) -> int:
         "cpm-sweep",
         args.ckpt,
         lambda model: cpm_sweep(
-            args.data, model, max_frames=args.max_frames, u_coop=args.u_coop, threads=args.threads
+            args.data,
+            model,
+            max_frames=args.max_frames,
+            every=args.every,
+            u_coop=args.u_coop,
+            threads=args.threads,
         ),
     )
     if records is None:
@@ -299,6 +306,7 @@ def add_cpm_sweep(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--json", type=Path, required=True)
     p.add_argument("--plot", type=Path, default=None, help="PNG of the sweep")
     p.add_argument("--max-frames", type=int, default=None)
+    p.add_argument("--every", type=int, default=1, help="every k-th frame of each scenario")
     p.add_argument("--u-coop", type=float, default=1.0)
     p.add_argument("--threads", type=int, default=1)
     p.set_defaults(handler=_cmd_cpm_sweep)

@@ -421,21 +421,21 @@ def cpm_sweep(
     thresholds: Sequence[float] = CPM_THRESHOLDS,
     res: float = 0.4,
     max_frames: int | None = None,
+    every: int = 1,
     u_coop: float = 1.0,
     progress: bool = True,
     threads: int | None = 1,
 ) -> list[dict[str, Any]]:
     """The paper's CPM-size study on every frame of the scenarios under `data` (a split or a
-    scenario folder; at most max_frames frames): CpmSweepMeter.records().
+    scenario folder; every `every`-th frame of each scenario, at most max_frames frames):
+    CpmSweepMeter.records().
 
     The model runs once per CAV and frame (predict_frame); the cooperative fields are drawn
     once per frame at the ego grid's cells and every threshold only changes the masks.
     threads: torch threads during the run (None: leave torch's setting).
     """
-    if max_frames is not None and max_frames < 1:
-        raise ConfigError(f"cpm_sweep: max_frames must be >= 1 or None, got {max_frames}")
     meter = CpmSweepMeter(thresholds, res=res, u_coop=u_coop)
-    frames = frame_list(Path(data), max_frames)
+    frames = frame_list(Path(data), max_frames, every)
     maps: dict[int, BevRaster | None] = {}
     for si, scenario, fi in iter_frames(
         frames, threads=threads, progress=progress, desc="cpm sweep"

@@ -125,13 +125,20 @@ def _torch_threads(n: int | None) -> Iterator[None]:
         torch.set_num_threads(old)
 
 
-def frame_list(data: Path, max_frames: int | None = None) -> list[tuple[int, Opv2vScenario, int]]:
-    """(scenario number, scenario, frame index) of every frame under `data` (a split or one
-    scenario folder), scenarios in sorted order; the first max_frames when given."""
+def frame_list(
+    data: Path, max_frames: int | None = None, every: int = 1
+) -> list[tuple[int, Opv2vScenario, int]]:
+    """(scenario number, scenario, frame index) of every `every`-th frame of each scenario
+    under `data` (a split or one scenario folder), scenarios in sorted order; the first
+    max_frames of those when given."""
+    if every < 1:
+        raise ConfigError(f"every must be >= 1 (every k-th frame of each scenario), got {every}")
+    if max_frames is not None and max_frames < 1:
+        raise ConfigError(f"max_frames must be >= 1 or None, got {max_frames}")
     out = []
     for si, sdir in enumerate(scenario_folders(data)):
         sc = Opv2vScenario(sdir)
-        out += [(si, sc, fi) for fi in sc.frame_indices]
+        out += [(si, sc, fi) for fi in sc.frame_indices[::every]]
     return out if max_frames is None else out[:max_frames]
 
 
@@ -167,6 +174,7 @@ def _run(
     *,
     res: float,
     max_frames: int | None,
+    every: int,
     plots_dir: Path | None,
     progress: bool,
     seed: int,
@@ -179,8 +187,6 @@ def _run(
     not depend on the poses)."""
     if res <= 0:
         raise ConfigError(f"evaluate: res must be > 0, got {res}")
-    if max_frames is not None and max_frames < 1:
-        raise ConfigError(f"evaluate: max_frames must be >= 1 or None, got {max_frames}")
     for t, r in levels:
         if t < 0 or r < 0:
             raise ConfigError(f"evaluate: loc_noise sigmas must be >= 0, got ({t}, {r})")
@@ -188,7 +194,7 @@ def _run(
         raise ConfigError(f"evaluate: score_threshold must be in [0, 1), got {score_threshold}")
     if bootstrap < 0:
         raise ConfigError(f"evaluate: bootstrap must be >= 0 (0: no intervals), got {bootstrap}")
-    frames = frame_list(data, max_frames)
+    frames = frame_list(data, max_frames, every)
     meters = [Metrics() for _ in levels]
     stages = dict.fromkeys(("load", "model", "maps", "metrics", "plots"), 0.0)
     refine = model.roi_head.refine if model.roi_head is not None else None
@@ -243,6 +249,7 @@ def evaluate(
     *,
     res: float = 0.4,
     max_frames: int | None = None,
+    every: int = 1,
     loc_noise: tuple[float, float] = (0.0, 0.0),
     plots_dir: Path | None = None,
     progress: bool = True,
@@ -252,7 +259,8 @@ def evaluate(
     bootstrap: int = BOOTSTRAP_SAMPLES,
 ) -> dict[str, Any]:
     """Evaluate `model` on every frame of the scenarios under `data` (a split or a scenario
-    folder; at most max_frames frames in all): the JSON of `gevbev eval`.
+    folder; every `every`-th frame of each scenario, at most max_frames frames in all): the
+    JSON of `gevbev eval`.
 
     Per frame: the model runs once per CAV on its own cloud (predict_frame); ego-only and
     fused maps on GridSpec.centered(50, res) in the ego's sensor frame (frame_maps); metrics
@@ -281,6 +289,7 @@ def evaluate(
         [loc_noise],
         res=res,
         max_frames=max_frames,
+        every=every,
         plots_dir=plots_dir,
         progress=progress,
         seed=seed,
@@ -314,6 +323,7 @@ def loc_noise_sweep(
     *,
     res: float = 0.4,
     max_frames: int | None = None,
+    every: int = 1,
     plots_dir: Path | None = None,
     progress: bool = True,
     seed: int = 0,
@@ -338,6 +348,7 @@ def loc_noise_sweep(
         levels,
         res=res,
         max_frames=max_frames,
+        every=every,
         plots_dir=None,
         progress=progress,
         seed=seed,

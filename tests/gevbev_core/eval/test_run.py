@@ -114,6 +114,9 @@ def test_evaluate_json_and_plots(split: Path, model: GevBEV, tmp_path: Path):
 def test_max_frames_and_config_errors(split: Path, model: GevBEV):
     r = evaluate(split, model, max_frames=1, progress=False, res=0.8)
     assert r["frames"] == 1 and r["res"] == 0.8
+    assert evaluate(split, model, every=2, progress=False, res=0.8, bootstrap=0)["frames"] == 1
+    with pytest.raises(ConfigError, match="every"):
+        evaluate(split, model, every=0, progress=False)
     with pytest.raises(ConfigError, match="max_frames"):
         evaluate(split, model, max_frames=0, progress=False)
     with pytest.raises(ConfigError, match="sigmas"):
