@@ -368,7 +368,15 @@ def _simulate_once(
         gap = np.full(nd, np.inf)
         v_lead = np.zeros(nd)
         dist = np.hypot(pos[:, None, 0] - pos[None, :, 0], pos[:, None, 1] - pos[None, :, 1])
-        ii, jj = np.nonzero((dist < LOOK_N * LOOK_STEP + hl[None] + 5) & ~np.eye(nd, dtype=bool))
+        near = (dist < LOOK_N * LOOK_STEP + hl[None] + 5) & ~np.eye(nd, dtype=bool)
+        # Exact cull: j can block i only if its centre lies within reach (its half-diagonal
+        # grown by i's margin) of the bounding box of i's corridor points.
+        lo, hi = pts.min(axis=1), pts.max(axis=1)  # [nd, 2]
+        reach = np.hypot(hl[None] + hw[:, None] + 0.3, hw[None] + hw[:, None] + 0.3)
+        for k in range(2):
+            near &= pos[None, :, k] >= lo[:, None, k] - reach
+            near &= pos[None, :, k] <= hi[:, None, k] + reach
+        ii, jj = np.nonzero(near)
         if len(ii):
             c, sn = np.cos(yaw[jj]), np.sin(yaw[jj])
             rel = pts[ii] - pos[jj][:, None]
