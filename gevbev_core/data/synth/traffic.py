@@ -213,9 +213,13 @@ def bev_overlap(a: F64, b: F64) -> NDArray[np.bool_]:
     return ~sep
 
 
-def any_overlap(boxes: F64) -> bool:
-    """Whether any two of the BEV boxes [N, 5] overlap."""
+def any_overlap(boxes: F64, movers: int | None = None) -> bool:
+    """Whether any two of the BEV boxes [N, 5] overlap; with movers, only pairs involving
+    one of the first `movers` boxes are tested."""
     i, j = np.triu_indices(len(boxes), 1)
+    if movers is not None:
+        keep = i < movers
+        i, j = i[keep], j[keep]
     near = np.hypot(*(boxes[i, :2] - boxes[j, :2]).T) < 0.5 * (
         np.hypot(boxes[i, 2], boxes[i, 3]) + np.hypot(boxes[j, 2], boxes[j, 3])
     )
@@ -272,6 +276,49 @@ def simulate(
         f"synthetic traffic: no collision-free scenario with {cavs} CAVs in range after 12 "
         f"tries (seed {seed}); try another seed or fewer CAVs"
     )
+
+
+def corridor_gaps(  # noqa: PLR0917
+    pts: F64, pos: F64, yaw: F64, v: F64, hl: F64, hw: F64, look: F64, *, cull: bool = True
+) -> tuple[F64, F64]:
+    """Car following: for each vehicle i, the look-ahead distance of the first of its corridor
+    points pts[i] (float64[N, M, 2], the centreline ahead of its bumper at distances
+    look[M]) inside another vehicle's box grown by i's half width + 0.3 m, and that vehicle's
+    speed along i's heading. pos [N, 2], yaw [N], v [N], hl / hw [N] half length / width.
+    Returns gap float64[N] (inf: nothing ahead) and lead speed float64[N] (0 there).
+
+    cull: skip, exactly, the vehicles whose centre is out of reach of the bounding box of i's
+    corridor (False: test every pair within range, the slow reference).
+    """
+    n = len(pos)
+    gap, v_lead = np.full(n, np.inf), np.zeros(n)
+    dist = np.hypot(pos[:, None, 0] - pos[None, :, 0], pos[:, None, 1] - pos[None, :, 1])
+    near = (dist < LOOK_N * LOOK_STEP + hl[None] + 5) & ~np.eye(n, dtype=bool)
+    if cull:  # j's box reaches at most its half diagonal, grown by i's margin, from its centre
+        lo, hi = pts.min(axis=1), pts.max(axis=1)  # [N, 2]
+        reach = np.hypot(hl[None] + hw[:, None] + 0.3, hw[None] + hw[:, None] + 0.3)
+        for k in range(2):
+            near &= pos[None, :, k] >= lo[:, None, k] - reach
+            near &= pos[None, :, k] <= hi[:, None, k] + reach
+    ii, jj = np.nonzero(near)
+    if len(ii):
+        c, sn = np.cos(yaw[jj]), np.sin(yaw[jj])
+        rel = pts[ii] - pos[jj][:, None]
+        lx = rel[..., 0] * c[:, None] + rel[..., 1] * sn[:, None]
+        ly = -rel[..., 0] * sn[:, None] + rel[..., 1] * c[:, None]
+        mw = (hw[ii] + 0.3)[:, None]
+        inside = (np.abs(lx) < hl[jj][:, None] + mw) & (np.abs(ly) < hw[jj][:, None] + mw)
+        hit = inside.any(axis=1)
+        first = np.argmax(inside, axis=1)
+        g = np.where(hit, look[first], np.inf)
+        order = np.lexsort((g, ii))
+        ii, jj, g = ii[order], jj[order], g[order]
+        firsts = np.unique(ii, return_index=True)[1]
+        ii, jj, g = ii[firsts], jj[firsts], g[firsts]
+        gap[ii] = g
+        lead = np.maximum(0.0, v[jj] * np.cos(yaw[jj] - yaw[ii]))
+        v_lead[ii] = np.where(np.isfinite(g), lead, 0.0)
+    return gap, v_lead
 
 
 def _simulate_once(
@@ -346,7 +393,7 @@ def _simulate_once(
         states[:, nd:] = np.asarray(park_rows)[None]
     ar = np.arange(nd)
     offsets = np.array([n.phase_offset for n in town.nodes])
-    look = np.arange(LOOK_N) * LOOK_STEP
+    look = np.arange(LOOK_N, dtype=np.float64) * LOOK_STEP
 
     def at(sv: F64, arr: F64) -> F64:
         f = np.clip(sv / DS, 0, pmax - 1.001)
@@ -365,34 +412,7 @@ def _simulate_once(
             states[f, :nd] = np.stack([pos[:, 0], pos[:, 1], yaw, v], axis=1)
         sf = s + hl
         pts = at(sf[:, None] + look[None], rxy)  # [nd, M, 2] centreline ahead of the bumper
-        gap = np.full(nd, np.inf)
-        v_lead = np.zeros(nd)
-        dist = np.hypot(pos[:, None, 0] - pos[None, :, 0], pos[:, None, 1] - pos[None, :, 1])
-        near = (dist < LOOK_N * LOOK_STEP + hl[None] + 5) & ~np.eye(nd, dtype=bool)
-        # Exact cull: j can block i only if its centre lies within reach (its half-diagonal
-        # grown by i's margin) of the bounding box of i's corridor points.
-        lo, hi = pts.min(axis=1), pts.max(axis=1)  # [nd, 2]
-        reach = np.hypot(hl[None] + hw[:, None] + 0.3, hw[None] + hw[:, None] + 0.3)
-        for k in range(2):
-            near &= pos[None, :, k] >= lo[:, None, k] - reach
-            near &= pos[None, :, k] <= hi[:, None, k] + reach
-        ii, jj = np.nonzero(near)
-        if len(ii):
-            c, sn = np.cos(yaw[jj]), np.sin(yaw[jj])
-            rel = pts[ii] - pos[jj][:, None]
-            lx = rel[..., 0] * c[:, None] + rel[..., 1] * sn[:, None]
-            ly = -rel[..., 0] * sn[:, None] + rel[..., 1] * c[:, None]
-            mw = (hw[ii] + 0.3)[:, None]
-            inside = (np.abs(lx) < hl[jj][:, None] + mw) & (np.abs(ly) < hw[jj][:, None] + mw)
-            hit = inside.any(axis=1)
-            first = np.argmax(inside, axis=1)
-            g = np.where(hit, look[first], np.inf)
-            order = np.lexsort((g, ii))
-            ii, jj, g = ii[order], jj[order], g[order]
-            firsts = np.unique(ii, return_index=True)[1]
-            ii, jj, g = ii[firsts], jj[firsts], g[firsts]
-            gap[ii] = g
-            v_lead[ii] = np.maximum(0.0, v[jj] * np.cos(yaw[jj] - yaw[ii]))
+        gap, v_lead = corridor_gaps(pts, pos, yaw, v, hl, hw, look)
         # Traffic lights: the next stop line ahead; stop for red unless too close to stop.
         ahead = stops[:, :, 0] > sf[:, None] - 0.3
         e = np.argmax(ahead, axis=1)
@@ -419,9 +439,11 @@ def _simulate_once(
         v_new = np.maximum(0.0, v + acc * DT)
         s = s + 0.5 * (v + v_new) * DT
         v = v_new
-    for f in range(frames):
-        if any_overlap(np.concatenate([states[f, :, :2], sizes[:, :2], states[f, :, 2:3]], 1)):
-            return None
+    bev = [np.concatenate([st[:, :2], sizes[:, :2], st[:, 2:3]], 1) for st in states]
+    if any_overlap(bev[0][nd:]):  # the parked vehicles, the same in every frame
+        return None
+    if any(any_overlap(b, movers=nd) for b in bev):  # the driving ones first: pairs with them
+        return None
     # CAVs: driving cars; the ego is the one with the most cars within range throughout.
     comm = float(rng.uniform(45, 70))
     cars = np.nonzero(labels[:nd] == LABEL_CAR)[0]

@@ -162,3 +162,25 @@ def test_vehicle_raster_matches_cell_loop() -> None:
     assert ref.sum() > 20
     np.testing.assert_array_equal(got, ref)
     assert not vehicle_raster(world[:0], grid, pose, "s").mask.any()
+
+
+def test_corridor_gaps_cull_changes_nothing(scenario: SynthScenario) -> None:
+    from gevbev_core.data.synth.traffic import LOOK_N, LOOK_STEP, corridor_gaps
+
+    # Vehicles of a real frame, each with a curved corridor ahead, against every-pair testing.
+    rng = np.random.default_rng(0)
+    st = scenario.traffic.states[0, scenario.traffic.driving]
+    sizes = scenario.traffic.sizes[scenario.traffic.driving]
+    pos, yaw, v = st[:, :2], st[:, 2], st[:, 3]
+    hl, hw = sizes[:, 0] / 2, sizes[:, 1] / 2
+    look = np.arange(LOOK_N, dtype=np.float64) * LOOK_STEP
+    bend = rng.uniform(-0.02, 0.02, len(pos))[:, None] * look[None]  # heading change along it
+    head = yaw[:, None] + bend
+    step = np.stack([np.cos(head), np.sin(head)], axis=2) * LOOK_STEP
+    start = pos + hl[:, None] * np.stack([np.cos(yaw), np.sin(yaw)], axis=1)
+    pts = start[:, None] + np.cumsum(step, axis=1) - step[:, :1]
+    fast = corridor_gaps(pts, pos, yaw, v, hl, hw, look)
+    slow = corridor_gaps(pts, pos, yaw, v, hl, hw, look, cull=False)
+    np.testing.assert_array_equal(fast[0], slow[0])
+    np.testing.assert_array_equal(fast[1], slow[1])
+    assert np.isfinite(fast[0]).sum() >= 3  # some vehicles do follow another
