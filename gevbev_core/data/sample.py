@@ -256,6 +256,7 @@ def build_sample(
     free_space: FreeSpaceConfig | None = None,
     com_range: float | None = None,
     ego_match_radius: float = 1.0,
+    gt_from_all_cavs: bool = False,
 ) -> Sample:
     """Fuse the CAVs of `frame` into one Sample in the ego's sensor frame.
 
@@ -266,7 +267,8 @@ def build_sample(
     sensor frame before cropping (so hits outside the crop still contribute). The ego's own
     vehicle = the GT box whose BEV centre is nearest the ego's true_ego_pose, if within
     ego_match_radius (m); it is removed. Boxes are kept when their centre is inside the crop's
-    x, y range.
+    x, y range. gt_from_all_cavs: the GT is what every CAV of the frame saw, used or not (a
+    single-CAV training sample learns every vehicle the CAVs see).
     """
     crop = crop or CropRange()
     sigma_t, sigma_deg = loc_noise
@@ -306,7 +308,8 @@ def build_sample(
     points = np.concatenate(pts)
     intensity = np.concatenate(its)
 
-    boxes = _gt_boxes(frame, used, ego_from_map, ego_match_radius, crop)
+    seen_by = list(frame.cavs) if gt_from_all_cavs else used
+    boxes = _gt_boxes(frame, seen_by, ego_from_map, ego_match_radius, crop)
     real = intensity >= 0
     return Sample(
         scenario=frame.scenario,

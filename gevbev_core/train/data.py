@@ -12,7 +12,7 @@ import torch
 
 from gevbev_core.data.augment import GeometricConfig, augment_geometric
 from gevbev_core.data.opv2v import Opv2vScenario, list_scenarios
-from gevbev_core.data.sample import Sample, build_sample, count_points_in_boxes
+from gevbev_core.data.sample import Sample, build_sample
 from gevbev_core.data.types import ScenarioFrame
 from gevbev_core.errors import DataFormatError
 from gevbev_core.model.gevbev import ModelConfig, TargetBatch
@@ -102,26 +102,8 @@ def frame_sample(
     """The single-CAV sample of CAV `cav_id` in `frame` (free space per the config), augmented
     when training, with its road and object targets. GT boxes are every vehicle any CAV sees
     (the ego's own vehicle removed)."""
-    full = build_sample(as_ego(frame, cav_id), free_space=config.free_space)
-    own = full.cav_index == 0
-    real = own & (full.intensity >= 0)  # the <= 3 points rule counts this CAV's real points
-    sample = Sample(
-        scenario=full.scenario,
-        frame_index=full.frame_index,
-        stamp_ns=full.stamp_ns,
-        frame_id=full.frame_id,
-        cav_ids=full.cav_ids[:1],
-        t_ego_from_cav=full.t_ego_from_cav[:1],
-        points=full.points[own],
-        intensity=full.intensity[own],
-        cav_index=full.cav_index[own],
-        boxes=full.boxes,
-        box_num_points=count_points_in_boxes(full.points[real], full.boxes.data),
-        road=full.road,
-        vehicles=full.vehicles,
-        road_valid=full.road_valid,
-        vehicles_valid=full.vehicles_valid,
-        crop=full.crop,
+    sample = build_sample(
+        as_ego(frame, cav_id), cavs=1, free_space=config.free_space, gt_from_all_cavs=True
     )
     if augment:
         sample, _ = augment_geometric(sample, rng, geometric or GeometricConfig())
