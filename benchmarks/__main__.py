@@ -12,13 +12,14 @@ from benchmarks.record import DOCS, git_commit, machine
 
 BENCHMARKS = [
     "bench_synth",
+    "bench_data",
     "bench_convert",
     "bench_backbone",
     "bench_model",
     "bench_cpm",
     "bench_cpm_latency",
 ]
-WRITE_OWN_RECORD = {"bench_convert", "bench_model", "bench_cpm_latency"}
+WRITE_OWN_RECORD = {"bench_convert", "bench_data", "bench_model", "bench_cpm_latency"}
 
 
 def main() -> int:

@@ -76,7 +76,7 @@ class StreamConfig:
     seed: int = 0
     pool: int = 4
     frames_per_town: int = 8
-    frame_stride: int = 5
+    frame_stride: int = 3
     cavs: int = 3
     lidar: tuple[SensorModel, ...] = ("carla",)
     beams: tuple[int, ...] = (64,)
