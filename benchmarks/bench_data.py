@@ -122,11 +122,36 @@ def stage_costs(runs: list[dict[str, Any]], frames: int) -> dict[str, float]:
     return per
 
 
+def stream_rate(samples: int, *, workers: int = 1, seed: int = 0) -> dict[str, float]:
+    """StreamSource (default configuration) with an idle trainer: samples per second, and per
+    sample the workers' generation seconds and the trainer's wait (queue and unpickling
+    included), after the first sample (the workers' start)."""
+    import itertools
+    import time
+
+    from gevbev_core.model.gevbev import ModelConfig
+    from gevbev_core.train.stream import StreamConfig, StreamSource
+
+    with StreamSource(ModelConfig(), StreamConfig(seed=seed, workers=workers)) as source:
+        it = iter(source)
+        next(it)
+        wait0, gen0, t = source.wait_s, source.generate_s, time.perf_counter()
+        for _ in itertools.islice(it, samples):
+            pass
+        wall = time.perf_counter() - t
+        return {
+            "samples_per_s": samples / wall,
+            "generate_s": (source.generate_s - gen0) / samples,
+            "wait_s": (source.wait_s - wait0) / samples,
+        }
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--rounds", type=int, default=3)
     p.add_argument("--frames", type=int, default=4, help="frames of each child's town")
     p.add_argument("--seed", type=int, default=0, help="town seed of round 0 (+1 per round)")
+    p.add_argument("--stream", type=int, default=48, help="StreamSource samples timed (0: skip)")
     p.add_argument("--no-write", action="store_true", help="print only, leave docs/ alone")
     args = p.parse_args()
     versions = {"v1 material": None, "new material": "material", "new carla": "carla"}
@@ -165,6 +190,13 @@ def main() -> int:
     )
     for row in rows:
         print(" | ".join(str(v) for v in row.values()))
+    stream = stream_rate(args.stream, seed=args.seed) if args.stream else {}
+    if stream:
+        print(
+            f"StreamSource, 1 worker, idle trainer, {args.stream} samples: "
+            f"{stream['samples_per_s']:.2f} samples/s (generation {stream['generate_s']:.3f} "
+            f"s/sample, trainer wait {stream['wait_s']:.3f} s/sample)"
+        )
     if not args.no_write:
         notes = (
             f"{args.rounds} rounds x (v1 material, new material, new carla), interleaved; each "
@@ -173,12 +205,26 @@ def main() -> int:
             "the rest per call (medians). The machine is shared with other engineers' work: "
             "compare the columns, not the absolute figures with other records."
         )
+        if stream:
+            notes += (
+                f"\n\nStreamSource (default configuration: CARLA 64-beam towns of 8 frames, "
+                f"pool 4), 1 worker, an idle trainer, {args.stream} samples after the first: "
+                f"{stream['samples_per_s']:.2f} samples/s; the worker generates a sample in "
+                f"{stream['generate_s']:.3f} s, the trainer waits {stream['wait_s']:.3f} s per "
+                "sample (queue and unpickling included)."
+            )
         write_record(
             "bench_data", "Training data path per sample: v1 (addc89b) vs new", rows, notes
         )
         (DOCS / "bench_data.json").write_text(
             json.dumps(
-                {"frames": args.frames, "rounds": args.rounds, "cost_s": cost, "points": pts},
+                {
+                    "frames": args.frames,
+                    "rounds": args.rounds,
+                    "cost_s": cost,
+                    "points": pts,
+                    "stream": stream,
+                },
                 indent=1,
             )
             + "\n"
