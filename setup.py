@@ -11,6 +11,7 @@ PACKAGE = "gevbev_ros"
 EXECUTABLES = {
     "cav_node": "gevbev_ros.nodes.cav_node:main",
     "ego_node": "gevbev_ros.nodes.ego_node:main",
+    "gt_monitor": "gevbev_ros.nodes.gt_monitor:main",
     "cpm_meter": "gevbev_ros.nodes.cpm_meter:main",
     "bag_play": "gevbev_ros.nodes.bag_play:main",
 }

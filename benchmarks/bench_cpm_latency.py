@@ -50,7 +50,7 @@ def main() -> int:
     group = ProcessGroup(env, echo=False)
     try:
         nodes = [start_cav_node(group, c, DEFAULT_WEIGHTS) for c in cavs]
-        ego_node = start_ego_node(group, ego, coops, modes="['cpm_all']", deadline_ms=1000.0)
+        ego_node = start_ego_node(group, ego, coops, modes=["cpm_all"], deadline_ms=1000.0)
         wait_ready([*nodes, ego_node])
         os.environ.update(env)
         apply_ros_environment()

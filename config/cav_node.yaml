@@ -1,8 +1,8 @@
-# Parameters of cav_node (gevbev_ros/nodes/cav_node.py, CavNodeParams: descriptions and ranges).
+# Parameters of cav_node (gevbev_ros/node_params.py, CavNodeParams: descriptions and ranges).
 # ros2 run gevbev_ros cav_node --ros-args --params-file config/cav_node.yaml -p cav_id:=641
 /**:
   ros__parameters:
-    cav_id: ""                 # required: topics live under /cav_<id>/
+    cav_id: ""                 # required: its frame is cav_<id>/lidar
     checkpoint: ""             # empty: the shipped weights gevbev_core/weights/gevbev.pt
     device: "cpu"              # or "cuda"
     threads: 2                 # torch CPU threads

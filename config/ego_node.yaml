@@ -1,4 +1,4 @@
-# Parameters of ego_node (gevbev_ros/nodes/ego_node.py, EgoNodeParams).
+# Parameters of ego_node (gevbev_ros/node_params.py, EgoNodeParams).
 # ros2 run gevbev_ros ego_node --ros-args --params-file config/ego_node.yaml -p ego_id:=641
 /**:
   ros__parameters:

@@ -2,8 +2,10 @@
 
 bag_play replays a bag (OPV2V-format scenes as MCAP), one cav_node per CAV turns its clouds into
 evidential maps and answers CPM requests, the ego_node requests (CPM_all, CPM_road, share-all),
-fuses and reports, and the cpm_meter measures the exact bytes of every CPM on the topics.
-All run on their own DDS domain over loopback and are stopped cleanly at the end.
+fuses and reports, the gt_monitor scores the fused maps against the bag's ground truth and the
+cpm_meter measures the exact bytes of every CPM on the topics. The nodes' private topics are
+remapped to the shared names (gevbev_ros.topics). All run on their own DDS domain over
+loopback and are stopped cleanly at the end.
 """
 
 from __future__ import annotations
@@ -21,6 +23,13 @@ import numpy as np
 from gevbev_ros.meter import STAGE_TWO
 from gevbev_ros.procs import Child, ProcessGroup
 from gevbev_ros.rosenv import REPO_ROOT, random_domain_id, ros_environment
+from gevbev_ros.topics import (
+    cav_remaps,
+    ego_remaps,
+    monitor_remaps,
+    node_arguments,
+    vehicle_namespace,
+)
 
 SAMPLE_BAG = REPO_ROOT / "bags" / "sample"
 LAYERS = ("road", "object")
@@ -108,8 +117,9 @@ def run_demo(config: DemoConfig) -> dict[str, Any]:
                 u_ego=config.u_ego,
                 checkpoint=ckpt,
             )
+            monitor = start_gt_monitor(group, ego)
             nodes = [start_cav_node(group, c, ckpt) for c in cavs]
-            wait_ready([meter, ego_node, *nodes])
+            wait_ready([meter, ego_node, monitor, *nodes])
             clouds = [f"/cav_{c}/lidar/points" for c in cavs]
             player = group.start(
                 "bag_play",
@@ -185,20 +195,32 @@ def run_demo(config: DemoConfig) -> dict[str, Any]:
 
 
 def start_cav_node(group: ProcessGroup, cav: str, checkpoint: Path) -> Child:
-    """A cav_node process with one torch thread (the vehicles share this machine's cores)."""
-    args = ["-m", "gevbev_ros.nodes.cav_node", "--ros-args", "-p", f"cav_id:={cav}"]
-    args += ["-p", f"checkpoint:={checkpoint}", "-p", "threads:=1"]
-    return group.start(f"cav_{cav}", args)
+    """A cav_node process (/cav_<id>/cav_node) with one torch thread (the vehicles share this
+    machine's cores)."""
+    args = node_arguments(
+        namespace=vehicle_namespace(cav),
+        remaps=cav_remaps(cav),
+        params={"cav_id": cav, "checkpoint": checkpoint, "threads": 1},
+    )
+    return group.start(f"cav_{cav}", ["-m", "gevbev_ros.nodes.cav_node", *args])
 
 
 def start_ego_node(group: ProcessGroup, ego: str, coops: list[str], **params: object) -> Child:
-    """The ego_node process; params are further ROS parameters (deadline_ms, u_ego, modes)."""
-    cav_list = "[" + ",".join(f"'{c}'" for c in coops) + "]"
-    args = ["-m", "gevbev_ros.nodes.ego_node", "--ros-args", "-p", f"ego_id:={ego}"]
-    args += ["-p", f"cavs:={cav_list}"]
-    for key, value in params.items():
-        args += ["-p", f"{key}:={value}"]
-    return group.start("ego_node", args)
+    """The ego_node process (/cav_<ego>/ego_node); params are further ROS parameters
+    (deadline_ms, u_ego, modes)."""
+    modes = params.get("modes", list(MODES))
+    args = node_arguments(
+        namespace=vehicle_namespace(ego),
+        remaps=ego_remaps(ego, coops, modes),  # type: ignore[arg-type]
+        params={"ego_id": ego, "cavs": coops, **params},
+    )
+    return group.start("ego_node", ["-m", "gevbev_ros.nodes.ego_node", *args])
+
+
+def start_gt_monitor(group: ProcessGroup, ego: str) -> Child:
+    """The gt_monitor process scoring the ego's fused maps of every mode."""
+    args = node_arguments(remaps=monitor_remaps(ego, MODES), params={"ego_id": ego})
+    return group.start("gt_monitor", ["-m", "gevbev_ros.nodes.gt_monitor", *args])
 
 
 def wait_ready(children: list[Child], timeout_s: float = 120.0) -> None:
@@ -240,6 +262,7 @@ def summarize(
     """The demo's figures from the meter's records and the nodes' final counters."""
     responses = [m for m in messages if m["msgtype"].endswith("/CpmResponse")]
     stats = [m for m in messages if m["msgtype"].endswith("/FusionStats")]
+    evaluations = [m for m in messages if m["msgtype"].endswith("/MapEvaluation")]
     requests = [m for m in messages if m["msgtype"].endswith("/CpmRequest")]
     bytes_per_frame: dict[str, dict[str, float]] = {layer: {} for layer in LAYERS}
     paper_per_frame: dict[str, dict[str, float]] = {layer: {} for layer in LAYERS}
@@ -252,9 +275,11 @@ def summarize(
     iou_ego: dict[str, float | None] = {}
     for layer in LAYERS:
         for mode in MODES:
-            vals = [s["extra"][f"iou_{layer}"] for s in stats if s["mode"] == mode]
+            vals = [s["extra"][f"iou_{layer}"] for s in evaluations if s["mode"] == mode]
             iou[layer][mode] = _mean(vals)
-        ego_vals = [s["extra"][f"iou_{layer}_ego_only"] for s in stats if s["mode"] == MODES[1]]
+        ego_vals = [
+            s["extra"][f"iou_{layer}_ego_only"] for s in evaluations if s["mode"] == MODES[1]
+        ]
         iou_ego[layer] = _mean(ego_vals)
     primary = [s for s in stats if s["mode"] == MODES[1]]
     stage_two = {
@@ -285,6 +310,7 @@ def summarize(
         "drops": drops,
         "responses": len(responses),
         "fused_frames": len([s for s in stats if s["mode"] == MODES[1]]),
+        "evaluated_frames": len([s for s in evaluations if s["mode"] == MODES[1]]),
         "late": sum(s["extra"]["late"] for s in stats),
         "missing": sum(len(s["extra"]["missing"]) for s in stats),
         "node_counters": {f.get("cav_id", "?"): f.get("counters", {}) for f in finals},

@@ -14,26 +14,10 @@ from typing import Any
 CPM_REQUEST = "gevbev_msgs/msg/CpmRequest"
 CPM_RESPONSE = "gevbev_msgs/msg/CpmResponse"
 FUSION_STATS = "gevbev_msgs/msg/FusionStats"
+MAP_EVALUATION = "gevbev_msgs/msg/MapEvaluation"
 LAYERS = ("road", "object")
 #: The response's stage-two part: proposals and keypoints (no paper count: the paper gives none).
 STAGE_TWO = "stage_two"
-_STAGE_TWO_ARRAYS = (
-    "proposal_centers",
-    "proposal_sizes",
-    "proposal_yaws",
-    "proposal_scores",
-    "keypoint_xyz",
-    "keypoint_features",
-)
-
-
-def stage_two_bytes(msg: Any) -> int:
-    """CDR bytes of a CpmResponse's proposal and keypoint fields: per array a 4-byte length
-    and its values (4 bytes per float32, 1 per packed byte), plus keypoint_feature_dim and
-    keypoint_encoding (alignment padding between fields, at most 3 bytes each, is not
-    counted); equal to gevbev_core's stage_two_bytes of the same content."""
-    floats = sum(4 + 4 * len(getattr(msg, name)) for name in _STAGE_TWO_ARRAYS)
-    return 3 + floats + 4 + len(msg.keypoint_packed)
 
 
 @dataclass
@@ -48,7 +32,7 @@ class MeterRecord:
     layer_bytes: dict[str, int] = field(default_factory=dict)
     layer_cells: dict[str, int] = field(default_factory=dict)
     mode: str = ""  # CPM request mode: cpm_all, cpm_road, share_all
-    extra: dict[str, Any] = field(default_factory=dict)  # decoded FusionStats fields
+    extra: dict[str, Any] = field(default_factory=dict)  # FusionStats / MapEvaluation fields
 
     @property
     def paper_bytes(self) -> dict[str, int]:
@@ -92,9 +76,11 @@ def measure(
     """
     stamped = msg_class is not None and starts_with_header(msg_class)
     record = MeterRecord(topic, msgtype, header_stamp_ns(raw) if stamped else -1, len(raw))
-    if msgtype not in (CPM_REQUEST, CPM_RESPONSE, FUSION_STATS) or msg_class is None:
+    if msgtype not in (CPM_REQUEST, CPM_RESPONSE, FUSION_STATS, MAP_EVALUATION) or not msg_class:
         return record
     from rclpy.serialization import deserialize_message, serialize_message
+
+    from gevbev_ros.bridge.cpm import stage_two_bytes
 
     msg = deserialize_message(raw, msg_class)
     modes = {} if modes is None else modes
@@ -113,15 +99,21 @@ def measure(
         modes[(msg.ego_id, int(msg.seq))] = record.mode
         record.layer_bytes = {"road": len(msg.road_mask), "object": len(msg.object_mask)}
         record.layer_cells = {"road": int(msg.road_count), "object": int(msg.object_count)}
-    else:
+    elif msgtype == MAP_EVALUATION:
         record.sender = msg.ego_id
         record.mode = msg.mode
         record.extra = {
-            "latency_ms": float(msg.latency_ms),
             "iou_road": float(msg.iou_road),
             "iou_object": float(msg.iou_object),
             "iou_road_ego_only": float(msg.iou_road_ego_only),
             "iou_object_ego_only": float(msg.iou_object_ego_only),
+        }
+    else:
+        record.sender = msg.ego_id
+        record.mode = msg.mode
+        record.extra = {
+            "request_seq": int(msg.request_seq),
+            "latency_ms": float(msg.latency_ms),
             "late": int(msg.responses_late),
             "invalid": int(msg.responses_invalid),
             "missing": list(msg.missing),

@@ -1,12 +1,15 @@
-"""Running a node until it is shut down, without dying in the shutdown race."""
+"""Running a node until it is shut down, without dying in the shutdown race; main() of a node."""
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+import sys
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
-from typing import Any
+from typing import Any, TypeVar
 
-__all__ = ["until_shutdown"]
+__all__ = ["run_node", "until_shutdown"]
+
+T = TypeVar("T")
 
 
 @contextmanager
@@ -26,3 +29,40 @@ def until_shutdown(node: Any) -> Iterator[None]:
     except Exception:
         if node.context.ok():
             raise
+
+
+def run_node(
+    name: str,
+    build: Callable[[Any], T],
+    argv: Sequence[str] | None = None,
+    *,
+    on_exit: Callable[[T], None] | None = None,
+) -> int:
+    """main() of a node executable: init, create the node `name` (remappable: __node, __ns),
+    build the wrapper around it, print "<fully qualified name>: ready", spin until Ctrl-C or
+    shutdown, then on_exit (the context may be shut down already: log, do not publish).
+    A wrapper that cannot be built (bad parameters, missing weights) gives exit code 2."""
+    from gevbev_ros.rosenv import apply_ros_environment
+
+    apply_ros_environment()
+    import rclpy
+
+    rclpy.init(args=list(argv) if argv is not None else sys.argv)
+    node = rclpy.create_node(name)
+    try:
+        wrapper = build(node)
+    except Exception as exc:
+        node.get_logger().fatal(f"cannot start: {exc}")
+        node.destroy_node()
+        rclpy.try_shutdown()
+        return 2
+    print(f"{node.get_fully_qualified_name()}: ready", flush=True)
+    try:
+        with until_shutdown(node):
+            rclpy.spin(node)
+    finally:
+        if on_exit is not None:
+            on_exit(wrapper)
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return 0

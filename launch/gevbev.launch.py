@@ -1,8 +1,10 @@
-"""ROS 2 launch file (needs a full ROS 2 Jazzy install with ros2launch and ros2bag).
+"""ROS 2 launch file: the suite `gevbev demo` runs, for a ROS 2 Jazzy install with ros2launch.
 
 ros2 launch gevbev_ros gevbev.launch.py bag:=/path/to/bag cavs:=641,650,659 rate:=1.0
-Starts one cav_node per CAV (the first id is the ego), the ego_node, the cpm_meter and
-`ros2 bag play`. Inside this repository without the ros2 CLI, `gevbev demo` does the same.
+Starts one cav_node per CAV in /cav_<id> (the first id is the ego), the ego's ego_node, the
+gt_monitor, the cpm_meter and `ros2 bag play`; the nodes' private topics are remapped to the
+shared names exactly as the demo does (gevbev_ros.topics). Without the ros2 CLI (the pip
+wheels), `gevbev demo` does the same.
 """
 
 from launch.actions import DeclareLaunchArgument, ExecuteProcess, OpaqueFunction
@@ -10,19 +12,31 @@ from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
 from launch_ros.substitutions import FindPackageShare
 
+from gevbev_ros.topics import (
+    cav_remaps,
+    ego_remaps,
+    monitor_remaps,
+    vehicle_namespace,
+)
 from launch import LaunchDescription
+
+MODES = ["cpm_all", "cpm_road", "share_all"]
 
 
 def _nodes(context, *args, **kwargs):
     cavs = [c for c in LaunchConfiguration("cavs").perform(context).split(",") if c]
     share = FindPackageShare("gevbev_ros").perform(context)
     ckpt = LaunchConfiguration("checkpoint").perform(context)
+    deadline = float(LaunchConfiguration("deadline_ms").perform(context))
+    ego, coops = cavs[0], cavs[1:]
     actions = [
         Node(
             package="gevbev_ros",
             executable="cav_node",
-            name=f"cav_node_{cav}",
+            name="cav_node",
+            namespace=vehicle_namespace(cav),
             parameters=[f"{share}/config/cav_node.yaml", {"cav_id": cav, "checkpoint": ckpt}],
+            remappings=list(cav_remaps(cav).items()),
             output="screen",
         )
         for cav in cavs
@@ -31,10 +45,29 @@ def _nodes(context, *args, **kwargs):
         Node(
             package="gevbev_ros",
             executable="ego_node",
+            name="ego_node",
+            namespace=vehicle_namespace(ego),
             parameters=[
                 f"{share}/config/ego_node.yaml",
-                {"ego_id": cavs[0], "cavs": cavs[1:], "checkpoint": ckpt},
+                {
+                    "ego_id": ego,
+                    "cavs": coops,
+                    "modes": MODES,
+                    "checkpoint": ckpt,
+                    "deadline_ms": deadline,
+                },
             ],
+            remappings=list(ego_remaps(ego, coops, MODES).items()),
+            output="screen",
+        )
+    )
+    actions.append(
+        Node(
+            package="gevbev_ros",
+            executable="gt_monitor",
+            name="gt_monitor",
+            parameters=[{"ego_id": ego, "modes": MODES}],
+            remappings=list(monitor_remaps(ego, MODES).items()),
             output="screen",
         )
     )
@@ -62,6 +95,9 @@ def generate_launch_description():
             DeclareLaunchArgument("cavs", description="comma-separated CAV ids, ego first"),
             DeclareLaunchArgument("rate", default_value="1.0"),
             DeclareLaunchArgument("checkpoint", default_value=""),
+            DeclareLaunchArgument(
+                "deadline_ms", default_value="50.0", description="CPM response deadline"
+            ),
             OpaqueFunction(function=_nodes),
         ]
     )

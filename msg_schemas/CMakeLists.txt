@@ -16,6 +16,7 @@ set(msg_files
   "msg/CpmResponse.msg"
   "msg/BoxArray.msg"
   "msg/FusionStats.msg"
+  "msg/MapEvaluation.msg"
 )
 
 rosidl_generate_interfaces(${PROJECT_NAME}

@@ -73,6 +73,22 @@ class GridEvidence:
         return p, u
 
     @staticmethod
+    def from_raster(cells: NDArray[np.integer], evidence: F32, num_cells: int) -> GridEvidence:
+        """The layer of a raster: observed cells uint[K] of a grid of num_cells cells, their
+        evidence float32[K, 2] (EvidenceField.rasterize's output); ValueError if it does not
+        fit the grid."""
+        idx = np.asarray(cells, np.int64)
+        ev_k = np.asarray(evidence, np.float32).reshape(-1, 2)
+        if idx.shape != (ev_k.shape[0],) or (
+            idx.size and (idx.min() < 0 or idx.max() >= num_cells)
+        ):
+            raise ValueError(f"GridEvidence.from_raster: {idx.size} cells do not fit {num_cells}")
+        ev = np.zeros((num_cells, 2), np.float32)
+        obs = np.zeros(num_cells, np.bool_)
+        ev[idx], obs[idx] = ev_k, True
+        return GridEvidence(ev, obs)
+
+    @staticmethod
     def from_source(source: EvidenceSource, grid: GridSpec) -> GridEvidence:
         """Draw a field at every cell centre of `grid` (same frame as the field)."""
         ev, obs = draw_observed(source, grid.cell_centers().astype(np.float32))
@@ -91,13 +107,7 @@ class GridEvidence:
         fields = [s for s in sources if isinstance(s, EvidenceField)]
         on_lattice = rasterize_on_lattice(fields, grid) if len(fields) == len(sources) else None
         if on_lattice is not None:
-            out = []
-            for idx, cell_ev in on_lattice:
-                ev = np.zeros((grid.num_cells, 2), np.float32)
-                obs = np.zeros(grid.num_cells, np.bool_)
-                ev[idx], obs[idx] = cell_ev, True
-                out.append(GridEvidence(ev, obs))
-            return out
+            return [GridEvidence.from_raster(i, e, grid.num_cells) for i, e in on_lattice]
         if len(fields) < 2 or len(fields) != len(sources):
             return [GridEvidence.from_source(s, grid) for s in sources]
         q = grid.cell_centers().astype(np.float32)

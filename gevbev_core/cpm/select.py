@@ -14,12 +14,14 @@ from gevbev_core.data.types import F32, F64, BevRaster, GridSpec
 
 if TYPE_CHECKING:
     from gevbev_core.evidential.field import EvidenceField
+    from gevbev_core.model.keypoints import Keypoints
 
 __all__ = [
     "CpmRequestData",
     "CpmResponseData",
     "EvidenceSource",
     "LayerEvidence",
+    "StageTwoShare",
     "Strategy",
     "answer_layer",
     "draw_observed",
@@ -139,7 +141,8 @@ class CpmRequestData:
 
     t_map_from_ego: float64[4, 4], ego sensor frame -> "map". road_mask / object_mask:
     bool[H*W] row-major over grid. deadline_ns: responses arriving later are not fused
-    (None: no deadline). Times in ns.
+    (None: no deadline). Times in ns. stage_two: the answers should carry the sender's
+    stage-two share (proposals and keypoints); recipients: the CAV ids asked (empty: any).
     """
 
     ego_id: str
@@ -152,6 +155,8 @@ class CpmRequestData:
     road_mask: BoolA
     object_mask: BoolA
     deadline_ns: int | None = None
+    stage_two: bool = False
+    recipients: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         _check(is_rigid(self.t_map_from_ego), "CpmRequestData.t_map_from_ego must be rigid 4x4")
@@ -163,6 +168,10 @@ class CpmRequestData:
                 f"CpmRequestData.{name} must be bool[{self.grid.num_cells}], "
                 f"got {m.dtype}{list(m.shape)}",
             )
+
+    def asks(self, cav_id: str) -> bool:
+        """Whether `cav_id` is asked to answer (listed, or no recipients given)."""
+        return not self.recipients or cav_id in self.recipients
 
     def mask(self, layer: str) -> BoolA:
         """Request mask of layer "road" or "object"."""
@@ -192,12 +201,37 @@ class LayerEvidence:
 
 
 @dataclass(frozen=True)
+class StageTwoShare:
+    """A CAV's stage-two share of one frame, in its sensor frame: its stage-one proposals
+    boxes float64[P, 7] with scores float64[P], and the keypoints inside them (None: not
+    shared). problems: why a part a sender sent could not be read (the decoder leaves that
+    part out; the evidence of the response is still good)."""
+
+    boxes: F64
+    scores: F64
+    keypoints: Keypoints | None = None
+    problems: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        b, s = self.boxes, self.scores
+        _check(
+            b.ndim == 2 and b.shape[1] == 7, f"StageTwoShare.boxes must be [P, 7], got {b.shape}"
+        )
+        _check(s.shape == (b.shape[0],), f"StageTwoShare.scores must be [{b.shape[0]}]")
+
+    @staticmethod
+    def empty() -> StageTwoShare:
+        return StageTwoShare(np.zeros((0, 7)), np.zeros(0))
+
+
+@dataclass(frozen=True)
 class CpmResponseData:
     """A cooperative CAV's answer to the request `request_seq` of `ego_id`: per layer the
     answered cells of the request's grid (ego frame) and the coop's evidence there.
 
     t_map_from_sender: float64[4, 4], the sender's sensor frame -> "map"; stamp_ns: the
-    sender's LiDAR time; u_coop: the threshold it answered with (see answer_layer)."""
+    sender's LiDAR time; u_coop: the threshold it answered with (see answer_layer); share:
+    its proposals (and keypoints when the request asked for stage two), or None."""
 
     sender_id: str
     ego_id: str
@@ -207,6 +241,7 @@ class CpmResponseData:
     u_coop: float
     road: LayerEvidence
     object: LayerEvidence
+    share: StageTwoShare | None = None
 
     def __post_init__(self) -> None:
         _check(is_rigid(self.t_map_from_sender), "CpmResponseData.t_map_from_sender: rigid 4x4")
@@ -285,8 +320,10 @@ def make_response(
     *,
     sender_id: str,
     stamp_ns: int,
+    share: StageTwoShare | None = None,
 ) -> CpmResponseData:
-    """Answer both layers of `request` from the coop's own fields (coop frame).
+    """Answer both layers of `request` from the coop's own fields (coop frame), carrying
+    `share` (the coop's stage-two share of that frame) along.
 
     t_map_from_coop: float64[4, 4], the coop's sensor frame -> "map"; the requested cell
     centres go ego -> map -> coop, t_coop_from_ego = inv(t_map_from_coop) @ t_map_from_ego.
@@ -312,4 +349,5 @@ def make_response(
         u_coop=u_coop,
         road=road,
         object=obj,
+        share=share,
     )

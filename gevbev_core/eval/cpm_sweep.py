@@ -13,9 +13,16 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from gevbev_core.cooperative import (
+    EgoView,
+    FrameEvidence,
+    RequestMode,
+    RequestPlanner,
+    Responder,
+)
 from gevbev_core.cpm.accounting import LayerBytes, response_bytes
 from gevbev_core.cpm.encoding import compact_roundtrip
-from gevbev_core.cpm.fusion import FusionResult, GridEvidence, fuse, share_all_request
+from gevbev_core.cpm.fusion import FusionResult, GridEvidence, fuse
 from gevbev_core.cpm.keypoint_encoding import encode_keypoints
 from gevbev_core.cpm.select import (
     CpmRequestData,
@@ -23,8 +30,6 @@ from gevbev_core.cpm.select import (
     LayerEvidence,
     Strategy,
     draw_observed,
-    make_request,
-    make_response,
     planar,
     road_cells_in_frame,
 )
@@ -58,6 +63,7 @@ F64 = NDArray[np.float64]
 CPM_THRESHOLDS = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)
 #: Cared areas: "all" = the whole ego grid (CPM_all), "road" = HD-map road cells (CPM_road).
 STRATEGIES = {"all": Strategy.ALL, "road": Strategy.ROAD}
+_MODES = {"all": RequestMode.CPM_ALL, "road": RequestMode.CPM_ROAD}
 #: Keys of every record of cpm_sweep / CpmSweepMeter.records, in this order.
 RECORD_KEYS = (
     "layer",
@@ -161,17 +167,18 @@ class _Acc:
 class CpmSweepMeter:
     """CPM bytes and fused-map IoUs of uncertainty-selected requests, pooled over frames.
 
-    Per frame (add): the ego's request per layer = make_request(u_ego, cared, u_thr) with u_ego
-    from its own field on the evaluation grid (1.0 where unobserved) and cared = None
-    (strategy "all") or the road cells of the map (strategy "road"); every cooperative CAV
-    answers with make_response (u_coop); the ego fuses its own evidence with the answers
+    Per frame (add), with the nodes' components (gevbev_core.cooperative): the ego's
+    RequestPlanner asks per layer for the cells with u_ego >= u_thr, u_ego from its own field
+    on the evaluation grid (1.0 where unobserved), within the whole grid (strategy "all",
+    CPM_all) or the road cells of the map (strategy "road", CPM_road); every cooperative
+    CAV's Responder answers (u_coop); the ego fuses its own evidence with the answers
     (fuse). Bytes are those of the answers, summed over the cooperative CAVs
     (response_bytes: paper 8 B / cell, FLOAT32, COMPACT). The share-all baseline answers
-    share_all_request. Share-all on the map (the baseline of CPM_road): every CAV answers
-    every road cell of the map (the request of strategy "road" at u_ego = 0), so it has the
-    same oracle map as CPM_road (HD_MAP_SOURCE). IoUs pool over frames as the evaluation does
-    (road on the cells with road GT, objects on all cells but the ego's footprint);
-    iou_all_compact fuses the answers after the COMPACT quantisation (compact_roundtrip).
+    the share-all request. Share-all on the map (the baseline of CPM_road): every CAV answers
+    every road cell of the map (the CPM_road request at u_ego = 0), so it has the same oracle
+    map as CPM_road (HD_MAP_SOURCE). IoUs pool over frames as the evaluation does (road on the
+    cells with road GT, objects on all cells but the ego's footprint); iou_all_compact fuses
+    the answers after the COMPACT quantisation (compact_roundtrip).
     """
 
     def __init__(
@@ -196,7 +203,7 @@ class CpmSweepMeter:
         self._acc = {(layer, s, t): _Acc() for layer in LAYERS for s in STRATEGIES for t in ts}
         self._share = {layer: _Acc() for layer in LAYERS}
         self._share_map = {layer: _Acc() for layer in LAYERS}
-        self._seq = 0
+        self._planner: RequestPlanner | None = None
         # bytes of the cooperative CAVs' proposals + keypoints (float32, COMPACT keypoints)
         self.stage_two = self.stage_two_compact = 0
 
@@ -231,10 +238,15 @@ class CpmSweepMeter:
             )
             for name, d in ctx.ego_draws.items()
         }
-        u_ego = {name: ego_ev[name].uncertainty() for name in LAYERS}
         ego = frame.ego
         t_map_from_ego = np.asarray(ego.lidar_pose, np.float64)
-        cared = {"all": None, "road": self._road_cells(frame, hd_map, grid, t_map_from_ego)}
+        road_cells = self._road_cells(frame, hd_map, grid, t_map_from_ego)
+        view = EgoView(
+            frame.stamp_ns, t_map_from_ego, grid, ego_ev["road"], ego_ev["object"], road_cells
+        )
+        if self._planner is None or self._planner.ego_id != ego.cav_id:
+            self._planner = RequestPlanner(ego.cav_id, deadline_ns=None)
+        planner = self._planner
         coops = []
         for cav, pred in zip(frame.cavs[1:], predictions[1:], strict=True):
             t_coop_from_ego = np.linalg.inv(cav.lidar_pose) @ t_map_from_ego
@@ -242,21 +254,14 @@ class CpmSweepMeter:
                 name: CellLookup.from_field(getattr(pred, name), grid, t_coop_from_ego)
                 for name in LAYERS
             }
-            coops.append((cav, looks))
+            evidence = FrameEvidence(cav.stamp_ns, cav.lidar_pose, looks["road"], looks["object"])
+            coops.append((Responder(cav.cav_id, u_coop=self.u_coop), evidence))
 
-        def answer(request: CpmRequestData) -> list[CpmResponseData]:
-            return [
-                make_response(
-                    request,
-                    looks["road"],
-                    looks["object"],
-                    cav.lidar_pose,
-                    self.u_coop,
-                    sender_id=cav.cav_id,
-                    stamp_ns=cav.stamp_ns,
-                )
-                for cav, looks in coops
-            ]
+        def answer(request: CpmRequestData | None) -> tuple[CpmRequestData, list[CpmResponseData]]:
+            if request is None:
+                raise DataFormatError(f"{frame.scenario}/{frame.frame_index}: no request made")
+            answers = [responder.answer(request, evidence) for responder, evidence in coops]
+            return request, [a for a in answers if a is not None]
 
         def tally(
             acc: dict[str, _Acc], request: CpmRequestData, responses: list[CpmResponseData]
@@ -277,33 +282,13 @@ class CpmSweepMeter:
                 _add_iou(a.iou, fused, name, gt[name], valid[name])
                 _add_iou(a.iou_compact, quantised, name, gt[name], valid[name])
 
-        for s, strategy in STRATEGIES.items():
+        for s in STRATEGIES:
             for t in self.thresholds:
-                masks = {name: make_request(u_ego[name], cared[s], t) for name in LAYERS}
-                request = self._request(
-                    frame, grid, t_map_from_ego, u_thr=t, strategy=strategy, masks=masks
-                )
-                tally({name: self._acc[(name, s, t)] for name in LAYERS}, request, answer(request))
-        none = np.zeros(grid.num_cells, np.bool_)
-        base = self._request(
-            frame,
-            grid,
-            t_map_from_ego,
-            u_thr=0.0,
-            strategy=Strategy.ALL,
-            masks=dict.fromkeys(LAYERS, none),
-        )
-        share = share_all_request(base)
-        tally(self._share, share, answer(share))
-        on_map = self._request(
-            frame,
-            grid,
-            t_map_from_ego,
-            u_thr=0.0,
-            strategy=Strategy.ROAD,
-            masks={name: make_request(u_ego[name], cared["road"], 0.0) for name in LAYERS},
-        )
-        tally(self._share_map, on_map, answer(on_map))
+                acc = {name: self._acc[(name, s, t)] for name in LAYERS}
+                tally(acc, *answer(planner.plan(view, _MODES[s], u_ego=t)))
+        tally(self._share, *answer(planner.plan(view, RequestMode.SHARE_ALL)))
+        on_map = planner.plan(view, RequestMode.CPM_ROAD, u_ego=0.0)  # every map road cell
+        tally(self._share_map, *answer(on_map))
         for p in predictions[1:]:
             if p.keypoints is not None:
                 kp, n = p.keypoints, len(p.detections)
@@ -324,29 +309,6 @@ class CpmSweepMeter:
                 "(hd_map.yaml) or the ego's road raster (<frame>_bev.png); neither is there"
             )
         return sample_raster(frame.ego.road, grid.cell_centers())[0]
-
-    def _request(
-        self,
-        frame: ScenarioFrame,
-        grid: GridSpec,
-        t_map_from_ego: F64,
-        *,
-        u_thr: float,
-        strategy: Strategy,
-        masks: dict[str, B],
-    ) -> CpmRequestData:
-        self._seq = (self._seq + 1) % 2**32
-        return CpmRequestData(
-            ego_id=frame.ego.cav_id,
-            seq=self._seq,
-            stamp_ns=frame.stamp_ns,
-            t_map_from_ego=t_map_from_ego,
-            grid=grid,
-            u_threshold=u_thr,
-            strategy=strategy,
-            road_mask=masks["road"],
-            object_mask=masks["object"],
-        )
 
     def records(self) -> list[dict[str, Any]]:
         """One dict per (layer, strategy, threshold), keys RECORD_KEYS: bytes and cells are

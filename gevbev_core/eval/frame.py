@@ -2,25 +2,21 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
 
-from gevbev_core.boxes.ego import drop_ego, drop_ego_per_cav, ego_box, ego_cells
+from gevbev_core.boxes.ego import drop_ego, ego_box, ego_cells
+from gevbev_core.cooperative.outcome import Refiner, fuse_boxes
+from gevbev_core.cpm.select import StageTwoShare
 from gevbev_core.data.sample import CropRange, build_sample
 from gevbev_core.data.types import GridSpec, ScenarioFrame
 from gevbev_core.eval.fuse import CavDraw, LayerMap, draw_cav, fuse_draws
 from gevbev_core.eval.grids import eval_grid, object_gt, road_gt
-from gevbev_core.model.det_head import late_fusion
 from gevbev_core.model.gevbev import Prediction
 from gevbev_core.model.keypoints import Keypoints
-from gevbev_core.model.roi_head import RefinedBoxes
-
-#: Stage two as the evaluation calls it: (boxes float64[R, 7], scores float64[R], keypoints
-#: of all contributing CAVs in the same frame) -> refined boxes (RoiHead.refine).
-Refiner = Callable[[NDArray[np.float64], NDArray[np.float64], Keypoints], RefinedBoxes]
 
 __all__ = ["FrameContext", "FrameMaps", "MapSet", "frame_context", "frame_maps"]
 
@@ -129,19 +125,14 @@ class FrameContext:
                 for p, t in zip(preds[1:], tfs[1:], strict=True)
             ]
             layers[name] = fuse_draws(draws)
-        # The ego's car as the cooperative CAVs see it is dropped from their boxes as received.
-        boxes, scores = drop_ego_per_cav(
-            [p.detections.boxes for p in preds],
-            [p.detections.scores for p in preds],
-            list(tfs),
-            self.ego_box,
-        )
-        fused = late_fusion(boxes, scores, list(tfs))
-        kpts = [  # moved only when stage two will refine with them
-            p.keypoints.transformed(t, truth.frame_id)
+        # late fusion and stage two as the ego_node does them, the ego's own car dropped from
+        # every CAV's boxes as received and from the refined ones (boxes.ego)
+        shares = [
+            (StageTwoShare(p.detections.boxes, p.detections.scores, p.keypoints), t)
             for p, t in zip(preds, tfs, strict=True)
-            if p.keypoints is not None and self.refine is not None
         ]
+        boxes = fuse_boxes(shares, truth.frame_id, self.refine, ego=self.ego_box)
+        s1 = (boxes.stage_one_boxes, boxes.stage_one_scores)
         return FrameMaps(
             scenario=frame.scenario,
             frame_index=frame.frame_index,
@@ -155,16 +146,11 @@ class FrameContext:
             ego_box=self.ego_box,
             ego_cells=self.ego_cells,
             ego_only=self.ego_only,
-            fused=_box_stages(
+            fused=MapSet(
                 layers["road"],
                 layers["object"],
-                fused.boxes,
-                fused.scores,
-                keypoints=kpts,
-                refine=self.refine,
-                crop=self.crop,
-                frame_id=truth.frame_id,
-                ego=self.ego_box,
+                *_in_range(self.crop, boxes.boxes, boxes.scores),
+                *(_in_range(self.crop, *s1) if self.refine is not None else (None, None)),
             ),
             points=truth.points,
             cav_index=truth.cav_index,

@@ -1,12 +1,18 @@
-"""gevbev_core CPM data <-> gevbev_msgs CpmRequest / CpmResponse (validated both ways)."""
+"""gevbev_core CPM data <-> gevbev_msgs CpmRequest / CpmResponse (validated both ways).
+
+The only place that knows the wire encodings: cell evidence FLOAT32 / COMPACT, keypoints
+FLOAT32 / COMPACT (encoded once per keypoint set by a KeypointPacker), request masks.
+"""
 
 from __future__ import annotations
 
+from collections import OrderedDict
 from typing import Any, Literal
 
 import numpy as np
 from gevbev_msgs.msg import CellEvidence, CpmRequest, CpmResponse
 
+from gevbev_core.cooperative.pending import WireSize
 from gevbev_core.cpm.encoding import (
     MaskEncoding,
     decode_compact,
@@ -20,6 +26,7 @@ from gevbev_core.cpm.select import (
     CpmRequestData,
     CpmResponseData,
     LayerEvidence,
+    StageTwoShare,
     Strategy,
     is_rigid,
 )
@@ -51,9 +58,7 @@ def _pose(msg: Any, where: str) -> np.ndarray:
     return t
 
 
-def request_to_msg(
-    request: CpmRequestData, frame_id: str, recipients: list[str] | None = None
-) -> CpmRequest:
+def request_to_msg(request: CpmRequestData, frame_id: str) -> CpmRequest:
     msg = CpmRequest(
         header=header(request.stamp_ns, frame_id),
         ego_id=request.ego_id,
@@ -63,7 +68,8 @@ def request_to_msg(
         u_threshold=float(request.u_threshold),
         strategy=int(request.strategy),
         mask_encoding=CpmRequest.MASK_ZLIB,
-        recipients=list(recipients or []),
+        recipients=list(request.recipients),
+        stage_two=bool(request.stage_two),
     )
     if request.deadline_ns is not None:
         msg.deadline = time_from_ns(request.deadline_ns)
@@ -105,6 +111,8 @@ def request_from_msg(msg: Any) -> CpmRequestData:
         road_mask=masks["road"],
         object_mask=masks["object"],
         deadline_ns=deadline if deadline > 0 else None,
+        stage_two=bool(msg.stage_two),
+        recipients=tuple(str(r) for r in msg.recipients),
     )
 
 
@@ -143,20 +151,39 @@ def cells_from_msg(msg: Any, request_mask: np.ndarray, where: str) -> LayerEvide
     return LayerEvidence(cells.astype(np.uint32), np.ascontiguousarray(evidence, np.float32))
 
 
+class KeypointPacker:
+    """COMPACT payloads of the last few keypoint sets, each encoded once (one frame's
+    keypoints answer several requests): pack() before the first request keeps the encoding
+    off the answer path."""
+
+    def __init__(self, size: int = 4) -> None:
+        self.size = size
+        self._packed: OrderedDict[int, tuple[Keypoints, bytes]] = OrderedDict()
+
+    def pack(self, kp: Keypoints) -> bytes:
+        """encode_keypoints(kp), cached by identity; ValueError if kp cannot be encoded."""
+        hit = self._packed.get(id(kp))
+        if hit is not None and hit[0] is kp:
+            return hit[1]
+        data = encode_keypoints(kp)
+        self._packed[id(kp)] = (kp, data)
+        while len(self._packed) > self.size:
+            self._packed.popitem(last=False)
+        return data
+
+
 def response_to_msg(
     response: CpmResponseData,
     request: CpmRequestData,
     frame_id: str,
     *,
     encoding: Encoding = "compact",
-    proposals: tuple[np.ndarray, np.ndarray] | None = None,
-    keypoints: tuple[np.ndarray, np.ndarray] | None = None,
-    keypoint_encoding: Encoding = "float32",
-    packed_keypoints: bytes | None = None,
+    keypoint_encoding: Encoding = "compact",
+    packer: KeypointPacker | None = None,
 ) -> CpmResponse:
-    """CpmResponse; proposals = (boxes float[P, 7], scores [P]); keypoints = (xyz [Q, 3],
-    features [Q, C]), both in the sender's frame, as float32 arrays or COMPACT
-    (keypoint_encoding; packed_keypoints: their encode_keypoints bytes when already made)."""
+    """CpmResponse of `response` with its share (proposals; keypoints when present), all in
+    the sender's frame; cell evidence in `encoding`, keypoints in `keypoint_encoding`
+    (COMPACT through `packer` when given). ValueError if COMPACT keypoints cannot be encoded."""
     msg = CpmResponse(
         header=header(response.stamp_ns, frame_id),
         sender_id=response.sender_id,
@@ -167,28 +194,35 @@ def response_to_msg(
         road=cells_to_msg(response.road, request.road_mask, encoding),
         object=cells_to_msg(response.object, request.object_mask, encoding),
     )
-    if proposals is not None:
-        boxes, scores = proposals
-        msg.proposal_centers = to_seq(boxes[:, :3].ravel(), np.float32)
-        msg.proposal_sizes = to_seq(boxes[:, 3:6].ravel(), np.float32)
-        msg.proposal_yaws = to_seq(boxes[:, 6], np.float32)
-        msg.proposal_scores = to_seq(scores, np.float32)
-    if keypoints is not None:
-        xyz, features = keypoints
-        msg.keypoint_feature_dim = int(features.shape[1]) if features.ndim == 2 else 0
-        if keypoint_encoding == "compact":
-            packed = packed_keypoints or encode_keypoints(Keypoints(xyz, features, frame_id))
-            msg.keypoint_encoding = CpmResponse.KEYPOINTS_COMPACT
-            msg.keypoint_packed = to_seq(np.frombuffer(packed, np.uint8), np.uint8)
-        else:
-            msg.keypoint_encoding = CpmResponse.KEYPOINTS_FLOAT32
-            msg.keypoint_xyz = to_seq(xyz.ravel(), np.float32)
-            msg.keypoint_features = to_seq(features.ravel(), np.float32)
+    share = response.share
+    if share is None:
+        return msg
+    msg.proposal_centers = to_seq(share.boxes[:, :3].ravel(), np.float32)
+    msg.proposal_sizes = to_seq(share.boxes[:, 3:6].ravel(), np.float32)
+    msg.proposal_yaws = to_seq(share.boxes[:, 6], np.float32)
+    msg.proposal_scores = to_seq(share.scores, np.float32)
+    kp = share.keypoints
+    if kp is None:
+        return msg
+    msg.keypoint_feature_dim = kp.channels
+    if keypoint_encoding == "compact":
+        packed = packer.pack(kp) if packer is not None else encode_keypoints(kp)
+        msg.keypoint_encoding = CpmResponse.KEYPOINTS_COMPACT
+        msg.keypoint_packed = to_seq(np.frombuffer(packed, np.uint8), np.uint8)
+    else:
+        msg.keypoint_encoding = CpmResponse.KEYPOINTS_FLOAT32
+        msg.keypoint_xyz = to_seq(kp.xyz.ravel(), np.float32)
+        msg.keypoint_features = to_seq(kp.features.ravel(), np.float32)
     return msg
 
 
-def response_from_msg(msg: Any, request: CpmRequestData) -> CpmResponseData:
-    """CpmResponseData of a response to `request`; CpmDecodeError if it does not fit it."""
+def response_from_msg(
+    msg: Any, request: CpmRequestData, *, keypoint_channels: int | None = None
+) -> CpmResponseData:
+    """CpmResponseData of a response to `request` with its share; CpmDecodeError if the
+    response does not fit the request. A share part that cannot be read (proposals, or
+    keypoints of another width than keypoint_channels) is left out and named in
+    share.problems as "proposals: ..." / "keypoints: ..."."""
     if msg.ego_id != request.ego_id or int(msg.request_seq) != request.seq:
         raise CpmDecodeError(
             f"CpmResponse from {msg.sender_id!r} answers {msg.ego_id!r}/{msg.request_seq}, "
@@ -206,7 +240,27 @@ def response_from_msg(msg: Any, request: CpmRequestData) -> CpmResponseData:
         u_coop=u,
         road=cells_from_msg(msg.road, request.road_mask, "CpmResponse.road"),
         object=cells_from_msg(msg.object, request.object_mask, "CpmResponse.object"),
+        share=share_from_msg(msg, keypoint_channels),
     )
+
+
+def share_from_msg(msg: Any, keypoint_channels: int | None = None) -> StageTwoShare:
+    """The stage-two share of a CpmResponse (sender frame); unreadable parts left out and
+    named in problems."""
+    problems = []
+    try:
+        boxes, scores = proposals_from_msg(msg)
+    except CpmDecodeError as exc:
+        boxes, scores = np.zeros((0, 7)), np.zeros(0)
+        problems.append(f"proposals: {exc}")
+    kp = None
+    if len(msg.keypoint_xyz) or len(msg.keypoint_packed):
+        try:
+            xyz, feats = keypoints_from_msg(msg, channels=keypoint_channels)
+            kp = Keypoints(xyz, feats, msg.header.frame_id)
+        except (CpmDecodeError, ValueError) as exc:
+            problems.append(f"keypoints: {exc}")
+    return StageTwoShare(boxes, scores.astype(np.float64), kp, tuple(problems))
 
 
 def proposals_from_msg(msg: Any) -> tuple[np.ndarray, np.ndarray]:
@@ -256,3 +310,35 @@ def keypoints_from_msg(msg: Any, *, channels: int | None = None) -> tuple[np.nda
     if not (np.isfinite(xyz).all() and np.isfinite(feats).all()):
         raise CpmDecodeError("CpmResponse keypoints: non-finite values")
     return xyz.reshape(q, 3).copy(), feats.reshape(q, c).copy()
+
+
+def stage_two_bytes(msg: Any) -> int:
+    """CDR bytes of a CpmResponse's proposal and keypoint fields: per array a 4-byte length
+    and its values (4 bytes per float32, 1 per packed byte), plus keypoint_feature_dim and
+    keypoint_encoding (alignment padding between fields, at most 3 bytes each, is not
+    counted); equal to gevbev_core's stage_two_bytes of the same content."""
+    floats = sum(4 + 4 * len(getattr(msg, name)) for name in _STAGE_TWO_ARRAYS)
+    return 3 + floats + 4 + len(msg.keypoint_packed)
+
+
+_STAGE_TWO_ARRAYS = (
+    "proposal_centers",
+    "proposal_sizes",
+    "proposal_yaws",
+    "proposal_scores",
+    "keypoint_xyz",
+    "keypoint_features",
+)
+
+
+def wire_size(msg: Any, received: int) -> WireSize:
+    """WireSize of a CpmResponse received as `received` bytes: its layers' standalone CDR
+    size (without the 4-byte encapsulation header) and its stage-two part."""
+    from rclpy.serialization import serialize_message
+
+    return WireSize(
+        total=received,
+        road=len(serialize_message(msg.road)) - 4,
+        object=len(serialize_message(msg.object)) - 4,
+        stage_two=stage_two_bytes(msg),
+    )

@@ -10,6 +10,7 @@ import numpy as np
 from gevbev_msgs.msg import EvidenceLayer, EvidentialMap
 from gevbev_msgs.msg import GridSpec as GridSpecMsg
 
+from gevbev_core.cpm.fusion import FusionResult, GridEvidence
 from gevbev_core.data.types import GridSpec
 from gevbev_core.errors import CpmDecodeError
 from gevbev_core.evidential.field import EvidenceField, rasterize_shared
@@ -91,7 +92,9 @@ def layer_to_field(msg: Any, frame_id: str, cell_size: float = 0.4) -> EvidenceF
 
 @dataclass(frozen=True)
 class MapData:
-    """A decoded EvidentialMap: both fields in `frame_id`, its pose in "map" and its grid."""
+    """A decoded EvidentialMap: both fields in `frame_id`, its pose in "map" and its grid;
+    rasters: per layer the observed cells of `grid` and their evidence (the message's raster
+    part), None when the message has none."""
 
     cav_id: str
     stamp_ns: int
@@ -101,6 +104,15 @@ class MapData:
     road: EvidenceField
     object: EvidenceField
     processing_time: float
+    rasters: tuple[GridEvidence, GridEvidence] | None = None
+
+    def on_grid(self, grid: GridSpec) -> tuple[GridEvidence, GridEvidence]:
+        """(road, object) evidence on `grid` (same frame): the raster part when the map was
+        rasterized on that grid, else both fields drawn there (one neighbour search)."""
+        if self.rasters is not None and grid == self.grid:
+            return self.rasters
+        road, obj = GridEvidence.from_sources([self.road, self.object], grid)
+        return road, obj
 
 
 def map_to_msg(
@@ -133,14 +145,67 @@ def map_to_msg(
 
 
 def map_from_msg(msg: Any) -> MapData:
+    """MapData of an EvidentialMap; CpmDecodeError when its arrays are inconsistent."""
     frame = msg.header.frame_id
+    grid = grid_from_msg(msg.grid, "EvidentialMap.grid")
+    road, obj = layer_to_field(msg.road, frame), layer_to_field(msg.object, frame)
     return MapData(
         cav_id=msg.cav_id,
         stamp_ns=ns_from_time(msg.header.stamp),
         frame_id=frame,
         t_map_from_sensor=matrix_from_pose(msg.sensor_pose),
-        grid=grid_from_msg(msg.grid, "EvidentialMap.grid"),
-        road=layer_to_field(msg.road, frame),
-        object=layer_to_field(msg.object, frame),
+        grid=grid,
+        road=road,
+        object=obj,
         processing_time=float(msg.processing_time),
+        rasters=_rasters(msg, grid, (road, obj)),
     )
+
+
+def _rasters(
+    msg: Any, grid: GridSpec, fields: tuple[EvidenceField, EvidenceField]
+) -> tuple[GridEvidence, GridEvidence] | None:
+    """The raster part of both layers; None when a layer with centres has no cells (the map
+    was published without its raster)."""
+    out = []
+    for part, f in zip((msg.road, msg.object), fields, strict=True):
+        cells = from_seq(part.cell_index, np.uint32)
+        if cells.size == 0 and len(f.centers):
+            return None
+        ev = from_seq(part.cell_evidence, np.float32)
+        if ev.size != 2 * cells.size:
+            raise CpmDecodeError(
+                f"EvidenceLayer: {cells.size} cells but {ev.size} cell evidence values"
+            )
+        try:
+            out.append(GridEvidence.from_raster(cells, ev.reshape(-1, 2), grid.num_cells))
+        except ValueError as exc:
+            raise CpmDecodeError(f"EvidenceLayer raster: {exc}") from exc
+    return out[0], out[1]
+
+
+def fused_map_to_msg(
+    result: FusionResult,
+    *,
+    stamp_ns: int,
+    frame_id: str,
+    t_map_from_ego: np.ndarray,
+    grid: GridSpec,
+    nu: tuple[float, float],
+) -> EvidentialMap:
+    """The fused layers as an EvidentialMap raster (cav_id "fused", no centres): the observed
+    cells of `grid` and their fused evidence; nu: the ego's fields' (road, object) range."""
+    msg = EvidentialMap(
+        header=header(stamp_ns, frame_id),
+        cav_id="fused",
+        sensor_pose=pose_from_matrix(t_map_from_ego),
+        grid=grid_to_msg(grid),
+    )
+    for name, layer, layer_nu in (("road", result.road, nu[0]), ("object", result.object, nu[1])):
+        part = getattr(msg, name)
+        part.layer = LAYER_IDS[name]
+        part.nu = float(layer_nu)
+        cells = np.flatnonzero(layer.observed).astype(np.uint32)
+        part.cell_index = to_seq(cells, np.uint32)
+        part.cell_evidence = to_seq(layer.evidence[cells].ravel(), np.float32)
+    return msg

@@ -58,3 +58,24 @@ def occupancy_grid_to_raster(msg: Any, threshold: int = 50) -> BevRaster:
     if data.size != grid.num_cells:
         raise ValueError(f"OccupancyGrid data has {data.size} cells, info says {grid.num_cells}")
     return BevRaster(data.reshape(grid.height, grid.width) >= threshold, grid, msg.header.frame_id)
+
+
+def confidence_grids(
+    cells: np.ndarray,
+    p_fg: np.ndarray,
+    u: np.ndarray,
+    *,
+    grid: GridSpec,
+    frame_id: str,
+    stamp_ns: int,
+) -> tuple[OccupancyGrid, OccupancyGrid]:
+    """Viewer twins of one evidential layer: (confidence p_fg, uncertainty u) as
+    OccupancyGrids in percent, -1 where unobserved; cells int[K]: the observed cells of grid,
+    p_fg / u float[K] there."""
+    shape = (grid.height, grid.width)
+    out = []
+    for values in (p_fg, u):
+        data = np.full(grid.num_cells, -1, np.int8)
+        data[cells] = np.round(100 * np.asarray(values, np.float64))
+        out.append(to_occupancy_grid(data.reshape(shape), grid, frame_id, stamp_ns))
+    return out[0], out[1]

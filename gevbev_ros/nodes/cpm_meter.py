@@ -27,7 +27,7 @@ from gevbev_ros.meter import (
 )
 from gevbev_ros.rosenv import apply_ros_environment
 
-DEFAULT_TOPICS = ["/cpm/request", "/cav_*/cpm/response", "/ego/stats"]
+DEFAULT_TOPICS = ["/cpm/request", "/cav_*/cpm/response", "/ego/stats", "/ego/evaluation"]
 
 
 def parse_args(argv: Sequence[str]) -> argparse.Namespace:

@@ -21,8 +21,4 @@ uint32 boxes_refined             # fused boxes stage two refined (0: no stage tw
 uint32 responses_late            # arrived after the deadline (not fused)
 uint32 responses_invalid         # undecodable / not matching the request (not fused)
 string[] missing                 # expected CAVs that did not answer
-float32 latency_ms               # request published -> fused map published (wall clock)
-float32 iou_road                 # fused IoU_all (%) vs ground truth topics; NaN without GT
-float32 iou_object
-float32 iou_road_ego_only        # the ego's own map alone, same grid and GT
-float32 iou_object_ego_only
+float32 latency_ms               # request published -> fused map published (the node clock)

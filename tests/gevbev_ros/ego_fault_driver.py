@@ -20,7 +20,7 @@ import rclpy
 from gevbev_msgs.msg import BoxArray, CpmRequest, CpmResponse, EvidentialMap, FusionStats
 from sensor_msgs.msg import PointCloud2
 
-from gevbev_core.cpm.select import make_response
+from gevbev_core.cpm.select import StageTwoShare, make_response
 from gevbev_core.data.types import Boxes3D, GridSpec
 from gevbev_core.evidential.field import EvidenceField
 from gevbev_core.model.keypoints import Keypoints
@@ -111,6 +111,7 @@ def main() -> None:
         )
         request = next(r for r in requests if ns_from_time(r.header.stamp) == stamp)
         data = request_from_msg(request)
+        kp = keypoints(rng, coop_frame).transformed(np.linalg.inv(t_coop), coop_frame)
         answer = make_response(
             data,
             field(rng, coop_frame),
@@ -119,16 +120,9 @@ def main() -> None:
             1.0,
             sender_id=coop,
             stamp_ns=stamp,
+            share=StageTwoShare(coop_box, np.ones(1), kp),
         )
-        kp = keypoints(rng, coop_frame).transformed(np.linalg.inv(t_coop), coop_frame)
-        msg = response_to_msg(
-            answer,
-            data,
-            coop_frame,
-            proposals=(coop_box, np.ones(1)),
-            keypoints=(kp.xyz, kp.features),
-            keypoint_encoding="compact",
-        )
+        msg = response_to_msg(answer, data, coop_frame, keypoint_encoding="compact")
         if fault == "corrupt_keypoints":
             msg.keypoint_packed = to_seq(rng.integers(0, 256, 500, dtype=np.uint8), np.uint8)
         elif fault == "bad_pose":  # normalises to a non-rotation: must not reach the fusion

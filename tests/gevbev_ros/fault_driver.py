@@ -9,6 +9,7 @@ and the valid frame's road cells in its map and in the viewer's confidence grid.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import sys
 import time
@@ -142,7 +143,7 @@ def main() -> None:
     claims_more.road_count = GRID.num_cells + 10
     claims_more.road_mask = to_seq(np.full(GRID.num_cells // 8 + 100, 255, np.uint8), np.uint8)
     claims_more.mask_encoding = CpmRequest.MASK_PACKED
-    unknown = request_to_msg(request, "ego/lidar", recipients=["999"])
+    unknown = request_to_msg(dataclasses.replace(request, recipients=("999",)), "ego/lidar")
     unknown.seq = 3
     valid = request_to_msg(request, "ego/lidar")
     valid.seq = 4

@@ -17,6 +17,7 @@ MSG_TYPES = (
     "CpmResponse",
     "BoxArray",
     "FusionStats",
+    "MapEvaluation",
 )
 
 
@@ -142,6 +143,12 @@ def sample(name: str) -> Any:
             responses_invalid=0,
             missing=["663"],
             latency_ms=12.5,
+        )
+    if name == "MapEvaluation":
+        return m.MapEvaluation(
+            header=header,
+            ego_id="641",
+            mode="cpm_road",
             iou_road=81.5,
             iou_object=float("nan"),
             iou_road_ego_only=74.0,

@@ -12,6 +12,7 @@ import torch
 
 from gevbev_core.model.gevbev import GevBEV, ModelConfig
 from gevbev_core.train.loop import save_checkpoint
+from gevbev_ros.topics import cav_remaps, ego_remaps, node_arguments, vehicle_namespace
 
 DRIVER = str(Path(__file__).with_name("fault_driver.py"))
 EGO_DRIVER = str(Path(__file__).with_name("ego_fault_driver.py"))
@@ -34,19 +35,12 @@ def _final(out: str) -> dict:
 
 @pytest.mark.ros
 def test_cav_node_counts_bad_input_and_keeps_serving(spawn, tmp_path, checkpoint) -> None:
-    node = spawn(
-        "-m",
-        "gevbev_ros.nodes.cav_node",
-        "--ros-args",
-        "-p",
-        "cav_id:=77",
-        "-p",
-        f"checkpoint:={checkpoint}",
-        "-p",
-        "threads:=1",
-        "-p",
-        "grid_extent:=20.0",
+    args = node_arguments(
+        namespace=vehicle_namespace("77"),
+        remaps=cav_remaps("77"),
+        params={"cav_id": "77", "checkpoint": checkpoint, "threads": 1, "grid_extent": 20.0},
     )
+    node = spawn("-m", "gevbev_ros.nodes.cav_node", *args)
     driver = spawn(DRIVER, str(tmp_path / "got.json"), "77", "150")
     drv_out, _ = driver.communicate(timeout=200)
     assert driver.returncode == 0, drv_out
@@ -87,12 +81,15 @@ def stage_two_checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def test_ego_node_counts_bad_keypoints_and_refines_with_good_ones(
     spawn, tmp_path, stage_two_checkpoint
 ) -> None:
-    node = spawn(
-        "-m", "gevbev_ros.nodes.ego_node", "--ros-args",
-        "-p", "ego_id:=77", "-p", "cavs:=['88']", "-p", "modes:=['cpm_all']",
-        "-p", "deadline_ms:=5000.0", "-p", "grid_extent:=20.0",
-        "-p", f"checkpoint:={stage_two_checkpoint}",
+    args = node_arguments(
+        namespace=vehicle_namespace("77"),
+        remaps=ego_remaps("77", ["88"], ["cpm_all"]),
+        params={
+            "ego_id": "77", "cavs": ["88"], "modes": ["cpm_all"], "deadline_ms": 5000.0,
+            "grid_extent": 20.0, "checkpoint": stage_two_checkpoint,
+        },
     )  # fmt: skip
+    node = spawn("-m", "gevbev_ros.nodes.ego_node", *args)
     driver = spawn(EGO_DRIVER, str(tmp_path / "got.json"), "77", "88", "150")
     drv_out, _ = driver.communicate(timeout=200)
     assert driver.returncode == 0, drv_out
@@ -113,5 +110,5 @@ def test_ego_node_counts_bad_keypoints_and_refines_with_good_ones(
     assert second["boxes_refined"] >= 1
     # the stats count what came: the 500 corrupt bytes, then the real payload
     assert first["stage_two_bytes"][0] > 500 and second["stage_two_bytes"][0] > 2000
-    assert "keypoints from '88'" in out and "'bad_keypoints': 1" in out
+    assert "share of '88': keypoints" in out and "'bad_keypoints': 1" in out
     assert "rigid 4x4" in out  # the reason is logged

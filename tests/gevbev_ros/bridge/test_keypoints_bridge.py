@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from gevbev_msgs.msg import CpmResponse
@@ -9,7 +11,7 @@ from rclpy.serialization import deserialize_message, serialize_message
 from sensor_msgs.msg import PointCloud2
 
 from gevbev_core.cpm.keypoint_encoding import KEYPOINT_XYZ_STEP, keypoint_feature_error
-from gevbev_core.cpm.select import CpmResponseData
+from gevbev_core.cpm.select import CpmResponseData, StageTwoShare
 from gevbev_core.errors import CpmDecodeError
 from gevbev_core.model.keypoints import Keypoints
 from gevbev_ros.bridge.arrays import to_seq
@@ -91,11 +93,10 @@ def test_response_carries_compact_keypoints_within_their_bounds() -> None:
     )
     kp = _keypoints(300)
     kp.features[:] = np.abs(kp.features)
+    resp = dataclasses.replace(resp, share=StageTwoShare(np.zeros((0, 7)), np.zeros(0), kp))
     sizes = {}
     for enc in ("compact", "float32"):
-        msg = response_to_msg(
-            resp, req, "cav_650/lidar", keypoints=(kp.xyz, kp.features), keypoint_encoding=enc
-        )
+        msg = response_to_msg(resp, req, "cav_650/lidar", keypoint_encoding=enc)
         sizes[enc] = len(serialize_message(msg))
         back = deserialize_message(serialize_message(msg), CpmResponse)
         xyz, feats = keypoints_from_msg(back)
@@ -104,7 +105,7 @@ def test_response_carries_compact_keypoints_within_their_bounds() -> None:
             tol = (0.0, 0.0)
         assert np.abs(xyz - kp.xyz).max() <= tol[0] and np.abs(feats - kp.features).max() <= tol[1]
     assert sizes["compact"] < sizes["float32"] / 2
-    mixed = response_to_msg(resp, req, "x", keypoints=(kp.xyz, kp.features))
+    mixed = response_to_msg(resp, req, "x", keypoint_encoding="float32")
     mixed.keypoint_packed = to_seq(np.zeros(4, np.uint8), np.uint8)
     with pytest.raises(CpmDecodeError, match="packed payload with float32"):
         keypoints_from_msg(mixed)

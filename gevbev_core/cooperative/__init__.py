@@ -1,0 +1,32 @@
+"""The nodes' cooperative logic: request planning, pending table, fusion outcome, responder."""
+
+from gevbev_core.cooperative.outcome import (
+    FusedBoxes,
+    FusionOutcome,
+    Refiner,
+    fuse_boxes,
+    fuse_pending,
+)
+from gevbev_core.cooperative.pending import Admission, Arrival, Pending, PendingTable, WireSize
+from gevbev_core.cooperative.planner import EgoView, RequestMode, RequestPlanner
+from gevbev_core.cooperative.responder import Answer, AnswerKind, FrameEvidence, Responder
+
+__all__ = [
+    "Admission",
+    "Answer",
+    "AnswerKind",
+    "Arrival",
+    "EgoView",
+    "FrameEvidence",
+    "FusedBoxes",
+    "FusionOutcome",
+    "Pending",
+    "PendingTable",
+    "Refiner",
+    "RequestMode",
+    "RequestPlanner",
+    "Responder",
+    "WireSize",
+    "fuse_boxes",
+    "fuse_pending",
+]

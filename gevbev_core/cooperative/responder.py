@@ -1,0 +1,176 @@
+"""The responder: a cooperative CAV's answers to CPM requests from its recent frames."""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import OrderedDict
+from collections.abc import Callable
+from dataclasses import dataclass
+from enum import Enum
+
+from gevbev_core.cpm.select import (
+    CpmRequestData,
+    CpmResponseData,
+    EvidenceSource,
+    StageTwoShare,
+    make_response,
+)
+from gevbev_core.data.types import F64
+from gevbev_core.errors import ConfigError
+
+__all__ = ["Answer", "AnswerKind", "FrameEvidence", "Responder"]
+
+
+@dataclass(frozen=True)
+class FrameEvidence:
+    """What a CAV answers from, for one LiDAR frame: its road and object evidence (sensor
+    frame; None for a model without evidence, which cannot answer), its pose
+    t_map_from_sensor float64[4, 4] and its stage-two share (proposals, keypoints)."""
+
+    stamp_ns: int
+    t_map_from_sensor: F64
+    road: EvidenceSource | None
+    object: EvidenceSource | None
+    share: StageTwoShare | None = None
+
+
+class AnswerKind(Enum):
+    """What became of a request."""
+
+    ANSWERED = "answered"  # from the frame of the request's stamp
+    OLDER_FRAME = (
+        "answered_with_older_frame"  # that frame is gone or never came: the newest before
+    )
+    TOO_OLD = "requests_too_old"  # every frame we keep is newer than the request
+    OWN = "own_request"  # we are the requesting ego
+    NOT_FOR_ME = "requests_not_for_me"  # recipients name other CAVs
+    NO_EVIDENCE = "no_evidence_variant"  # the model has no evidence fields to share
+    DROPPED = "requests_dropped"  # the waiting queue was full: the oldest waiting one
+
+
+@dataclass(frozen=True)
+class Answer:
+    """A request's fate: the response to publish (None unless answered), how long it waited
+    for its frame (s) and how long the answer took (s)."""
+
+    request: CpmRequestData
+    kind: AnswerKind
+    response: CpmResponseData | None = None
+    waited_s: float = 0.0
+    answer_s: float = 0.0
+
+
+class Responder:
+    """Answers requests from the last keep_frames frames; a request for a frame that has not
+    been processed yet waits until it is (add_frame answers it then). Thread-safe: frames
+    come from the inference thread, requests from the executor.
+
+    u_coop: answer requested cells where the CAV's uncertainty is below it (paper: 1.0, any
+    evidence); may change between requests (live parameter).
+    """
+
+    def __init__(
+        self,
+        sender_id: str,
+        *,
+        u_coop: float = 1.0,
+        keep_frames: int = 10,
+        max_waiting: int = 64,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        if not sender_id:
+            raise ConfigError("Responder: sender_id is required")
+        if keep_frames < 1 or max_waiting < 1:
+            raise ConfigError("Responder: keep_frames and max_waiting must be >= 1")
+        self.sender_id = sender_id
+        self.u_coop = float(u_coop)
+        self.keep_frames = keep_frames
+        self.max_waiting = max_waiting
+        self.clock = clock
+        self.validate()
+        self._frames: OrderedDict[int, FrameEvidence] = OrderedDict()
+        self._waiting: list[tuple[CpmRequestData, float]] = []
+        self._lock = threading.Lock()
+
+    def validate(self) -> None:
+        if not 0.0 < self.u_coop <= 1.0:
+            raise ConfigError(f"Responder: u_coop {self.u_coop} not in (0, 1]")
+
+    def answer(self, request: CpmRequestData, frame: FrameEvidence) -> CpmResponseData | None:
+        """The response to `request` from `frame` (None: the frame has no evidence). The share
+        carries the keypoints only when the request asks for stage two."""
+        if frame.road is None or frame.object is None:
+            return None
+        share = frame.share
+        if share is not None and not request.stage_two and share.keypoints is not None:
+            share = StageTwoShare(share.boxes, share.scores, None, share.problems)
+        return make_response(
+            request,
+            frame.road,
+            frame.object,
+            frame.t_map_from_sensor,
+            self.u_coop,
+            sender_id=self.sender_id,
+            stamp_ns=frame.stamp_ns,
+            share=share,
+        )
+
+    def submit(self, request: CpmRequestData) -> list[Answer]:
+        """A request arrived: its answer now, or [] while its frame is still coming (and the
+        oldest waiting request when the queue overflows)."""
+        if request.ego_id == self.sender_id:
+            return [Answer(request, AnswerKind.OWN)]
+        if not request.asks(self.sender_id):
+            return [Answer(request, AnswerKind.NOT_FOR_ME)]
+        with self._lock:
+            self._waiting.append((request, self.clock()))
+            dropped = []
+            while len(self._waiting) > self.max_waiting:
+                dropped.append(Answer(self._waiting.pop(0)[0], AnswerKind.DROPPED))
+        return dropped + self._serve()
+
+    def add_frame(self, frame: FrameEvidence) -> list[Answer]:
+        """A frame was processed: keep it, answer the requests waiting for it."""
+        with self._lock:
+            self._frames[frame.stamp_ns] = frame
+            self._frames.move_to_end(frame.stamp_ns)
+            while len(self._frames) > self.keep_frames:
+                self._frames.popitem(last=False)
+        return self._serve()
+
+    def frame(self, stamp_ns: int) -> FrameEvidence | None:
+        with self._lock:
+            return self._frames.get(stamp_ns)
+
+    def _serve(self) -> list[Answer]:
+        """Answer every waiting request whose frame we have (or have passed)."""
+        with self._lock:
+            frames = dict(self._frames)
+            newest = max(frames) if frames else None
+            ready, keep = [], []
+            for request, since in self._waiting:
+                if request.stamp_ns not in frames and (
+                    newest is None or newest < request.stamp_ns
+                ):
+                    keep.append((request, since))
+                else:
+                    ready.append((request, since))
+            self._waiting = keep
+        out = []
+        for request, since in ready:
+            frame = frames.get(request.stamp_ns)
+            kind = AnswerKind.ANSWERED
+            if frame is None:
+                older = [s for s in frames if s <= request.stamp_ns]
+                if not older:
+                    out.append(Answer(request, AnswerKind.TOO_OLD))
+                    continue
+                frame, kind = frames[max(older)], AnswerKind.OLDER_FRAME
+            start = self.clock()
+            response = self.answer(request, frame)
+            if response is None:
+                out.append(Answer(request, AnswerKind.NO_EVIDENCE))
+                continue
+            out.append(Answer(request, kind, response, start - since, self.clock() - start))
+        return out

@@ -1,0 +1,65 @@
+"""The nodes' parameters: one dataclass per node, declared as ROS parameters (params.declare).
+
+Defaults, descriptions and ranges live here only; config/*.yaml repeat the defaults for
+--params-file.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from gevbev_ros.params import param
+
+#: ego_node request modes (gevbev_core.cooperative.RequestMode values).
+MODES = ("cpm_all", "cpm_road", "share_all")
+
+
+@dataclass(frozen=True)
+class CavNodeParams:
+    cav_id: str = param("", "CAV id: frames are cav_<id>/lidar (required)")
+    checkpoint: str = param("", "model checkpoint (.pt); empty: the shipped default weights")
+    device: str = param("cpu", "torch device: cpu or cuda")
+    threads: int = param(2, "torch CPU threads", lo=1, hi=64)
+    head_precision: str = param(
+        "fp32", "distribution heads' dense convs: fp32 | bf16 (faster on CPUs with bf16)"
+    )
+    grid_extent: float = param(50.0, "half size (m) of the map's raster grid", lo=5.0, hi=200.0)
+    grid_resolution: float = param(0.4, "cell size (m) of the map's raster grid", lo=0.1, hi=2.0)
+    u_coop: float = param(1.0, "answer requested cells where u < u_coop", lo=0.01, hi=1.0)
+    cpm_encoding: str = param("compact", "CPM cell evidence encoding: compact | float32")
+    keypoint_encoding: str = param("compact", "stage-two keypoints on the wire: compact | float32")
+    keep_frames: int = param(10, "recent predictions kept to answer requests", lo=1, hi=200)
+    max_keypoints: int = param(
+        0, "stage-two keypoints shared per frame at most; 0: the model's own cap", lo=0, hi=65536
+    )
+    publish_cells: bool = param(True, "add the observed-cell raster to the map message")
+    publish_viewer_layers: bool = param(True, "publish OccupancyGrid / MarkerArray layers")
+    summary_period: float = param(5.0, "seconds between summary log lines", lo=0.5, hi=3600.0)
+
+
+@dataclass(frozen=True)
+class EgoNodeParams:
+    ego_id: str = param("", "the ego CAV id (its frame is cav_<id>/lidar)")
+    cavs: list[str] = param([""], "cooperative CAV ids expected to answer (for 'missing')")  # noqa: RUF009
+    modes: list[str] = param(list(MODES), "request modes; the first is the fused output")  # noqa: RUF009
+    u_ego: float = param(0.5, "request cells where the ego's u >= u_ego", lo=0.0, hi=1.0)
+    deadline_ms: float = param(
+        50.0, "responses later than this after the request are dropped", lo=1.0, hi=10000.0
+    )
+    grid_extent: float = param(50.0, "half size (m) of the request grid", lo=5.0, hi=200.0)
+    grid_resolution: float = param(0.4, "cell size (m) of the request grid", lo=0.1, hi=2.0)
+    summary_period: float = param(5.0, "seconds between summary log lines", lo=0.5, hi=3600.0)
+    checkpoint: str = param(
+        "", "checkpoint whose stage-two RoI head refines the fused boxes; empty: shipped weights"
+    )
+    stage_two: bool = param(
+        True, "ask the primary mode's responses for keypoints and refine the fused boxes"
+    )
+
+
+@dataclass(frozen=True)
+class GtMonitorParams:
+    ego_id: str = param("", "the ego CAV id (required)")
+    modes: list[str] = param(list(MODES), "request modes to score")  # noqa: RUF009
+    grid_extent: float = param(50.0, "half size (m) of the ego's grid", lo=5.0, hi=200.0)
+    grid_resolution: float = param(0.4, "cell size (m) of the ego's grid", lo=0.1, hi=2.0)

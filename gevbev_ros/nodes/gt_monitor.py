@@ -1,0 +1,152 @@
+"""gt_monitor: scores the ego's fused maps against the ground truth (research runs only).
+
+Production nodes need no ground truth; this one reads it from the bag's /gt topics and
+publishes one MapEvaluation per fused map: IoU_all of the fused map and of the ego's own map
+alone, per layer, on the ego's grid. Topics are private (the demo remaps them):
+  in   ~/input/road nav_msgs/OccupancyGrid (latched, "map" frame), ~/input/objects BoxArray
+       ("map"), ~/input/ego_map EvidentialMap (the ego's own), ~/input/fused_map/<mode>
+       EvidentialMap per request mode (the ego_node's ~/output/by_mode/<mode>/fused_map)
+  out  ~/output/evaluation gevbev_msgs/MapEvaluation
+"""
+
+from __future__ import annotations
+
+import sys
+from collections import OrderedDict
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from gevbev_ros.node_params import GtMonitorParams
+from gevbev_ros.params import Counters
+from gevbev_ros.spin import run_node
+
+
+class GtMonitor:
+    def __init__(self, node: Any, params: GtMonitorParams) -> None:
+        from gevbev_msgs.msg import BoxArray, EvidentialMap, MapEvaluation
+        from nav_msgs.msg import OccupancyGrid
+
+        from gevbev_core.data.types import GridSpec
+        from gevbev_ros.bridge.msgtypes import default_qos
+
+        if not params.ego_id:
+            raise ValueError("gt_monitor: parameter ego_id is required (e.g. -p ego_id:=641)")
+        self.node, self.params, self.log = node, params, node.get_logger()
+        self.grid = GridSpec.centered(params.grid_extent, params.grid_resolution)
+        self.counters = Counters()
+        self.road: Any = None
+        self.recent: OrderedDict[tuple[str, int], Any] = OrderedDict()  # (kind, stamp) -> value
+        rel = default_qos("gevbev_msgs/msg/MapEvaluation", "")
+        self.pub = node.create_publisher(MapEvaluation, "~/output/evaluation", rel)
+        sub = node.create_subscription
+        sub(
+            OccupancyGrid,
+            "~/input/road",
+            self.on_road,
+            default_qos("nav_msgs/msg/OccupancyGrid", ""),
+        )
+        sub(BoxArray, "~/input/objects", self.on_objects, rel)
+        sub(EvidentialMap, "~/input/ego_map", self.on_ego_map, rel)
+        for mode in params.modes:
+            sub(EvidentialMap, f"~/input/fused_map/{mode}", self.on_fused(mode), rel)
+
+    def keep(self, kind: str, stamp_ns: int, value: Any) -> None:
+        self.recent[(kind, stamp_ns)] = value
+        while len(self.recent) > 30:
+            self.recent.popitem(last=False)
+
+    def on_road(self, msg: Any) -> None:
+        from gevbev_ros.bridge.grid import occupancy_grid_to_raster
+
+        try:
+            self.road = occupancy_grid_to_raster(msg)
+        except ValueError as exc:
+            self.counters.add("bad_road")
+            self.log.error(f"road: {exc}")
+
+    def on_objects(self, msg: Any) -> None:
+        from gevbev_ros.bridge.boxes import from_box_array
+        from gevbev_ros.bridge.geometry import ns_from_time
+
+        try:
+            self.keep("objects", ns_from_time(msg.header.stamp), from_box_array(msg)[0])
+        except ValueError as exc:
+            self.counters.add("bad_objects")
+            self.log.error(f"objects: {exc}")
+
+    def on_ego_map(self, msg: Any) -> None:
+        from gevbev_ros.bridge.evidential import map_from_msg
+
+        try:
+            data = map_from_msg(msg)
+            self.keep("ego", data.stamp_ns, data.on_grid(self.grid))
+        except Exception as exc:
+            self.counters.add("bad_ego_map")
+            self.log.error(f"ego map: {exc}")
+
+    def on_fused(self, mode: str) -> Any:
+        def callback(msg: Any) -> None:
+            try:
+                self.evaluate(mode, msg)
+            except Exception as exc:
+                self.counters.add("failed_evaluations")
+                self.log.error(f"fused map ({mode}): {exc}")
+
+        return callback
+
+    def truth(self, stamp_ns: int, t_map_from_ego: np.ndarray) -> dict[str, np.ndarray]:
+        """GT masks bool[H*W] on the grid: road from the HD map, objects inside GT boxes."""
+        from gevbev_core.cpm.select import road_cells_in_frame
+        from gevbev_core.eval.grids import object_gt
+
+        gts = {}
+        if self.road is not None:
+            gts["road"] = road_cells_in_frame(self.road, self.grid, t_map_from_ego)
+        boxes = self.recent.get(("objects", stamp_ns))
+        if boxes is not None:
+            ego_boxes = boxes.transformed(np.linalg.inv(t_map_from_ego), "ego").data
+            keep = np.linalg.norm(ego_boxes[:, :2], axis=1) > 1.0  # the ego's own box
+            gts["object"] = object_gt(ego_boxes[keep], self.grid)
+        return gts
+
+    def evaluate(self, mode: str, msg: Any) -> None:
+        from gevbev_msgs.msg import MapEvaluation
+
+        from gevbev_core.metrics.bev import BevIouMeter, positive_prediction
+        from gevbev_ros.bridge.evidential import map_from_msg
+        from gevbev_ros.bridge.wire import wire_bytes
+
+        data = map_from_msg(msg)
+        fused = dict(zip(("road", "object"), data.on_grid(self.grid), strict=True))
+        own = self.recent.get(("ego", data.stamp_ns))
+        ego = dict(zip(("road", "object"), own, strict=True)) if own is not None else {}
+        iou: dict[str, float] = {}
+        for name, gt in self.truth(data.stamp_ns, data.t_map_from_sensor).items():
+            for key, layers in ((f"iou_{name}", fused), (f"iou_{name}_ego_only", ego)):
+                if name in layers:
+                    ev = layers[name]
+                    meter = BevIouMeter()
+                    meter.add(positive_prediction(ev.probs_uncertainty[0]), gt, ev.observed)
+                    iou[key] = 100.0 * meter.result().iou_all
+        out = MapEvaluation(header=msg.header, ego_id=self.params.ego_id, mode=mode)
+        for key in ("iou_road", "iou_object", "iou_road_ego_only", "iou_object_ego_only"):
+            setattr(out, key, iou.get(key, float("nan")))
+        self.pub.publish(wire_bytes(out))
+        self.counters.add("evaluations")
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    from gevbev_ros.params import declare
+
+    def done(monitor: GtMonitor) -> None:
+        monitor.log.info(f"gt_monitor: counters {dict(monitor.counters.values)}")
+
+    return run_node(
+        "gt_monitor", lambda n: GtMonitor(n, declare(n, GtMonitorParams)), argv, on_exit=done
+    )
+
+
+if __name__ == "__main__":
+    sys.exit(main())
