@@ -47,3 +47,18 @@ def spawn(ros_env: dict[str, str]) -> Iterator[object]:
         if proc.poll() is None:
             proc.kill()
             proc.wait(5)
+
+
+@pytest.fixture(scope="session")
+def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A checkpoint of a randomly initialised model (stage one only): fast to load."""
+    import torch
+
+    from gevbev_core.model.gevbev import GevBEV, ModelConfig
+    from gevbev_core.train.loop import save_checkpoint
+
+    torch.manual_seed(0)
+    model = GevBEV(ModelConfig())
+    path = tmp_path_factory.mktemp("ckpt") / "random.pt"
+    save_checkpoint(path, {"model_config": model.config.to_dict(), "model": model.state_dict()})
+    return path

@@ -4,15 +4,11 @@ from __future__ import annotations
 
 import signal
 import time
-from pathlib import Path
 
 import pytest
 import rclpy
-import torch
 from rclpy.context import Context
 
-from gevbev_core.model.gevbev import GevBEV, ModelConfig
-from gevbev_core.train.loop import save_checkpoint
 from gevbev_ros.topics import (
     cav_remaps,
     ego_remaps,
@@ -38,15 +34,6 @@ def test_the_demo_layout_keeps_the_shared_names() -> None:
     )
     assert args == ["--ros-args", "-r", "__ns:=/cav_7", "-r", "~/a:=/b", "-p", "cavs:=['1']",
                     "-p", "x:=true"]  # fmt: skip
-
-
-@pytest.fixture(scope="module")
-def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    torch.manual_seed(0)
-    model = GevBEV(ModelConfig())
-    path = tmp_path_factory.mktemp("ckpt") / "random.pt"
-    save_checkpoint(path, {"model_config": model.config.to_dict(), "model": model.state_dict()})
-    return path
 
 
 def _graph(node: object, name: str, ns: str, timeout: float = 60.0) -> tuple[set, set]:

@@ -19,15 +19,6 @@ EGO_DRIVER = str(Path(__file__).with_name("ego_fault_driver.py"))
 REPO = Path(__file__).resolve().parents[2]
 
 
-@pytest.fixture(scope="module")
-def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    torch.manual_seed(0)
-    model = GevBEV(ModelConfig())
-    path = tmp_path_factory.mktemp("ckpt") / "random.pt"
-    save_checkpoint(path, {"model_config": model.config.to_dict(), "model": model.state_dict()})
-    return path
-
-
 def _final(out: str) -> dict:
     line = next(x for x in out.splitlines() if x.startswith("cav_node final: "))
     return json.loads(line.removeprefix("cav_node final: "))
