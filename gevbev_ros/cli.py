@@ -187,8 +187,9 @@ def _add_demo(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--rate",
         type=float,
-        default=0.05,
-        help="replay speed (default 0.05: every CAV's model runs on one shared 2-core CPU here)",
+        default=None,
+        help="replay at this multiple of the recorded speed (clouds the models cannot keep up "
+        "with are dropped); default: lock-step, each frame after the nodes finished the last",
     )
     p.add_argument("--cavs", nargs="+", default=None, help="CAV ids (first = ego)")
     p.add_argument("--checkpoint", type=Path, default=None, help="model (default: shipped)")

@@ -43,7 +43,7 @@ class DemoError(RuntimeError):
 @dataclass(frozen=True)
 class DemoConfig:
     bag: Path = SAMPLE_BAG
-    rate: float = 0.05
+    rate: float | None = None  # None: lock-step replay paced by the nodes; else timed at rate
     checkpoint: Path | None = None
     cavs: tuple[str, ...] | None = None  # None: every CAV of the bag; the first is the ego
     json_out: Path | None = None
@@ -127,8 +127,7 @@ def run_demo(config: DemoConfig) -> dict[str, Any]:
                     "-m",
                     "gevbev_ros.nodes.bag_play",
                     str(config.bag),
-                    "--rate",
-                    str(config.rate),
+                    *pacing(config, cavs),
                     "--wait-subscribers",
                     "30",
                     "--wait-topics",
@@ -175,7 +174,8 @@ def run_demo(config: DemoConfig) -> dict[str, Any]:
             "bag": str(config.bag),
             "checkpoint": str(ckpt),
             "domain_id": domain,
-            "rate": config.rate,
+            "pacing": "lockstep" if config.rate is None else f"timed x{config.rate}",
+            "lockstep_stalls": _stalls(player.lines),
             "deadline_ms": config.deadline_ms,
             "exit_codes": codes,
             "stale_shm_files": group.stale_shm(),
@@ -192,6 +192,24 @@ def run_demo(config: DemoConfig) -> dict[str, Any]:
     if config.json_out is not None:
         config.json_out.write_text(json.dumps(result, indent=1))
     return result
+
+
+def pacing(config: DemoConfig, cavs: list[str]) -> list[str]:
+    """bag_play's pacing arguments: lock-step on every live CAV's map and the ego's stats of
+    every mode, or the recorded timing scaled by config.rate."""
+    if config.rate is not None:
+        return ["--rate", str(config.rate)]
+    victim = config.kill[0] if config.kill else None
+    maps = [f"{vehicle_namespace(c)}/evidential_map" for c in cavs if c != victim]
+    timeout = config.deadline_ms / 1000.0 + 120.0
+    return ["--lockstep", *maps, f"/ego/stats={len(MODES)}", "--lockstep-timeout", str(timeout)]
+
+
+def _stalls(lines: Any) -> int:
+    for line in reversed(list(lines)):
+        if m := re.search(r"(\d+) lockstep stalls", line):
+            return int(m.group(1))
+    return 0
 
 
 def start_cav_node(group: ProcessGroup, cav: str, checkpoint: Path) -> Child:
@@ -231,8 +249,9 @@ def wait_ready(children: list[Child], timeout_s: float = 120.0) -> None:
 
 
 def _wait_idle(meter: Any, config: DemoConfig, started: float) -> None:
-    """After the bag: wait until the meter saw no new CPM message for deadline + 3 s."""
-    quiet_s = config.deadline_ms / 1000.0 + 3.0
+    """After the bag: wait until the meter saw no new CPM message for deadline + 3 s (1.5 s
+    after a lock-step replay: the last frame is complete when bag_play ends)."""
+    quiet_s = 1.5 if config.rate is None else config.deadline_ms / 1000.0 + 3.0
     last_change, last_count = time.monotonic(), -1
     while time.monotonic() - started < config.timeout_s:
         counts = [m.group(1) for line in list(meter.lines) if (m := _METER_LINE.match(line))]
@@ -380,5 +399,6 @@ def print_table(r: dict[str, Any]) -> None:
     print(
         f"frames fused {r['fused_frames']}/{r['frames']}, responses {r['responses']}, late "
         f"{r['late']}, missing {r['missing']}, dropped clouds {r['drops']}; processes "
-        f"{r['exit_codes']}; stale shm files {len(r['stale_shm_files'])}; {r['seconds']} s"
+        f"{r['exit_codes']}; stale shm files {len(r['stale_shm_files'])}; {r['pacing']} "
+        f"replay, {r['lockstep_stalls']} stalls; {r['seconds']} s"
     )

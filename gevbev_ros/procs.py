@@ -71,6 +71,7 @@ class ProcessGroup:
         self.echo = echo
         self.children: list[Child] = []
         self.shm_before = shm_files()
+        self.shm_used: set[str] = set()
 
     def start(self, name: str, args: list[str]) -> Child:
         proc = subprocess.Popen(
@@ -88,14 +89,20 @@ class ProcessGroup:
         return child
 
     def stop_all(self) -> dict[str, int]:
+        # which shared-memory files our children use, noted while they still run: other
+        # programs on the host create and leave their own meanwhile
+        for child in self.children:
+            if child.proc.poll() is None:
+                self.shm_used |= _shm_mapped_by(child.proc.pid)
         codes = {}
         for child in reversed(self.children):
             codes[child.name] = child.stop()
         return codes
 
     def stale_shm(self) -> list[str]:
-        """Shared-memory files created during our run whose owner process is gone."""
-        return sorted(f for f in shm_files() - self.shm_before if not _shm_in_use(f))
+        """Shared-memory files our children created or used that outlive them unused."""
+        ours = (shm_files() - self.shm_before) & self.shm_used
+        return sorted(f for f in ours if not _shm_in_use(f))
 
 
 def shm_files() -> set[str]:
@@ -104,6 +111,24 @@ def shm_files() -> set[str]:
     return {
         p.name for p in SHM_DIR.iterdir() if p.name.startswith(("fastrtps_", "fast_datasharing"))
     }
+
+
+def _shm_mapped_by(pid: int) -> set[str]:
+    """Names of the /dev/shm files process `pid` maps or holds open."""
+    prefix = str(SHM_DIR) + "/"
+    out = set()
+    try:
+        for line in Path(f"/proc/{pid}/maps").read_text().splitlines():
+            path = line.split(maxsplit=5)[-1] if line.count(" ") >= 5 else ""
+            if path.startswith(prefix):
+                out.add(path[len(prefix) :])
+        for fd in Path(f"/proc/{pid}/fd").iterdir():
+            target = os.readlink(fd)
+            if target.startswith(prefix):
+                out.add(target[len(prefix) :])
+    except OSError:
+        pass
+    return out
 
 
 def _shm_in_use(name: str) -> bool:

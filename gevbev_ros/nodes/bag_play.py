@@ -2,6 +2,9 @@
 
 Recorded CDR is published as is, padded to the 4-byte multiple that DDS carries between
 processes anyway (gevbev_ros.bridge.wire), so subscribers receive exactly the published bytes.
+With --lockstep the nodes pace the replay: the messages of one frame (one header stamp) go out,
+then bag_play waits until each named output topic carried its messages stamped with that frame
+before it publishes the next frame, so a slow machine drops no cloud and gets the same figures.
 """
 
 from __future__ import annotations
@@ -15,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from gevbev_ros.bridge.wire import pad_cdr
+from gevbev_ros.meter import header_stamp_ns, starts_with_header
 from gevbev_ros.rosenv import apply_ros_environment
 
 PROGRESS_PERIOD_S = 2.0
@@ -46,6 +50,21 @@ def parse_args(argv: Sequence[str]) -> argparse.Namespace:
     p.add_argument(
         "--wait-topics", nargs="+", default=None, help="topics --wait-subscribers checks"
     )
+    p.add_argument(
+        "--lockstep",
+        nargs="+",
+        default=None,
+        metavar="TOPIC[=N]",
+        help="pace by the nodes: after each frame wait for N (default 1) messages stamped with "
+        "that frame on every TOPIC (instead of the recorded timing)",
+    )
+    p.add_argument(
+        "--lockstep-timeout",
+        type=float,
+        default=120.0,
+        metavar="S",
+        help="go on after S seconds without a frame's outputs (logged and counted)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     args = p.parse_args(argv)
     if args.rate <= 0:
@@ -70,6 +89,7 @@ class BagPlayer:
         overrides = dict(item.split("=", 1) for item in args.qos)
         self.publishers: dict[str, Any] = {}
         self.skipped: dict[str, str] = {}
+        self.stamped: set[str] = set()  # topics whose type starts with a std_msgs/Header
         self.connections = []
         for conn in self.reader.connections:
             if args.topics is not None and conn.topic not in args.topics:
@@ -88,6 +108,8 @@ class BagPlayer:
                 else default_qos(conn.msgtype, conn.topic)
             )
             self.publishers[conn.topic] = node.create_publisher(cls, conn.topic, qos)
+            if starts_with_header(cls):
+                self.stamped.add(conn.topic)
             self.connections.append(conn)
         for topic, msgtype in self.skipped.items():
             node.get_logger().warning(f"skipping {topic}: type {msgtype} is not installed")
@@ -97,6 +119,7 @@ class BagPlayer:
 
             self.clock_pub = node.create_publisher(Clock, "/clock", 10)
         self.counts: Counter[str] = Counter()
+        self.pace = Pace(node, args.lockstep, args.lockstep_timeout) if args.lockstep else None
 
     def wait_for_subscribers(self) -> bool:
         import rclpy
@@ -138,10 +161,17 @@ class BagPlayer:
         wall_start = time.monotonic()
         last_report = wall_start
         published = 0
+        frame: int | None = None
         for conn, stamp, raw in self.reader.messages(connections=self.connections, start=start):
-            self._sleep_until(
-                wall_start + (stamp - start) / 1e9 / self.args.rate, start, wall_start
-            )
+            if self.pace is not None:  # a frame: the messages stamped alike (header stamps)
+                frame_of = header_stamp_ns(raw) if conn.topic in self.stamped else -1
+                if frame is not None and frame_of >= 0 and frame_of != frame:
+                    self.pace.wait(frame)
+                frame = frame_of if frame_of >= 0 else frame
+            else:
+                self._sleep_until(
+                    wall_start + (stamp - start) / 1e9 / self.args.rate, start, wall_start
+                )
             self._publish_clock(stamp)
             self.publishers[conn.topic].publish(pad_cdr(raw))
             self.counts[conn.topic] += 1
@@ -156,6 +186,8 @@ class BagPlayer:
                     f"{(end - start) / 1e9:.1f} s, {rate:.1f} msg/s, ETA {eta:.0f} s",
                     flush=True,
                 )
+        if self.pace is not None and frame is not None:
+            self.pace.wait(frame)
         return published
 
     def drain(self, timeout_s: float = 5.0) -> None:
@@ -167,6 +199,80 @@ class BagPlayer:
 
     def close(self) -> None:
         self.reader.close()
+
+
+class Pace:
+    """Lock-step pacing: counts the messages on the output topics by header stamp (raw
+    subscriptions, found through the graph) and waits until a frame's are all there."""
+
+    def __init__(self, node: Any, specs: Sequence[str], timeout_s: float) -> None:
+        self.node = node
+        self.timeout_s = timeout_s
+        self.need: dict[str, int] = {}
+        for spec in specs:
+            topic, _, n = spec.partition("=")
+            self.need[topic] = int(n) if n else 1
+        self.seen: Counter[tuple[str, int]] = Counter()
+        self.subscriptions: dict[str, Any] = {}
+        self.stalls = 0
+
+    def _subscribe(self) -> None:
+        from gevbev_ros.bridge.msgtypes import default_qos, message_class
+
+        for topic, types in self.node.get_topic_names_and_types():
+            if topic not in self.need or topic in self.subscriptions:
+                continue
+
+            def count(raw: bytes, topic: str = topic) -> None:
+                self.seen[(topic, header_stamp_ns(raw))] += 1
+
+            self.subscriptions[topic] = self.node.create_subscription(
+                message_class(types[0]), topic, count, default_qos(types[0], topic), raw=True
+            )
+
+    def connect(self, timeout_s: float) -> bool:
+        """Subscribe to every output topic and wait until each has a matched publisher (the
+        nodes are up), so no frame's output is missed; False after timeout_s."""
+        import rclpy
+
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end:
+            self._subscribe()
+            subs = self.subscriptions.values()
+            if len(self.subscriptions) == len(self.need) and all(
+                s.get_publisher_count() for s in subs
+            ):
+                return True
+            rclpy.spin_once(self.node, timeout_sec=0.05)
+        lacking = [t for t in self.need if t not in self.subscriptions]
+        self.node.get_logger().warning(f"lockstep: no publisher on {lacking or list(self.need)}")
+        return False
+
+    def missing(self, stamp_ns: int) -> dict[str, int]:
+        """{topic: messages still to come} for the frame stamped stamp_ns."""
+        return {
+            t: n - self.seen[(t, stamp_ns)]
+            for t, n in self.need.items()
+            if self.seen[(t, stamp_ns)] < n
+        }
+
+    def wait(self, stamp_ns: int) -> bool:
+        """Spin until the frame's outputs are all there (True) or the timeout passed (False)."""
+        import rclpy
+
+        end = time.monotonic() + self.timeout_s
+        while self.missing(stamp_ns):
+            if len(self.subscriptions) < len(self.need):
+                self._subscribe()
+            if time.monotonic() > end:
+                self.stalls += 1
+                self.node.get_logger().warning(
+                    f"lockstep: frame {stamp_ns} still lacks {self.missing(stamp_ns)} after "
+                    f"{self.timeout_s:.0f} s; going on"
+                )
+                return False
+            rclpy.spin_once(self.node, timeout_sec=0.02)
+        return True
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -183,6 +289,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         with until_shutdown(node):
             if args.wait_subscribers > 0:
                 player.wait_for_subscribers()
+            if player.pace is not None:
+                player.pace.connect(max(args.wait_subscribers, 10.0))
             while True:
                 player.play_once()
                 if not args.loop:
@@ -190,7 +298,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             player.drain()
             summary = ", ".join(f"{t}: {n}" for t, n in sorted(player.counts.items()))
             done = sum(player.counts.values())
-            print(f"bag_play: done, {done} messages ({summary})", flush=True)
+            stalls = f", {player.pace.stalls} lockstep stalls" if player.pace else ""
+            print(f"bag_play: done, {done} messages ({summary}){stalls}", flush=True)
     finally:
         player.close()
         node.destroy_node()

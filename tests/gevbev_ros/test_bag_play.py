@@ -127,3 +127,32 @@ def test_sample_bag_replays_completely_in_order(spawn, tmp_path: Path) -> None:
     for topic, digest in json.loads((tmp_path / "got.json").read_text())["received"]:
         got.setdefault(topic, []).append(digest)
     assert got == {t: recorded[t] for t in chosen}
+
+
+@pytest.mark.ros
+def test_lockstep_waits_for_a_slow_node_and_counts_a_stall(spawn, tmp_path: Path) -> None:
+    bag = tmp_path / "bag"
+    _write_bag(bag, frames=5, points=2_000)
+    node = spawn(
+        str(Path(__file__).with_name("slow_node.py")), str(tmp_path / "got.json"), "0.4", "5"
+    )
+    assert node.stdout.readline().strip() == "listening"
+    player = spawn(
+        "-m", "gevbev_ros.nodes.bag_play", str(bag), "--wait-subscribers", "20",
+        "--lockstep", "/cav_1/done", "--lockstep-timeout", "30",
+    )  # fmt: skip
+    out, _ = player.communicate(timeout=120)
+    assert player.returncode == 0, out
+    assert "bag_play: done, 10 messages" in out and "0 lockstep stalls" in out
+    node.communicate(timeout=60)
+    got = json.loads((tmp_path / "got.json").read_text())
+    # 5 frames at 10 Hz, 0.4 s each: timed replay would queue them; paced, one at a time
+    assert got["stamps"] == [1_000_000_000 + i * 100_000_000 for i in range(5)]
+    assert got["backlog"] == 1
+    # nobody answers on a topic: each frame waits out the timeout, counted, and goes on
+    stuck = spawn(
+        "-m", "gevbev_ros.nodes.bag_play", str(bag), "--lockstep", "/nobody=2",
+        "--lockstep-timeout", "0.5", "--topics", "/gt/objects",
+    )  # fmt: skip
+    out, _ = stuck.communicate(timeout=90)
+    assert stuck.returncode == 0 and "5 lockstep stalls" in out, out

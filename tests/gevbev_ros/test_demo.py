@@ -1,8 +1,10 @@
-"""`gevbev demo` end to end through its command line: exit 0, the JSON a user scripts against."""
+"""`gevbev demo` end to end through its command line on ONE core (taskset): what it prints."""
 
 from __future__ import annotations
 
 import json
+import re
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -12,14 +14,26 @@ import pytest
 from gevbev_ros.weights import DEFAULT_WEIGHTS
 
 
+def _iou_rows(text: str) -> dict[str, list[float]]:
+    """{layer: [ego only, share-all, CPM_all, CPM_road]} of the printed IoU table."""
+    table = text.split("IoU_all (%) vs ground truth", 1)[1]
+    rows = {}
+    for layer in ("road", "object"):
+        m = re.search(rf"^{layer}\s+([\d.]+)\s+([\d.]+)\s+([\d.]+)\s+([\d.]+)$", table, re.M)
+        assert m, f"no {layer} row in the IoU table:\n{table}"
+        rows[layer] = [float(v) for v in m.groups()]
+    return rows
+
+
 @pytest.mark.ros
 @pytest.mark.skipif(not DEFAULT_WEIGHTS.is_file(), reason="no shipped weights")
-def test_demo_cli_prints_the_table_and_writes_the_json(
+@pytest.mark.skipif(shutil.which("taskset") is None, reason="no taskset")
+def test_demo_on_one_core_fuses_every_frame_and_beats_the_ego_alone(
     ros_env: dict[str, str], tmp_path: Path
 ) -> None:
     out = tmp_path / "demo.json"
-    done = subprocess.run(
-        [sys.executable, "-m", "gevbev_ros.cli", "demo", "--json", str(out)],
+    done = subprocess.run(  # every process pinned to one core: the lock-step replay waits
+        ["taskset", "-c", "0", sys.executable, "-m", "gevbev_ros.cli", "demo", "--json", str(out)],
         env=ros_env,
         capture_output=True,
         text=True,
@@ -27,11 +41,19 @@ def test_demo_cli_prints_the_table_and_writes_the_json(
         check=False,
     )
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
-    assert "CPM bytes per frame on the wire" in done.stdout
+    text = done.stdout
+    assert "CPM bytes per frame on the wire" in text
+    assert re.search(r"frames fused 8/8, responses 48, late 0, missing 0, dropped clouds 0;", text)
+    assert "lockstep replay, 0 stalls" in text
+    for layer, (ego, share_all, cpm_all, cpm_road) in _iou_rows(text).items():
+        # cooperation pays: each fused map beats the ego's own by >= 3 IoU points (the sample
+        # bag gives 5 to 9), and CPM_all stays within 2 points of sharing everything
+        assert min(share_all, cpm_all, cpm_road) >= ego + 3.0, (layer, text)
+        assert cpm_all >= share_all - 2.0, (layer, text)
     r = json.loads(out.read_text())
     assert r["frames"] == 8 and r["stale_shm_files"] == []
-    for layer in ("road", "object"):
+    for layer, printed in _iou_rows(text).items():  # the JSON holds what was printed
+        assert round(r["iou_ego_only"][layer], 1) == printed[0]
+        assert round(r["iou_fused"][layer], 1) == printed[2]
         assert set(r["bytes_per_frame"][layer]) == {"share_all", "cpm_all", "cpm_road"}
-        assert r["iou_fused"][layer] is not None and r["iou_ego_only"][layer] is not None
-    assert set(r["latency_ms"]) == {"p50", "p90", "max"}
-    assert isinstance(r["drops"], int)
+    assert r["drops"] == 0 and r["fused_frames"] == 8

@@ -30,9 +30,12 @@ def _published(result: dict) -> Counter:
 def test_demo_pipeline_fuses_and_meters_exact_bytes(ros_env, monkeypatch) -> None:
     for key, value in ros_env.items():
         monkeypatch.setenv(key, value)
-    r = run_demo(DemoConfig(rate=0.1, domain_id=int(ros_env["ROS_DOMAIN_ID"])))
+    r = run_demo(DemoConfig(domain_id=int(ros_env["ROS_DOMAIN_ID"])))  # lock-step replay
     assert set(r["exit_codes"].values()) == {0} and r["stale_shm_files"] == []
-    assert r["responses"] > 0 and r["fused_frames"] >= r["frames"] // 2
+    # paced by the nodes: every cloud processed, every frame fused with both CAVs' answers
+    assert r["drops"] == 0 and r["lockstep_stalls"] == 0
+    assert r["fused_frames"] == r["frames"] == 8 and r["missing"] == 0
+    assert r["responses"] == 2 * 3 * r["frames"]  # two CAVs answer three modes a frame
     # every published response was metered with exactly the bytes the node published
     assert _metered(r) == _published(r)
     for layer in ("road", "object"):
@@ -53,10 +56,10 @@ def test_killed_cav_node_is_reported_missing_and_the_rest_goes_on(ros_env, monke
         monkeypatch.setenv(key, value)
     cavs = sorted(t.split("/")[1][4:] for t in bag_topics(SAMPLE_BAG) if t.endswith("/points"))
     victim = cavs[-1]
-    r = run_demo(DemoConfig(rate=0.1, domain_id=int(ros_env["ROS_DOMAIN_ID"]), kill=(victim, 2.5)))
+    r = run_demo(DemoConfig(domain_id=int(ros_env["ROS_DOMAIN_ID"]), kill=(victim, 2.5)))
     assert r["killed"] == victim
     assert r["missing"] > 0  # the ego reported the dead CAV in its stats
     survivors = {s for s, _, _, _ in r["metered_responses"]}
     assert victim not in r["published_responses"] and cavs[1] in survivors
-    assert r["fused_frames"] >= r["frames"] // 2  # the ego went on
+    assert r["fused_frames"] == r["frames"]  # the ego went on, each frame without the victim
     assert all(code == 0 for name, code in r["exit_codes"].items() if name != f"cav_{victim}")
