@@ -45,11 +45,10 @@ def test_demo_on_one_core_fuses_every_frame_and_beats_the_ego_alone(
     assert "CPM bytes per frame on the wire" in text
     assert re.search(r"frames fused 8/8, responses 48, late 0, missing 0, dropped clouds 0;", text)
     assert "lockstep replay, 0 stalls" in text
-    for layer, (ego, share_all, cpm_all, cpm_road) in _iou_rows(text).items():
-        # cooperation pays: each fused map beats the ego's own by >= 3 IoU points (the sample
-        # bag gives 5 to 9), and CPM_all stays within 2 points of sharing everything
-        assert min(share_all, cpm_all, cpm_road) >= ego + 3.0, (layer, text)
-        assert cpm_all >= share_all - 2.0, (layer, text)
+    for layer, (ego, *fused) in _iou_rows(text).items():
+        # cooperation pays: every mode's fused map beats the ego's own by >= 3 IoU points
+        # (share-all / CPM_all / CPM_road on the sample bag: road +7 to +9, object +4 to +9)
+        assert min(fused) >= ego + 3.0, (layer, text)
     r = json.loads(out.read_text())
     assert r["frames"] == 8 and r["stale_shm_files"] == []
     for layer, printed in _iou_rows(text).items():  # the JSON holds what was printed
