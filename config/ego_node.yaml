@@ -12,3 +12,6 @@
     summary_period: 5.0
     checkpoint: ""             # whose stage-two RoI head refines the fused boxes; "": shipped
     stage_two: true            # ask the primary mode for keypoints and refine the fused boxes
+    ego_length: 4.41           # m, the ego's own car (dropped from the fused boxes)
+    ego_width: 1.98            # m
+    ego_offset_x: 0.0          # m, its centre ahead of the LiDAR

@@ -8,6 +8,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
+
 from gevbev_ros.params import param
 
 #: ego_node request modes (gevbev_core.cooperative.RequestMode values).
@@ -38,7 +40,27 @@ class CavNodeParams:
 
 
 @dataclass(frozen=True)
-class EgoNodeParams:
+class EgoCarParams:
+    """The ego's own car (gevbev_core.boxes.ego): a box of ego_length x ego_width m centred
+    ego_offset_x m ahead of the LiDAR; dropped from the fused boxes, its cells not scored."""
+
+    ego_length: float = param(
+        4.41, "length (m) of the ego's own car: dropped from the fused boxes", lo=0.5, hi=30.0
+    )
+    ego_width: float = param(
+        1.98, "width (m) of the ego's own car: dropped from the fused boxes", lo=0.3, hi=5.0
+    )
+    ego_offset_x: float = param(
+        0.0, "how far (m) the centre of the ego's car lies ahead of its LiDAR", lo=-15.0, hi=15.0
+    )
+
+    def ego_box(self) -> np.ndarray:
+        """Float64[7]: the ego's car in its sensor frame (BEV: z and height do not count)."""
+        return np.array([self.ego_offset_x, 0.0, 0.0, self.ego_length, self.ego_width, 1.6, 0.0])
+
+
+@dataclass(frozen=True)
+class EgoNodeParams(EgoCarParams):
     ego_id: str = param("", "the ego CAV id (its frame is cav_<id>/lidar)")
     cavs: list[str] = param([""], "cooperative CAV ids expected to answer (for 'missing')")  # noqa: RUF009
     modes: list[str] = param(list(MODES), "request modes; the first is the fused output")  # noqa: RUF009
@@ -58,7 +80,7 @@ class EgoNodeParams:
 
 
 @dataclass(frozen=True)
-class GtMonitorParams:
+class GtMonitorParams(EgoCarParams):
     ego_id: str = param("", "the ego CAV id (required)")
     modes: list[str] = param(list(MODES), "request modes to score")  # noqa: RUF009
     grid_extent: float = param(50.0, "half size (m) of the ego's grid", lo=5.0, hi=200.0)

@@ -47,6 +47,7 @@ class EgoNode:
         self.modes = [RequestMode(m) for m in params.modes]
         self.grid = GridSpec.centered(params.grid_extent, params.grid_resolution)
         self.frame_id = f"cav_{params.ego_id}/lidar"
+        self.ego_box = params.ego_box()  # the ego's own car: dropped from the fused boxes
         self.expected = [c for c in params.cavs if c and c != params.ego_id]
         self.roi_head = load_roi_head(params.checkpoint) if params.stage_two else None
         if params.stage_two and self.roi_head is None:
@@ -269,7 +270,7 @@ class EgoNode:
         try:  # the boxes are their own output: a failure here keeps the stats
             fused = fuse_boxes(
                 shares, self.frame_id, head.refine if head else None,
-                channels=head.config.keypoint_channels if head else None,
+                channels=head.config.keypoint_channels if head else None, ego=self.ego_box,
             )  # fmt: skip
         except Exception as exc:
             self.counters.add("failed_box_fusions")

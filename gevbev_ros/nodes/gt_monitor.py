@@ -2,7 +2,9 @@
 
 Production nodes need no ground truth; this one reads it from the bag's /gt topics and
 publishes one MapEvaluation per fused map: IoU_all of the fused map and of the ego's own map
-alone, per layer, on the ego's grid. Topics are private (the demo remaps them):
+alone, per layer, on the ego's grid; the ego's own car's cells are not scored in the object
+layer, prediction and ground truth alike (gevbev_core.boxes.ego, the evaluation's rule).
+Topics are private (the demo remaps them):
   in   ~/input/road nav_msgs/OccupancyGrid (latched, "map" frame), ~/input/objects BoxArray
        ("map"), ~/input/ego_map EvidentialMap (the ego's own), ~/input/fused_map/<mode>
        EvidentialMap per request mode (the ego_node's ~/output/by_mode/<mode>/fused_map)
@@ -28,6 +30,7 @@ class GtMonitor:
         from gevbev_msgs.msg import BoxArray, EvidentialMap, MapEvaluation
         from nav_msgs.msg import OccupancyGrid
 
+        from gevbev_core.boxes.ego import ego_cells
         from gevbev_core.data.types import GridSpec
         from gevbev_ros.bridge.msgtypes import default_qos
 
@@ -35,6 +38,11 @@ class GtMonitor:
             raise ValueError("gt_monitor: parameter ego_id is required (e.g. -p ego_id:=641)")
         self.node, self.params, self.log = node, params, node.get_logger()
         self.grid = GridSpec.centered(params.grid_extent, params.grid_resolution)
+        # the ego's own car: its cells are not scored in the object layer (boxes.ego)
+        self.scored = {
+            "road": None,
+            "object": ~ego_cells(self.grid.cell_centers(), params.ego_box()),
+        }
         self.counters = Counters()
         self.road: Any = None
         self.recent: OrderedDict[tuple[str, int], Any] = OrderedDict()  # (kind, stamp) -> value
@@ -126,9 +134,14 @@ class GtMonitor:
         for name, gt in self.truth(data.stamp_ns, data.t_map_from_sensor).items():
             for key, layers in ((f"iou_{name}", fused), (f"iou_{name}_ego_only", ego)):
                 if name in layers:
-                    ev = layers[name]
+                    ev, keep = layers[name], self.scored[name]
+                    pos, obs = positive_prediction(ev.probs_uncertainty[0]), ev.observed
+                    if keep is not None:
+                        pos, gt_k, obs = pos[keep], gt[keep], obs[keep]
+                    else:
+                        gt_k = gt
                     meter = BevIouMeter()
-                    meter.add(positive_prediction(ev.probs_uncertainty[0]), gt, ev.observed)
+                    meter.add(pos, gt_k, obs)
                     iou[key] = 100.0 * meter.result().iou_all
         out = MapEvaluation(header=msg.header, ego_id=self.params.ego_id, mode=mode)
         for key in ("iou_road", "iou_object", "iou_road_ego_only", "iou_object_ego_only"):

@@ -21,7 +21,7 @@ from gevbev_core.cooperative import (
 )
 from gevbev_core.cpm.fusion import GridEvidence, fuse
 from gevbev_core.cpm.select import StageTwoShare, make_request, make_response
-from gevbev_core.data.types import GridSpec
+from gevbev_core.data.types import Boxes3D, GridSpec
 from gevbev_core.errors import ConfigError
 from gevbev_core.model.det_head import late_fusion
 from gevbev_core.model.keypoints import Keypoints
@@ -238,3 +238,17 @@ def test_pose_book_gives_the_frame_its_pose_or_none() -> None:
     assert book.at(350) is None
     with pytest.raises(ValueError, match="rigid"):
         book.add(500, np.full((4, 4), np.nan))
+
+
+def test_fuse_boxes_drops_the_ego_car_the_others_see() -> None:
+    t_coop = rigid(90.0, 10.0, 0.0)  # the coop 10 m ahead, facing left
+    ego_car = np.array(_box(0.0, 0.0))
+    seen_by_coop = Boxes3D(ego_car[None], "ego").transformed(np.linalg.inv(t_coop), "coop")
+    coop = StageTwoShare(
+        np.concatenate([seen_by_coop.data, [_box(3.0, 3.0)]]), np.array([0.9, 0.7])
+    )
+    own = StageTwoShare(np.array([_box(20.0, 5.0)]), np.array([0.8]))
+    out = fuse_boxes([(own, np.eye(4)), (coop, t_coop)], "ego", None, ego=ego_car)
+    assert len(out.boxes) == 2 and not np.any(np.hypot(*out.boxes[:, :2].T) < 1.0)
+    kept = fuse_boxes([(own, np.eye(4)), (coop, t_coop)], "ego", None)
+    assert len(kept.boxes) == 3  # without the rule the ego's car is a detection
