@@ -21,6 +21,7 @@ help:
 	@echo "make bench  benchmarks (figures into docs/)"
 
 env: $(VENV)/.stamp-pkg
+	@tools/ensure_nftables.sh
 
 $(VENV)/.stamp-venv:
 	@tools/check_toolchain.sh

@@ -6,6 +6,7 @@ import argparse
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import Any
 
 from gevbev_ros.cli_model import add_cpm_sweep, add_eval, add_train
 
@@ -163,6 +164,8 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         echo=args.verbose,
         kill=(args.kill_cav, args.kill_after) if args.kill_cav else None,
     )
+    if args.link is not None:
+        return _demo_on_link(args, config)
     print(f"gevbev demo: replaying {config.bag} over DDS (separate processes, loopback) ...")
     try:
         result = run_demo(config)
@@ -173,8 +176,46 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def _demo_on_link(args: argparse.Namespace, config: Any) -> int:
+    """`gevbev demo --link RATE[,loss=P]`: exit 2 where the link cannot be made."""
+    from gevbev_ros.demo import DemoError
+    from gevbev_ros.link.netns import LinkError, parse_link, preflight
+    from gevbev_ros.link.stack import LinkDemoConfig, print_link_table, run_link_demo
+
+    try:
+        spec = parse_link(args.link)
+    except ValueError as exc:
+        print(f"gevbev demo: {exc}", file=sys.stderr)
+        return 2
+    if args.kill_cav or args.rate is not None:
+        print("gevbev demo: --link replays lock-step; --kill-cav and --rate do not apply",
+              file=sys.stderr)  # fmt: skip
+        return 2
+    try:
+        preflight()
+    except LinkError as exc:
+        print(f"gevbev demo --link: {exc}", file=sys.stderr)
+        return 2
+    link = LinkDemoConfig(
+        spec,
+        packet_bytes=args.packet_bytes,
+        modes=tuple(args.modes),
+    )
+    print(
+        f"gevbev demo: replaying {config.bag}, every vehicle its own network namespace on a "
+        f"{spec.rate_mbit:g} Mbit/s link with {100 * spec.loss:g} % loss ..."
+    )
+    try:
+        result = run_link_demo(config, link)
+    except (DemoError, LinkError) as exc:
+        print(f"gevbev demo --link: {exc}", file=sys.stderr)
+        return 1
+    print_link_table(result)
+    return 0
+
+
 def _add_demo(sub: argparse._SubParsersAction) -> None:
-    from gevbev_ros.demo import SAMPLE_BAG
+    from gevbev_ros.demo import MODES, SAMPLE_BAG
 
     p = sub.add_parser(
         "demo",
@@ -203,6 +244,25 @@ def _add_demo(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--kill-cav", default=None, help="fault injection: SIGKILL this cav_node")
     p.add_argument("--kill-after", type=float, default=3.0, help="... this many s into the bag")
     p.add_argument("--verbose", action="store_true", help="echo the processes' output")
+    p.add_argument(
+        "--link",
+        default=None,
+        metavar="RATE[,loss=P]",
+        help="every vehicle its own network namespace on a radio link shaped to RATE (e.g. "
+        "27mbit, 6mbit) dropping the fraction P of UDP packets per receiver; needs root; one "
+        "pass over the bag per mode",
+    )
+    p.add_argument(
+        "--modes", nargs="+", default=list(MODES), choices=MODES, help="with --link: the passes"
+    )
+    p.add_argument(
+        "--packet-bytes",
+        type=int,
+        default=1400,
+        help="with --link: the largest DDS datagram (Fast DDS maxMessageSize); default 1,400 "
+        "(a V2X radio's payload: a lost packet costs a packet); 65500: the DDS default, whose "
+        "64 KB datagrams IP cuts into ~44 packets, any one lost losing the datagram",
+    )
     p.set_defaults(handler=_cmd_demo)
 
 

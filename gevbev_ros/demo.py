@@ -14,9 +14,10 @@ import json
 import re
 import tempfile
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, TypedDict
 
 import numpy as np
 
@@ -34,6 +35,13 @@ from gevbev_ros.topics import (
 SAMPLE_BAG = REPO_ROOT / "bags" / "sample"
 LAYERS = ("road", "object")
 MODES = ("share_all", "cpm_all", "cpm_road")
+
+
+class Where(TypedDict, total=False):
+    """Where a child runs: ProcessGroup.start's prefix (e.g. `ip netns exec NS`) and env."""
+
+    prefix: list[str]
+    env: dict[str, str]
 
 
 class DemoError(RuntimeError):
@@ -72,23 +80,8 @@ def bag_frames(bag: Path, topic: str) -> int:
 
 def run_demo(config: DemoConfig) -> dict[str, Any]:
     """Run the processes; return the results (raises DemoError on any failure)."""
-    from gevbev_ros.weights import DEFAULT_WEIGHTS
-
-    if not (config.bag / "metadata.yaml").is_file():
-        raise DemoError(f"{config.bag}: no rosbag2 directory; regenerate: bags/make_sample.sh")
-    ckpt = config.checkpoint or DEFAULT_WEIGHTS
-    if not ckpt.is_file():
-        raise DemoError(f"{ckpt}: no model checkpoint (train one: gevbev train, or --checkpoint)")
-    topics = bag_topics(config.bag)
-    bag_cavs = sorted(
-        m.group(1) for t in topics if (m := re.fullmatch(r"/cav_(.+)/lidar/points", t))
-    )
-    cavs = list(config.cavs) if config.cavs else bag_cavs
-    missing = [c for c in cavs if c not in bag_cavs]
-    if missing or len(cavs) < 2:
-        raise DemoError(f"CAVs {cavs}: need >= 2 of the bag's CAVs {bag_cavs}")
+    ckpt, cavs, frames = demo_inputs(config)
     ego = cavs[0]
-    frames = bag_frames(config.bag, f"/cav_{ego}/lidar/points")
     domain = config.domain_id if config.domain_id is not None else random_domain_id()
     env = ros_environment(domain_id=domain)
     env["PYTHONUNBUFFERED"] = "1"
@@ -194,6 +187,27 @@ def run_demo(config: DemoConfig) -> dict[str, Any]:
     return result
 
 
+def demo_inputs(config: DemoConfig) -> tuple[Path, list[str], int]:
+    """(checkpoint, CAVs with the ego first, frames) of a demo; DemoError when the bag, the
+    checkpoint or the CAVs are not there."""
+    from gevbev_ros.weights import DEFAULT_WEIGHTS
+
+    if not (config.bag / "metadata.yaml").is_file():
+        raise DemoError(f"{config.bag}: no rosbag2 directory; regenerate: bags/make_sample.sh")
+    ckpt = config.checkpoint or DEFAULT_WEIGHTS
+    if not ckpt.is_file():
+        raise DemoError(f"{ckpt}: no model checkpoint (train one: gevbev train, or --checkpoint)")
+    topics = bag_topics(config.bag)
+    bag_cavs = sorted(
+        m.group(1) for t in topics if (m := re.fullmatch(r"/cav_(.+)/lidar/points", t))
+    )
+    cavs = list(config.cavs) if config.cavs else bag_cavs
+    missing = [c for c in cavs if c not in bag_cavs]
+    if missing or len(cavs) < 2:
+        raise DemoError(f"CAVs {cavs}: need >= 2 of the bag's CAVs {bag_cavs}")
+    return ckpt, cavs, bag_frames(config.bag, f"/cav_{cavs[0]}/lidar/points")
+
+
 def pacing(config: DemoConfig, cavs: list[str]) -> list[str]:
     """bag_play's pacing arguments: lock-step on every live CAV's map and the ego's stats of
     every mode, or the recorded timing scaled by config.rate."""
@@ -212,18 +226,23 @@ def _stalls(lines: Any) -> int:
     return 0
 
 
-def start_cav_node(group: ProcessGroup, cav: str, checkpoint: Path) -> Child:
+def start_cav_node(
+    group: ProcessGroup, cav: str, checkpoint: Path, where: Where | None = None, **params: object
+) -> Child:
     """A cav_node process (/cav_<id>/cav_node) with one torch thread (the vehicles share this
-    machine's cores)."""
+    machine's cores); params are further ROS parameters; where: its namespace and
+    environment (the radio link)."""
     args = node_arguments(
         namespace=vehicle_namespace(cav),
         remaps=cav_remaps(cav),
-        params={"cav_id": cav, "checkpoint": checkpoint, "threads": 1},
+        params={"cav_id": cav, "checkpoint": checkpoint, "threads": 1, **params},
     )
-    return group.start(f"cav_{cav}", ["-m", "gevbev_ros.nodes.cav_node", *args])
+    return group.start(f"cav_{cav}", ["-m", "gevbev_ros.nodes.cav_node", *args], **(where or {}))
 
 
-def start_ego_node(group: ProcessGroup, ego: str, coops: list[str], **params: object) -> Child:
+def start_ego_node(
+    group: ProcessGroup, ego: str, coops: list[str], where: Where | None = None, **params: object
+) -> Child:
     """The ego_node process (/cav_<ego>/ego_node); params are further ROS parameters
     (deadline_ms, u_ego, modes)."""
     modes = params.get("modes", list(MODES))
@@ -232,13 +251,17 @@ def start_ego_node(group: ProcessGroup, ego: str, coops: list[str], **params: ob
         remaps=ego_remaps(ego, coops, modes),  # type: ignore[arg-type]
         params={"ego_id": ego, "cavs": coops, **params},
     )
-    return group.start("ego_node", ["-m", "gevbev_ros.nodes.ego_node", *args])
+    return group.start("ego_node", ["-m", "gevbev_ros.nodes.ego_node", *args], **(where or {}))
 
 
-def start_gt_monitor(group: ProcessGroup, ego: str) -> Child:
-    """The gt_monitor process scoring the ego's fused maps of every mode."""
-    args = node_arguments(remaps=monitor_remaps(ego, MODES), params={"ego_id": ego})
-    return group.start("gt_monitor", ["-m", "gevbev_ros.nodes.gt_monitor", *args])
+def start_gt_monitor(
+    group: ProcessGroup, ego: str, modes: Sequence[str] = MODES, where: Where | None = None
+) -> Child:
+    """The gt_monitor process scoring the ego's fused maps of `modes`."""
+    args = node_arguments(
+        remaps=monitor_remaps(ego, modes), params={"ego_id": ego, "modes": list(modes)}
+    )
+    return group.start("gt_monitor", ["-m", "gevbev_ros.nodes.gt_monitor", *args], **(where or {}))
 
 
 def wait_ready(children: list[Child], timeout_s: float = 120.0) -> None:

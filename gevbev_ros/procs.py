@@ -9,6 +9,7 @@ import sys
 import threading
 import time
 from collections import deque
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -47,6 +48,12 @@ class Child:
             time.sleep(0.05)
         return False
 
+    def send(self, line: str) -> None:
+        """Write one line to the child's stdin (started with stdin=True)."""
+        assert self.proc.stdin is not None
+        self.proc.stdin.write(line + "\n")
+        self.proc.stdin.flush()
+
     def stop(self, timeout: float = 10.0) -> int:
         """SIGINT, then SIGTERM, then SIGKILL; the exit code (negative: killed by a signal)."""
         for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGKILL):
@@ -73,13 +80,23 @@ class ProcessGroup:
         self.shm_before = shm_files()
         self.shm_used: set[str] = set()
 
-    def start(self, name: str, args: list[str]) -> Child:
+    def start(
+        self,
+        name: str,
+        args: list[str],
+        *,
+        prefix: Sequence[str] = (),
+        env: dict[str, str] | None = None,
+        stdin: bool = False,
+    ) -> Child:
+        """Start `python args...` (after `prefix`, e.g. `ip netns exec NS`) with the group's
+        environment or `env`; stdin: a pipe the caller writes to (else /dev/null)."""
         proc = subprocess.Popen(
-            [sys.executable, *args],
-            env=self.env,
+            [*prefix, sys.executable, *args],
+            env=self.env if env is None else env,
             stdout=subprocess.PIPE,
             stderr=subprocess.STDOUT,
-            stdin=subprocess.DEVNULL,
+            stdin=subprocess.PIPE if stdin else subprocess.DEVNULL,
             text=True,
             start_new_session=True,  # our Ctrl-C goes to us; we stop the children ourselves
         )

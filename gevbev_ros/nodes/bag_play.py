@@ -65,13 +65,40 @@ def parse_args(argv: Sequence[str]) -> argparse.Namespace:
         metavar="S",
         help="go on after S seconds without a frame's outputs (logged and counted)",
     )
+    p.add_argument(
+        "--step-stdin",
+        action="store_true",
+        help="with --lockstep: publish each frame when a line arrives on stdin and print "
+        "'bag_play: frame done STAMP' once its outputs are there (an orchestrator paces "
+        "players in several network namespaces)",
+    )
+    p.add_argument(
+        "--wait-graph",
+        nargs="+",
+        default=[],
+        metavar="TOPIC=P:S",
+        help="before playing, wait (up to --wait-subscribers S) until each TOPIC has >= P "
+        "publishers and >= S subscribers in the graph (nodes in other hosts discovered)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     args = p.parse_args(argv)
+    try:
+        args.wait_graph = [_graph_spec(item) for item in args.wait_graph]
+    except ValueError:
+        p.error(f"--wait-graph {args.wait_graph}: expected TOPIC=P:S, e.g. /cpm/request=1:3")
+    if args.step_stdin and not args.lockstep:
+        p.error("--step-stdin needs --lockstep TOPIC ...")
     if args.rate <= 0:
         p.error("--rate must be > 0")
     if not (args.bag / "metadata.yaml").is_file():
         p.error(f"{args.bag}: not a rosbag2 directory (no metadata.yaml)")
     return args
+
+
+def _graph_spec(text: str) -> tuple[str, int, int]:
+    topic, _, counts = text.partition("=")
+    pubs, _, subs = counts.partition(":")
+    return topic, int(pubs), int(subs)
 
 
 class BagPlayer:
@@ -134,6 +161,26 @@ class BagPlayer:
         self.node.get_logger().warning(f"no subscriber after wait on: {', '.join(missing)}")
         return False
 
+    def wait_for_graph(self) -> bool:
+        """Wait until every --wait-graph topic has its publishers and subscribers."""
+        import rclpy
+
+        def lacking() -> list[str]:
+            return [
+                f"{t} ({self.node.count_publishers(t)}/{p} pub, "
+                f"{self.node.count_subscribers(t)}/{s} sub)"
+                for t, p, s in self.args.wait_graph
+                if self.node.count_publishers(t) < p or self.node.count_subscribers(t) < s
+            ]
+
+        deadline = time.monotonic() + max(self.args.wait_subscribers, 10.0)
+        while time.monotonic() < deadline:
+            if not lacking():
+                return True
+            rclpy.spin_once(self.node, timeout_sec=0.05)
+        self.node.get_logger().warning(f"graph incomplete after wait: {', '.join(lacking())}")
+        return False
+
     def _publish_clock(self, stamp_ns: int) -> None:
         if self.clock_pub is None:
             return
@@ -166,7 +213,10 @@ class BagPlayer:
             if self.pace is not None:  # a frame: the messages stamped alike (header stamps)
                 frame_of = header_stamp_ns(raw) if conn.topic in self.stamped else -1
                 if frame is not None and frame_of >= 0 and frame_of != frame:
-                    self.pace.wait(frame)
+                    self.frame_done(frame)
+                new_frame = frame_of >= 0 and frame_of != frame
+                if self.args.step_stdin and new_frame and not self.next_step():
+                    return published
                 frame = frame_of if frame_of >= 0 else frame
             else:
                 self._sleep_until(
@@ -187,8 +237,19 @@ class BagPlayer:
                     flush=True,
                 )
         if self.pace is not None and frame is not None:
-            self.pace.wait(frame)
+            self.frame_done(frame)
         return published
+
+    def frame_done(self, frame: int) -> None:
+        assert self.pace is not None
+        self.pace.wait(frame)
+        if self.args.step_stdin:
+            print(f"bag_play: frame done {frame}", flush=True)
+
+    def next_step(self) -> bool:
+        """Wait for the orchestrator's line: True to publish the next frame, False (end of
+        input) to stop."""
+        return sys.stdin.readline() != ""
 
     def drain(self, timeout_s: float = 5.0) -> None:
         """Wait until reliable subscribers acknowledged everything (before the process exits)."""
@@ -291,6 +352,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                 player.wait_for_subscribers()
             if player.pace is not None:
                 player.pace.connect(max(args.wait_subscribers, 10.0))
+            if args.wait_graph:
+                player.wait_for_graph()
+            if args.step_stdin:
+                print("bag_play: stepping (one frame per stdin line)", flush=True)
             while True:
                 player.play_once()
                 if not args.loop:

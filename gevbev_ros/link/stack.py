@@ -1,0 +1,317 @@
+"""`gevbev demo --link`: the demo with every vehicle its own network host on a radio link.
+
+Per vehicle, inside its namespace (gevbev_ros.link.netns): its cav_node, its own sensor
+replay (bag_play of its topics only, over its loopback) and a cpm_meter of the CPMs it
+publishes; the ego vehicle also runs the ego_node and the gt_monitor (ground truth is the
+ego's, replayed by its player). Only CPM requests and responses and DDS discovery cross the
+link. Each request mode runs as its own pass over the bag (a fresh stack on the same link),
+so a mode's latency, deadline and bytes on the link are its own.
+
+Pacing: the players replay lock-step, stepped by this orchestrator over their stdin: frame k
+goes first to every cooperative CAV, then, once their maps of frame k are out, to the ego;
+so a request never waits for a CAV's inference (the latency is link + answer + fusion).
+"""
+
+from __future__ import annotations
+
+import json
+import tempfile
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from gevbev_ros.demo import (
+    LAYERS,
+    MODES,
+    DemoConfig,
+    DemoError,
+    Where,
+    demo_inputs,
+    start_cav_node,
+    start_ego_node,
+    start_gt_monitor,
+    wait_ready,
+)
+from gevbev_ros.link.netns import Link, LinkSpec
+from gevbev_ros.link.profile import PACKET_RADIO, VehicleProfile
+from gevbev_ros.procs import Child, ProcessGroup
+from gevbev_ros.rosenv import random_domain_id, ros_environment
+from gevbev_ros.topics import CPM_REQUEST, vehicle_namespace
+
+__all__ = ["LinkDemoConfig", "pass_summary", "run_link_demo"]
+
+
+@dataclass(frozen=True)
+class LinkDemoConfig:
+    """The radio link of a demo: its spec, the DDS datagram size and the request modes run
+    (one pass each)."""
+
+    spec: LinkSpec
+    packet_bytes: int = PACKET_RADIO
+    modes: tuple[str, ...] = MODES
+    frame_timeout_s: float = 60.0
+
+
+def run_link_demo(config: DemoConfig, link: LinkDemoConfig) -> dict[str, Any]:
+    """Make the link, run one pass per mode on it, tear it down; the results."""
+    ckpt, cavs, frames = demo_inputs(config)
+    started = time.monotonic()
+    by_mode: dict[str, Any] = {}
+    with Link(link.spec, cavs) as net:
+        for mode in link.modes:
+            print(f"gevbev demo --link: pass {mode} ...", flush=True)
+            by_mode[mode] = run_pass(
+                config, link=link, net=net, mode=mode, ckpt=ckpt, cavs=cavs, frames=frames
+            )
+            print(f"gevbev demo --link: {mode}: {_one_line(by_mode[mode])}", flush=True)
+    result = {
+        "bag": str(config.bag),
+        "checkpoint": str(ckpt),
+        "frames": frames,
+        "cavs": cavs,
+        "ego": cavs[0],
+        "deadline_ms": config.deadline_ms,
+        "link": {
+            "rate_mbit": link.spec.rate_mbit,
+            "loss": link.spec.loss,
+            "queue_ms": link.spec.queue_ms,
+            "packet_bytes": link.packet_bytes,
+        },
+        "by_mode": by_mode,
+        "seconds": round(time.monotonic() - started, 1),
+    }
+    if config.json_out is not None:
+        config.json_out.write_text(json.dumps(result, indent=1))
+    return result
+
+
+def run_pass(
+    config: DemoConfig,
+    *,
+    link: LinkDemoConfig,
+    net: Link,
+    mode: str,
+    ckpt: Path,
+    cavs: list[str],
+    frames: int,
+) -> dict[str, Any]:
+    """One mode over the bag on the link: start every vehicle's stack, step the frames, stop;
+    the pass's figures (pass_summary)."""
+    ego, coops = cavs[0], cavs[1:]
+    domain = config.domain_id if config.domain_id is not None else random_domain_id()
+    base = ros_environment(domain_id=domain)
+    group = ProcessGroup(base, echo=config.echo)
+    with tempfile.TemporaryDirectory(prefix="gevbev-link-") as tmp:
+        where: dict[str, Where] = {}
+        for cav in cavs:
+            radio = net.radios[cav]
+            profile = VehicleProfile(radio.address, link.packet_bytes)
+            env = dict(base)
+            env["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(profile.write(Path(tmp) / f"{cav}.xml"))
+            env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "SUBNET"
+            env["PYTHONUNBUFFERED"] = "1"
+            where[cav] = {"prefix": net.exec_prefix(cav), "env": env}
+        meters = {
+            cav: _start_meter(group, cav, Path(tmp) / f"meter_{cav}.json", where[cav], cav == ego)
+            for cav in cavs
+        }
+        try:
+            nodes = [start_cav_node(group, c, ckpt, where[c]) for c in cavs]
+            ego_node = start_ego_node(
+                group, ego, coops, where[ego], deadline_ms=config.deadline_ms,
+                u_ego=config.u_ego, checkpoint=ckpt, modes=[mode],
+            )  # fmt: skip
+            monitor = start_gt_monitor(group, ego, [mode], where[ego])
+            wait_ready([*meters.values(), *nodes, ego_node, monitor])
+            players = {
+                c: _start_player(group, config.bag, c, coops=coops if c == ego else None,
+                                 where=where[c])
+                for c in cavs
+            }  # fmt: skip
+            for player in players.values():
+                if not player.wait_for_line("bag_play: stepping", 120.0):
+                    raise DemoError(f"{player.name} did not start:\n" + "\n".join(player.lines))
+            before = net.tx_bytes()
+            t0 = time.monotonic()
+            for k in range(1, frames + 1):
+                for c in coops:
+                    players[c].send("next")
+                for c in coops:
+                    _wait_frame(players[c], k, link.frame_timeout_s)
+                players[ego].send("next")
+                _wait_frame(players[ego], k, link.frame_timeout_s + config.deadline_ms / 1000)
+            replay_s = time.monotonic() - t0
+            after = net.tx_bytes()
+            for player in players.values():
+                assert player.proc.stdin is not None
+                player.proc.stdin.close()
+            for player in players.values():
+                player.proc.wait(30)
+            time.sleep(0.5)  # the meters' last records
+        finally:
+            codes = group.stop_all()
+        bad = {n: c for n, c in codes.items() if c != 0}
+        if bad:
+            by_name = {c.name: c for c in group.children}
+            tails = "\n".join(
+                f"--- {n} (exit {c}):\n" + "\n".join(list(by_name[n].lines)[-20:])
+                for n, c in bad.items()
+            )
+            raise DemoError(f"processes exited with errors: {bad}\n{tails}")
+        records = []
+        for cav in cavs:
+            records += json.loads((Path(tmp) / f"meter_{cav}.json").read_text())["messages"]
+    tx = {v: after[v] - before[v] for v in cavs}
+    out = pass_summary(records, mode, frames=frames, expected=len(coops), tx_bytes=tx)
+    out["replay_s"] = round(replay_s, 2)
+    out["domain_id"] = domain
+    out["dropped_packets"] = net.dropped()
+    return out
+
+
+def pass_summary(
+    records: Sequence[dict[str, Any]],
+    mode: str,
+    *,
+    frames: int,
+    expected: int,
+    tx_bytes: dict[str, int],
+) -> dict[str, Any]:
+    """A pass's figures from its meters' records and the radios' byte counters.
+
+    latency_ms: request published -> fused map published (FusionStats), p50/p90 over the
+    frames fused; deadline_met: the fraction of the pass's requests fused complete (every
+    expected CAV's answer fused: none missing, late or invalid) before the deadline (a request
+    without stats counts as not met); bytes_on_link: what every radio sent during the replay;
+    cpm_bytes: the meters' CPM bytes (requests as sent once, responses as published)."""
+    import numpy as np
+
+    stats = [r for r in records if r["msgtype"].endswith("/FusionStats")]
+    evaluations = [r for r in records if r["msgtype"].endswith("/MapEvaluation")]
+    requests = [r for r in records if r["msgtype"].endswith("/CpmRequest")]
+    responses = [r for r in records if r["msgtype"].endswith("/CpmResponse")]
+    latency = np.asarray([s["extra"]["latency_ms"] for s in stats], np.float64)
+    complete = [
+        len(s["extra"]["senders"]) == expected
+        and not s["extra"]["missing"]
+        and s["extra"]["invalid"] == 0
+        for s in stats
+    ]
+    n_requests = max(len(requests), len(stats), 1)
+
+    def mean(key: str) -> float | None:
+        vals = [e["extra"][key] for e in evaluations if np.isfinite(e["extra"][key])]
+        return float(np.mean(vals)) if vals else None
+
+    return {
+        "requests": len(requests),
+        "fused": len(stats),
+        "complete": int(sum(complete)),
+        "deadline_met": sum(complete) / n_requests,
+        "late": int(sum(s["extra"]["late"] for s in stats)),
+        "latency_ms": {
+            "p50": float(np.percentile(latency, 50)) if latency.size else None,
+            "p90": float(np.percentile(latency, 90)) if latency.size else None,
+            "max": float(latency.max()) if latency.size else None,
+        },
+        "bytes_on_link": int(sum(tx_bytes.values())),
+        "bytes_on_link_by_vehicle": tx_bytes,
+        "cpm_bytes": int(sum(r["bytes"] for r in requests + responses)),
+        "request_bytes": int(sum(r["bytes"] for r in requests)),
+        "response_bytes": int(sum(r["bytes"] for r in responses)),
+        "responses": len(responses),
+        "response_bytes_per_frame": {
+            layer: sum(r["layer_bytes"].get(layer, 0) for r in responses) / max(frames, 1)
+            for layer in LAYERS
+        },
+        "iou_all": {layer: mean(f"iou_{layer}") for layer in LAYERS},
+        "iou_ego_only": {layer: mean(f"iou_{layer}_ego_only") for layer in LAYERS},
+        "evaluated": len(evaluations),
+    }
+
+
+def _start_meter(group: ProcessGroup, cav: str, out: Path, where: Where, is_ego: bool) -> Child:
+    """The cpm_meter of one vehicle: the CPMs it publishes (the ego: its requests, stats and
+    evaluations; a CAV: its responses), all on its own loopback, none across the link."""
+    ns = vehicle_namespace(cav)
+    topics = [CPM_REQUEST, "/ego/stats", "/ego/evaluation"] if is_ego else [f"{ns}/cpm/response"]
+    args = ["-m", "gevbev_ros.nodes.cpm_meter", "--json", str(out), "--topics", *topics]
+    return group.start(f"cpm_meter_{cav}", args, **where)
+
+
+def _start_player(
+    group: ProcessGroup, bag: Path, cav: str, *, coops: list[str] | None, where: Where
+) -> Child:
+    """bag_play of one vehicle's own topics (the ego's, coops given: also the ground truth),
+    stepped by stdin; lock-step on the vehicle's own map (the ego's also on its stats)."""
+    is_ego = coops is not None
+    ns = vehicle_namespace(cav)
+    topics = [f"{ns}/lidar/points", f"{ns}/pose"]
+    lockstep = [f"{ns}/evidential_map"]
+    if is_ego:
+        topics += ["/gt/road", "/gt/objects"]
+        lockstep.append("/ego/stats")
+    args = [
+        "-m", "gevbev_ros.nodes.bag_play", str(bag), "--topics", *topics,
+        "--wait-subscribers", "30", "--wait-topics", f"{ns}/lidar/points",
+        "--lockstep", *lockstep, "--lockstep-timeout", "120", "--step-stdin", "--quiet",
+    ]  # fmt: skip
+    if coops is not None:  # the CAVs' answers can reach the ego before the first request goes out
+        args += ["--wait-graph", f"{CPM_REQUEST}=1:{len(coops) + 2}"]
+        args += [f"{vehicle_namespace(c)}/cpm/response=1:2" for c in coops]
+    return group.start(f"bag_play_{cav}", args, stdin=True, **where)
+
+
+def _wait_frame(player: Child, k: int, timeout_s: float) -> None:
+    """Wait until `player` printed its k-th 'frame done' line."""
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        if sum("bag_play: frame done" in line for line in list(player.lines)) >= k:
+            return
+        if player.proc.poll() is not None:
+            break
+        time.sleep(0.01)
+    raise DemoError(
+        f"{player.name}: frame {k} not done within {timeout_s:.0f} s:\n"
+        + "\n".join(list(player.lines)[-20:])
+    )
+
+
+def _one_line(p: dict[str, Any]) -> str:
+    lat = p["latency_ms"]
+    p50 = "n/a" if lat["p50"] is None else f"{lat['p50']:.1f}"
+    p90 = "n/a" if lat["p90"] is None else f"{lat['p90']:.1f}"
+    return (
+        f"fused {p['fused']}/{p['requests']} ({p['complete']} complete), deadline met "
+        f"{100 * p['deadline_met']:.0f} %, latency p50 {p50} / p90 {p90} ms, "
+        f"{p['bytes_on_link']:,} B on the link for {p['cpm_bytes']:,} B of CPMs"
+    )
+
+
+def print_link_table(r: dict[str, Any]) -> None:
+    """The link demo's table: per mode latency, deadline met, bytes on the link, IoU."""
+    link = r["link"]
+    print(
+        f"\nradio link {link['rate_mbit']:g} Mbit/s, loss {100 * link['loss']:g} %, DDS "
+        f"datagrams <= {link['packet_bytes']:,} B, deadline {r['deadline_ms']:g} ms, "
+        f"{r['frames']} frames, ego {r['ego']}, CAVs {', '.join(r['cavs'][1:])}:"
+    )
+    print(
+        f"{'mode':<10}{'fused':>7}{'met %':>7}{'p50 ms':>8}{'p90 ms':>8}{'link kB':>10}"
+        f"{'CPM kB':>9}{'IoU road':>10}{'IoU obj':>9}"
+    )
+
+    def num(v: float | None, f: str) -> str:
+        return "n/a" if v is None else format(v, f)
+
+    for mode, p in r["by_mode"].items():
+        lat, iou = p["latency_ms"], p["iou_all"]
+        print(
+            f"{mode:<10}{p['fused']:>4}/{p['requests']:<2}{100 * p['deadline_met']:>7.0f}"
+            f"{num(lat['p50'], '.1f'):>8}{num(lat['p90'], '.1f'):>8}"
+            f"{p['bytes_on_link'] / 1e3:>10,.1f}{p['cpm_bytes'] / 1e3:>9,.1f}"
+            f"{num(iou['road'], '.1f'):>10}{num(iou['object'], '.1f'):>9}"
+        )
+    print(f"{r['seconds']} s")
