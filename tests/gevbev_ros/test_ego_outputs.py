@@ -1,0 +1,145 @@
+"""The ego's user-facing outputs over real DDS: /ego/fused_map and /ego/fused_boxes equal the
+core fusion (cpm.fusion.fuse) and late box fusion (cooperative.fuse_boxes) of what was sent,
+with every vehicle at a pose that is not the identity; at the default 50 ms deadline a CAV
+that answers late is counted and the map goes out near the deadline without it."""
+
+from __future__ import annotations
+
+import ast
+import json
+import re
+import signal
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from gevbev_msgs.msg import BoxArray, CpmRequest, CpmResponse, EvidentialMap, FusionStats
+from rclpy.serialization import deserialize_message
+
+from gevbev_core.cooperative import fuse_boxes
+from gevbev_core.cpm.fusion import FusionResult, GridEvidence, fuse
+from gevbev_core.cpm.select import StageTwoShare
+from gevbev_ros.bridge.boxes import from_box_array
+from gevbev_ros.bridge.cpm import request_from_msg, response_from_msg
+from gevbev_ros.bridge.evidential import map_from_msg
+from gevbev_ros.node_params import EgoNodeParams
+from gevbev_ros.topics import ego_remaps, node_arguments, vehicle_namespace
+
+from .ego_output_driver import CARS_IN_EGO, GRID, T_MAP_FROM_EGO
+
+DRIVER = str(Path(__file__).with_name("ego_output_driver.py"))
+EGO, A, B = "77", "88", "99"
+
+
+def _run(spawn: Any, tmp_path: Path, scenario: str, frames: int, **params: object) -> tuple:
+    """(the driver's report, decoded; the ego_node's counters at exit, its output)."""
+    args = node_arguments(
+        namespace=vehicle_namespace(EGO),
+        remaps=ego_remaps(EGO, [A, B], ["cpm_all"]),
+        params={
+            "ego_id": EGO, "cavs": [A, B], "modes": ["cpm_all"], "stage_two": False,
+            "grid_extent": 20.0, **params,
+        },
+    )  # fmt: skip
+    ego = spawn("-m", "gevbev_ros.nodes.ego_node", *args)
+    report = tmp_path / f"{scenario}.json"
+    driver = spawn(DRIVER, str(report), scenario, EGO, A, B, str(frames), "150")
+    drv_out, _ = driver.communicate(timeout=240)
+    assert driver.returncode == 0, drv_out
+    ego.send_signal(signal.SIGINT)
+    out, _ = ego.communicate(timeout=60)
+    assert ego.returncode == 0, out
+    raw = json.loads(report.read_text())
+    types = {
+        "sent_ego_map": EvidentialMap, "sent_ego_proposals": BoxArray, "sent_A": CpmResponse,
+        "sent_B": CpmResponse, "got_request": CpmRequest, "got_fused_map": EvidentialMap,
+        "got_fused_boxes": BoxArray, "got_stats": FusionStats,
+    }  # fmt: skip
+    got = {
+        k: [deserialize_message(bytes.fromhex(h), cls) for h in raw[k]] for k, cls in types.items()
+    }
+    got["waited_ms"] = raw["waited_ms"]
+    counters = ast.literal_eval(re.findall(r"counters (\{.*\})", out)[-1])
+    assert len(got["got_fused_map"]) == frames and len(got["got_stats"]) == frames
+    return got, counters, out
+
+
+def _reference(got: dict, k: int, senders: list[str]) -> tuple[FusionResult, Any, list]:
+    """The core's fused layers and late-fused boxes of frame k from what was sent, fusing the
+    answers of `senders`; and those decoded responses."""
+    request = request_from_msg(got["got_request"][k])
+    own_map = map_from_msg(got["sent_ego_map"][k])
+    road, obj = GridEvidence.from_sources([own_map.road, own_map.object], GRID)
+    responses = [
+        r
+        for r in (response_from_msg(got[f"sent_{n}"][k], request) for n in ("A", "B"))
+        if r.sender_id in senders
+    ]
+    fused = fuse(request, road, obj, responses)
+    assert fused.stats.used == len(senders)
+    props, scores = from_box_array(got["sent_ego_proposals"][k])
+    shares = [(StageTwoShare(props.data, scores.astype(np.float64)), np.eye(4))]
+    t_ego_from_map = np.linalg.inv(request.t_map_from_ego)
+    shares += [(r.share, t_ego_from_map @ r.t_map_from_sender) for r in responses]
+    boxes = fuse_boxes(shares, props.frame_id, None, ego=EgoNodeParams().ego_box())
+    return fused, boxes, responses
+
+
+def _assert_map_is(msg: Any, fused: FusionResult, stamp_ns: int) -> None:
+    out = map_from_msg(msg)
+    assert out.stamp_ns == stamp_ns and out.frame_id == f"cav_{EGO}/lidar"
+    np.testing.assert_allclose(out.t_map_from_sensor, T_MAP_FROM_EGO, atol=1e-9)
+    assert out.rasters is not None and out.grid == GRID
+    for got, want in zip(out.rasters, (fused.road, fused.object), strict=True):
+        np.testing.assert_array_equal(got.observed, want.observed)
+        # the ego's raster and from_sources: two float32 rasterizations of the same fields
+        np.testing.assert_allclose(got.evidence, want.evidence, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.ros
+def test_fused_map_and_boxes_equal_the_core_fusion(spawn, tmp_path) -> None:
+    got, counters, _ = _run(spawn, tmp_path, "fusion", 2, deadline_ms=5000.0)
+    for k in range(2):
+        stamp = 1_700_000_000_000_000_000 + k * 100_000_000
+        fused, boxes, responses = _reference(got, k, [A, B])
+        # the answers carry evidence the ego lacked: the fused map is not the ego's own
+        assert all(len(r.road) > 0 and len(r.object) > 0 for r in responses)
+        own = map_from_msg(got["sent_ego_map"][k]).on_grid(GRID)
+        assert fused.road.observed.sum() > own[0].observed.sum()
+        _assert_map_is(got["got_fused_map"][k], fused, stamp)
+        out_boxes, out_scores = from_box_array(got["got_fused_boxes"][k])
+        assert out_boxes.frame_id == f"cav_{EGO}/lidar"
+        np.testing.assert_allclose(out_boxes.data, boxes.boxes, atol=1e-4)
+        np.testing.assert_allclose(out_scores, boxes.scores, atol=1e-6)
+        # independently of the core: the three cars, each seen by one to three vehicles in
+        # its own frame, come out once each where they lie in the ego frame
+        assert len(out_boxes) == 3
+        for x, y, yaw in CARS_IN_EGO:
+            d = np.hypot(out_boxes.data[:, 0] - x, out_boxes.data[:, 1] - y)
+            i = int(np.argmin(d))
+            assert d[i] < 1e-3 and abs(np.sin(out_boxes.data[i, 6] - yaw)) < 1e-3
+        stats = got["got_stats"][k]
+        assert sorted(stats.senders) == [A, B] and list(stats.missing) == []
+        assert stats.responses_late == 0 and stats.responses_invalid == 0
+    assert counters["responses_fused"] == 4 and counters.get("responses_late", 0) == 0
+
+
+@pytest.mark.ros
+def test_default_deadline_drops_a_late_cav_and_counts_it(spawn, tmp_path) -> None:
+    assert EgoNodeParams().deadline_ms == 50.0  # the default, not set below
+    frames = 3
+    got, counters, out = _run(spawn, tmp_path, "late", frames)
+    fused_a = 0
+    for k in range(frames):
+        stats = got["got_stats"][k]
+        assert B not in stats.senders and B in stats.missing  # B answered after the map
+        senders = list(stats.senders)  # A, unless the loaded machine made it late as well
+        fused_a += senders == [A]
+        fused, _, _ = _reference(got, k, senders)
+        _assert_map_is(got["got_fused_map"][k], fused, 1_700_000_000_000_000_000 + k * 10**8)
+        # out after the deadline (B never answered in time), and near it
+        assert 50.0 <= stats.latency_ms < 50.0 + 450.0, stats.latency_ms
+    assert fused_a >= 1, [s.latency_ms for s in got["got_stats"]]  # A made it in time once
+    assert counters["responses_late"] == frames  # B's answers, each after its request closed
+    assert "ms after its request" in out
