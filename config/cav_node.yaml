@@ -17,3 +17,4 @@
     publish_cells: true        # observed-cell raster in the EvidentialMap
     publish_viewer_layers: true
     summary_period: 5.0        # s
+    input_timeout: 10.0        # s: /diagnostics ERROR when no cloud came for this long

@@ -10,6 +10,7 @@
     grid_extent: 50.0
     grid_resolution: 0.4
     summary_period: 5.0
+    input_timeout: 10.0        # s: /diagnostics ERROR when no own map came for this long
     checkpoint: ""             # whose stage-two RoI head refines the fused boxes; "": shipped
     stage_two: true            # ask the primary mode for keypoints and refine the fused boxes
     ego_length: 4.41           # m, the ego's own car (dropped from the fused boxes)

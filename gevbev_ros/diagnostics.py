@@ -7,7 +7,7 @@ from collections.abc import Callable, Collection, Mapping
 from dataclasses import dataclass
 from typing import Any
 
-__all__ = ["Health", "HealthReport"]
+__all__ = ["ERROR", "OK", "WARN", "Health", "HealthReport", "health_to_msg"]
 
 OK, WARN, ERROR = 0, 1, 2  # diagnostic_msgs/DiagnosticStatus levels
 LEVEL_NAMES = {OK: "OK", WARN: "WARN", ERROR: "ERROR"}
@@ -27,7 +27,8 @@ class Health:
 
     ERROR: a watched input has not arrived for `stale_s` seconds (counted from the start when
     it never came); WARN: a counter in `warn_on` grew since the last report (drops, late or
-    missing responses, missing poses, bad messages); otherwise OK. The clock is monotonic s.
+    missing responses, missing poses, bad messages); otherwise OK with the headline. The
+    message names every stale input and every grown counter. The clock is monotonic s.
     """
 
     def __init__(
@@ -61,17 +62,13 @@ class Health:
             if counters.get(k, 0) > self._reported.get(k, 0)
         }
         self._reported = {k: counters.get(k, 0) for k in self.warn_on}
-        if stale:
-            level = ERROR
-            message = "; ".join(
-                f"no {n} for {age:.1f} s" + ("" if n in self._heard else " (never)")
-                for n, age in sorted(stale.items())
-            )
-        elif grown:
-            level = WARN
-            message = ", ".join(f"{k} +{v}" for k, v in sorted(grown.items()))
-        else:
-            level, message = OK, headline
+        parts = [
+            f"no {n} for {age:.1f} s" + ("" if n in self._heard else " (never)")
+            for n, age in sorted(stale.items())
+        ]
+        parts += [f"{k} +{v}" for k, v in sorted(grown.items())]
+        level = ERROR if stale else WARN if grown else OK
+        message = "; ".join(parts) if parts else headline
         rows = [(k, v) for k, v in values.items()]
         rows += [(k, str(v)) for k, v in sorted(counters.items())]
         return HealthReport(level, message, tuple(rows))

@@ -36,7 +36,12 @@ class CavNodeParams:
     )
     publish_cells: bool = param(True, "add the observed-cell raster to the map message")
     publish_viewer_layers: bool = param(True, "publish OccupancyGrid / MarkerArray layers")
-    summary_period: float = param(5.0, "seconds between summary log lines", lo=0.5, hi=3600.0)
+    summary_period: float = param(
+        5.0, "seconds between summary log lines and /diagnostics", lo=0.5, hi=3600.0
+    )
+    input_timeout: float = param(
+        10.0, "/diagnostics ERROR when no cloud arrived for this long (s)", lo=0.5, hi=3600.0
+    )
 
 
 @dataclass(frozen=True)
@@ -70,7 +75,12 @@ class EgoNodeParams(EgoCarParams):
     )
     grid_extent: float = param(50.0, "half size (m) of the request grid", lo=5.0, hi=200.0)
     grid_resolution: float = param(0.4, "cell size (m) of the request grid", lo=0.1, hi=2.0)
-    summary_period: float = param(5.0, "seconds between summary log lines", lo=0.5, hi=3600.0)
+    summary_period: float = param(
+        5.0, "seconds between summary log lines and /diagnostics", lo=0.5, hi=3600.0
+    )
+    input_timeout: float = param(
+        10.0, "/diagnostics ERROR when no own map arrived for this long (s)", lo=0.5, hi=3600.0
+    )
     checkpoint: str = param(
         "", "checkpoint whose stage-two RoI head refines the fused boxes; empty: shipped weights"
     )

@@ -62,7 +62,7 @@ def declare(node: Any, cls: type[T]) -> T:
 
 @dataclass(frozen=True)
 class Counters:
-    """Named event counters of a node (drops, bad messages, ...), published as diagnostics."""
+    """Named event counters of a node (drops, bad messages, ...), shown in its diagnostics."""
 
     values: dict[str, int] = dataclasses.field(default_factory=dict)
 
@@ -71,19 +71,3 @@ class Counters:
 
     def __getitem__(self, name: str) -> int:
         return self.values.get(name, 0)
-
-    def diagnostics(self, name: str, hardware_id: str, message: str, **headline: str) -> Any:
-        """A diagnostic_msgs/DiagnosticArray of one OK status: the headline values first,
-        then every counter (sorted)."""
-        from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-
-        values = [KeyValue(key=k, value=v) for k, v in headline.items()]
-        values += [KeyValue(key=k, value=str(v)) for k, v in sorted(self.values.items())]
-        status = DiagnosticStatus(
-            level=DiagnosticStatus.OK,
-            name=name,
-            message=message,
-            hardware_id=hardware_id,
-            values=values,
-        )
-        return DiagnosticArray(status=[status])

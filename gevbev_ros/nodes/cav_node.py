@@ -24,9 +24,16 @@ from typing import Any
 
 import numpy as np
 
+from gevbev_ros.diagnostics import LEVEL_NAMES, Health, health_to_msg
 from gevbev_ros.node_params import CavNodeParams
 from gevbev_ros.params import Counters
 from gevbev_ros.spin import run_node
+
+#: counters whose growth makes /diagnostics WARN
+WARN_ON = (
+    "dropped_stale", "pose_missing", "bad_cloud", "bad_pose", "bad_request", "empty_clouds",
+    "failed_frames", "failed_responses", "keypoints_not_encodable",
+)  # fmt: skip
 
 
 class CavNode:
@@ -65,6 +72,7 @@ class CavNode:
         )
         self.packer = KeypointPacker()
         self.counters = Counters()
+        self.health = Health(["points"], WARN_ON, stale_s=params.input_timeout)
         self.lock, self.wake, self.stopping = threading.Lock(), threading.Event(), False
         self.cloud: tuple[int, Any] | None = None  # the newest cloud waiting for the model
         self.poses = PoseBook(keep=4 * params.keep_frames)
@@ -96,6 +104,7 @@ class CavNode:
         from gevbev_ros.bridge.geometry import ns_from_time
 
         self.counters.add("clouds")
+        self.health.heard("points")
         with self.lock:
             if self.cloud is not None:
                 self.counters.add("dropped_stale")
@@ -285,20 +294,19 @@ class CavNode:
         times = self.processing_ms[-100:]
         median = float(np.median(times)) if times else float("nan")
         values = dict(self.counters.values)
+        report = self.health.report(
+            values, f"median {median:.0f} ms/frame", median_ms=f"{median:.1f}"
+        )
         self.log.info(
             f"cav {self.params.cav_id}: {values.get('clouds', 0)} clouds, "
             f"{values.get('dropped_stale', 0)} dropped, {values.get('responses', 0)} responses, "
-            f"median {median:.0f} ms/frame, counters {values}"
+            f"median {median:.0f} ms/frame; {LEVEL_NAMES[report.level]} {report.message}; "
+            f"counters {values}"
         )
         if publish:
-            self.pub_diag.publish(
-                self.counters.diagnostics(
-                    f"gevbev/cav_node/{self.params.cav_id}",
-                    self.params.cav_id,
-                    f"median {median:.0f} ms/frame",
-                    median_ms=f"{median:.1f}",
-                )
-            )
+            name, cav = f"gevbev/cav_node/{self.params.cav_id}", self.params.cav_id
+            now = int(self.node.get_clock().now().nanoseconds)
+            self.pub_diag.publish(health_to_msg(report, name, cav, now))
 
     def final(self) -> dict[str, Any]:
         return {

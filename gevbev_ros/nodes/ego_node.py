@@ -22,9 +22,17 @@ from typing import Any
 
 import numpy as np
 
+from gevbev_ros.diagnostics import LEVEL_NAMES, Health, health_to_msg
 from gevbev_ros.node_params import MODES, EgoNodeParams
 from gevbev_ros.params import Counters
 from gevbev_ros.spin import run_node
+
+#: counters whose growth makes /diagnostics WARN
+WARN_ON = (
+    "responses_late", "responses_missing", "responses_unmatched", "responses_invalid",
+    "undecodable_responses", "failed_maps", "failed_fusions", "failed_box_fusions",
+    "bad_hd_map", "bad_proposals", "bad_keypoints", "ego_keypoints_missing",
+)  # fmt: skip
 
 
 class EgoNode:
@@ -60,6 +68,7 @@ class EgoNode:
         )
         self.table = PendingTable(self.expected)
         self.counters = Counters()
+        self.health = Health(["evidential_map"], WARN_ON, stale_s=params.input_timeout)
         self.hd_map: Any = None
         self.own: OrderedDict[tuple[str, int], Any] = OrderedDict()  # (kind, stamp) -> value
         self.latencies: list[float] = []
@@ -125,6 +134,7 @@ class EgoNode:
 
     def on_map(self, msg: Any) -> None:
         """The ego's own map: one request per mode."""
+        self.health.heard("evidential_map")
         from gevbev_core.cooperative import EgoView, Pending
         from gevbev_core.cpm.select import road_cells_in_frame
         from gevbev_ros.bridge.cpm import request_to_msg
@@ -240,6 +250,7 @@ class EgoNode:
         self.counters.add("responses_late", stats.late)
         self.counters.add("responses_invalid", out.invalid)
         self.counters.add("responses_fused", stats.used)
+        self.counters.add("responses_missing", len(stats.missing))
         self.latencies.append(latency_ms)
         self.pub_stats.publish(
             wire_bytes(fusion_stats_to_msg(out, boxes, latency_ms, self.frame_id))
@@ -288,16 +299,16 @@ class EgoNode:
         lat = self.latencies[-200:]
         p50 = float(np.median(lat)) if lat else float("nan")
         values = dict(self.counters.values)
-        self.log.info(f"ego {self.params.ego_id}: median latency {p50:.1f} ms, counters {values}")
+        report = self.health.report(
+            values, f"median request -> fused latency {p50:.1f} ms", median_latency_ms=f"{p50:.1f}"
+        )
+        self.log.info(
+            f"ego {self.params.ego_id}: {LEVEL_NAMES[report.level]} {report.message}; "
+            f"counters {values}"
+        )
         if publish:
-            self.pub_diag.publish(
-                self.counters.diagnostics(
-                    f"gevbev/ego_node/{self.params.ego_id}",
-                    self.params.ego_id,
-                    f"median request -> fused latency {p50:.1f} ms",
-                    median_latency_ms=f"{p50:.1f}",
-                )
-            )
+            name = f"gevbev/ego_node/{self.params.ego_id}"
+            self.pub_diag.publish(health_to_msg(report, name, self.params.ego_id, self.now_ns()))
 
     def close(self) -> None:
         self.worker.shutdown(wait=True, cancel_futures=False)

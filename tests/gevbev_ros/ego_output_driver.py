@@ -8,7 +8,8 @@ them in its own frame: the ego car 0, A cars 0 and 1, B cars 0 and 2.
 
 Scenario "fusion": A and B answer at once (A in COMPACT, B in float32 cell evidence).
 Scenario "late": A answers at once; B answers only after the fused map of that request has
-come out (so after the deadline, whatever it is).
+come out (so after the deadline, whatever it is); then no more maps come, and the driver waits
+for the ego's /diagnostics to say ERROR. The ego's diagnostics are recorded in both.
 
 Usage: ego_output_driver.py REPORT_JSON SCENARIO EGO_ID A_ID B_ID FRAMES TIMEOUT_S
 """
@@ -24,6 +25,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 import numpy as np
 import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
 from gevbev_msgs.msg import BoxArray, CpmRequest, CpmResponse, EvidentialMap, FusionStats
 from rclpy.serialization import deserialize_message, serialize_message
 
@@ -126,6 +128,15 @@ def main() -> None:
         ("stats", FusionStats, "/ego/stats"),
     ):
         node.create_subscription(cls, topic, record(kind), rel)
+    diagnostics: list[tuple[int, str, int, int]] = []  # level, message, stamp, received (ns)
+
+    def on_diagnostics(msg: DiagnosticArray) -> None:
+        for s in msg.status:
+            if s.name == f"gevbev/ego_node/{ego}":
+                stamp = ns_from_time(msg.header.stamp)
+                diagnostics.append((s.level[0], s.message, stamp, time.time_ns()))
+
+    node.create_subscription(DiagnosticArray, "/diagnostics", on_diagnostics, 50)
 
     def frame(name: str) -> str:
         return f"cav_{ids[name]}/lidar"
@@ -209,10 +220,13 @@ def main() -> None:
             f"the stats and boxes of frame {k}",
         )
     rclpy.spin_once(node, timeout_sec=0.5)  # B's last late answer reaches the ego
+    if scenario == "late":
+        spin_until(lambda: any(d[0] == 2 for d in diagnostics), "an ERROR on /diagnostics")
     report: dict[str, object] = {f"sent_{k}": [b.hex() for b in v] for k, v in sent.items()}
     for kind, msgs in got.items():
         report[f"got_{kind}"] = [serialize_message(m).hex() for m in msgs]
     report["waited_ms"] = waited_ms
+    report["diagnostics"] = diagnostics
     out_path.write_text(json.dumps(report))
     node.destroy_node()
     rclpy.try_shutdown()

@@ -1,7 +1,8 @@
 """The ego's user-facing outputs over real DDS: /ego/fused_map and /ego/fused_boxes equal the
 core fusion (cpm.fusion.fuse) and late box fusion (cooperative.fuse_boxes) of what was sent,
 with every vehicle at a pose that is not the identity; at the default 50 ms deadline a CAV
-that answers late is counted and the map goes out near the deadline without it."""
+that answers late is counted and the map goes out near the deadline without it, and
+/diagnostics says WARN, then ERROR when the ego's own map stops."""
 
 from __future__ import annotations
 
@@ -59,7 +60,7 @@ def _run(spawn: Any, tmp_path: Path, scenario: str, frames: int, **params: objec
     got = {
         k: [deserialize_message(bytes.fromhex(h), cls) for h in raw[k]] for k, cls in types.items()
     }
-    got["waited_ms"] = raw["waited_ms"]
+    got["waited_ms"], got["diagnostics"] = raw["waited_ms"], raw["diagnostics"]
     counters = ast.literal_eval(re.findall(r"counters (\{.*\})", out)[-1])
     assert len(got["got_fused_map"]) == frames and len(got["got_stats"]) == frames
     return got, counters, out
@@ -129,7 +130,9 @@ def test_fused_map_and_boxes_equal_the_core_fusion(spawn, tmp_path) -> None:
 def test_default_deadline_drops_a_late_cav_and_counts_it(spawn, tmp_path) -> None:
     assert EgoNodeParams().deadline_ms == 50.0  # the default, not set below
     frames = 3
-    got, counters, out = _run(spawn, tmp_path, "late", frames)
+    got, counters, out = _run(
+        spawn, tmp_path, "late", frames, summary_period=0.5, input_timeout=2.0
+    )
     fused_a = 0
     for k in range(frames):
         stats = got["got_stats"][k]
@@ -141,5 +144,14 @@ def test_default_deadline_drops_a_late_cav_and_counts_it(spawn, tmp_path) -> Non
         # out after the deadline (B never answered in time), and near it
         assert 50.0 <= stats.latency_ms < 50.0 + 450.0, stats.latency_ms
     assert fused_a >= 1, [s.latency_ms for s in got["got_stats"]]  # A made it in time once
-    assert counters["responses_late"] == frames  # B's answers, each after its request closed
+    # B's answers, each after its request closed, and A's when it missed the deadline
+    assert counters["responses_late"] == frames + (frames - fused_a)
     assert "ms after its request" in out
+    # /diagnostics: WARN naming the late and missing answers, then ERROR once the maps stop,
+    # each stamped with the node's clock
+    diags = got["diagnostics"]
+    warned = [m for level, m, _, _ in diags if level == 1]
+    assert any("responses_late +" in m and "responses_missing +" in m for m in warned), diags
+    errors = [m for level, m, _, _ in diags if level == 2]
+    assert errors and all("no evidential_map for " in m for m in errors), diags
+    assert all(abs(received - stamp) < 10e9 for _, _, stamp, received in diags)
