@@ -1,7 +1,8 @@
 """The nodes' parameters: one dataclass per node, declared as ROS parameters (params.declare).
 
-Defaults, descriptions and ranges live here only; config/*.yaml repeat the defaults for
---params-file.
+Defaults, descriptions, ranges and choices live here only; config/*.yaml repeat the defaults
+for --params-file. Fields marked live change the running node (set_parameters; validated by
+params.watch_live); the others are read-only.
 """
 
 from __future__ import annotations
@@ -14,6 +15,8 @@ from gevbev_ros.params import param
 
 #: ego_node request modes (gevbev_core.cooperative.RequestMode values).
 MODES = ("cpm_all", "cpm_road", "share_all")
+#: cell evidence / keypoint encodings on the wire
+ENCODINGS = ("compact", "float32")
 
 
 @dataclass(frozen=True)
@@ -23,13 +26,20 @@ class CavNodeParams:
     device: str = param("cpu", "torch device: cpu or cuda")
     threads: int = param(2, "torch CPU threads", lo=1, hi=64)
     head_precision: str = param(
-        "fp32", "distribution heads' dense convs: fp32 | bf16 (faster on CPUs with bf16)"
-    )
+        "fp32", "distribution heads' dense convs (bf16: faster on CPUs with bf16)",
+        choices=("fp32", "bf16"),
+    )  # fmt: skip
     grid_extent: float = param(50.0, "half size (m) of the map's raster grid", lo=5.0, hi=200.0)
     grid_resolution: float = param(0.4, "cell size (m) of the map's raster grid", lo=0.1, hi=2.0)
-    u_coop: float = param(1.0, "answer requested cells where u < u_coop", lo=0.01, hi=1.0)
-    cpm_encoding: str = param("compact", "CPM cell evidence encoding: compact | float32")
-    keypoint_encoding: str = param("compact", "stage-two keypoints on the wire: compact | float32")
+    u_coop: float = param(
+        1.0, "answer requested cells where u < u_coop (live)", lo=0.01, hi=1.0, live=True
+    )
+    cpm_encoding: str = param(
+        "compact", "CPM cell evidence encoding (live)", choices=ENCODINGS, live=True
+    )
+    keypoint_encoding: str = param(
+        "compact", "stage-two keypoints on the wire (live)", choices=ENCODINGS, live=True
+    )
     keep_frames: int = param(10, "recent predictions kept to answer requests", lo=1, hi=200)
     max_keypoints: int = param(
         0, "stage-two keypoints shared per frame at most; 0: the model's own cap", lo=0, hi=65536
@@ -69,10 +79,13 @@ class EgoNodeParams(EgoCarParams):
     ego_id: str = param("", "the ego CAV id (its frame is cav_<id>/lidar)")
     cavs: list[str] = param([""], "cooperative CAV ids expected to answer (for 'missing')")  # noqa: RUF009
     modes: list[str] = param(list(MODES), "request modes; the first is the fused output")  # noqa: RUF009
-    u_ego: float = param(0.5, "request cells where the ego's u >= u_ego", lo=0.0, hi=1.0)
-    deadline_ms: float = param(
-        50.0, "responses later than this after the request are dropped", lo=1.0, hi=10000.0
+    u_ego: float = param(
+        0.5, "request cells where the ego's u >= u_ego (live)", lo=0.0, hi=1.0, live=True
     )
+    deadline_ms: float = param(
+        50.0, "responses later than this after the request are dropped (live)",
+        lo=1.0, hi=10000.0, live=True,
+    )  # fmt: skip
     grid_extent: float = param(50.0, "half size (m) of the request grid", lo=5.0, hi=200.0)
     grid_resolution: float = param(0.4, "cell size (m) of the request grid", lo=0.1, hi=2.0)
     summary_period: float = param(

@@ -26,7 +26,7 @@ import numpy as np
 
 from gevbev_ros.diagnostics import LEVEL_NAMES, Health, health_to_msg
 from gevbev_ros.node_params import CavNodeParams
-from gevbev_ros.params import Counters
+from gevbev_ros.params import Counters, watch_live
 from gevbev_ros.spin import run_node
 
 #: counters whose growth makes /diagnostics WARN
@@ -56,9 +56,6 @@ class CavNode:
 
         if not params.cav_id:
             raise ValueError("cav_node: parameter cav_id is required (e.g. -p cav_id:=641)")
-        for name in ("cpm_encoding", "keypoint_encoding"):
-            if getattr(params, name) not in ("compact", "float32"):
-                raise ValueError(f"cav_node: {name} must be compact or float32")
         self.node, self.params, self.log = node, params, node.get_logger()
         self.perception = load_perception(
             params.checkpoint, params.device, params.threads, params.head_precision
@@ -71,6 +68,8 @@ class CavNode:
             params.cav_id, u_coop=params.u_coop, keep_frames=params.keep_frames
         )
         self.packer = KeypointPacker()
+        self.encoding = params.cpm_encoding  # live, as are u_coop and keypoint_encoding
+        self.keypoint_encoding = params.keypoint_encoding
         self.counters = Counters()
         self.health = Health(["points"], WARN_ON, stale_s=params.input_timeout)
         self.lock, self.wake, self.stopping = threading.Lock(), threading.Event(), False
@@ -96,8 +95,20 @@ class CavNode:
         node.create_subscription(PoseStamped, "~/input/pose", self.on_pose, rel)
         node.create_subscription(CpmRequest, "~/input/cpm_request", self.on_request, rel)
         node.create_timer(params.summary_period, self.summary)
+        watch_live(node, CavNodeParams, self.set_live)
         self.worker = threading.Thread(target=self.run, name="inference", daemon=True)
         self.worker.start()
+
+    def set_live(self, name: str, value: Any) -> None:
+        """A live parameter changed: the next answer (u_coop, cpm_encoding) or frame
+        (keypoint_encoding) uses it."""
+        if name == "u_coop":
+            self.responder.u_coop = value
+        elif name == "cpm_encoding":
+            self.encoding = value
+        elif name == "keypoint_encoding":
+            self.keypoint_encoding = value
+        self.log.info(f"parameter {name} := {value}")
 
     # ------------------------------------------------------------------ callbacks (executor)
     def on_cloud(self, msg: Any) -> None:
@@ -183,7 +194,7 @@ class CavNode:
         if isinstance(road, EvidenceField) and isinstance(obj, EvidenceField):
             road.prepare()  # the search structures, before any request needs them
             obj.prepare()
-        if kp is not None and self.params.keypoint_encoding == "compact":
+        if kp is not None and self.keypoint_encoding == "compact":
             try:
                 self.packer.pack(kp)  # encoded once, off the answer path
             except ValueError as exc:  # the frame still answers, without stage two
@@ -270,8 +281,8 @@ class CavNode:
             try:
                 msg = response_to_msg(
                     a.response, a.request, self.frame_id,
-                    encoding=self.params.cpm_encoding,  # type: ignore[arg-type]
-                    keypoint_encoding=self.params.keypoint_encoding,  # type: ignore[arg-type]
+                    encoding=self.encoding,  # type: ignore[arg-type]
+                    keypoint_encoding=self.keypoint_encoding,  # type: ignore[arg-type]
                     packer=self.packer,
                 )  # fmt: skip
                 data = wire_bytes(msg)

@@ -24,7 +24,7 @@ import numpy as np
 
 from gevbev_ros.diagnostics import LEVEL_NAMES, Health, health_to_msg
 from gevbev_ros.node_params import MODES, EgoNodeParams
-from gevbev_ros.params import Counters
+from gevbev_ros.params import Counters, watch_live
 from gevbev_ros.spin import run_node
 
 #: counters whose growth makes /diagnostics WARN
@@ -97,6 +97,15 @@ class EgoNode:
             sub(CpmResponse, f"~/input/cpm_response/cav_{cav}", self.on_response, qos, raw=True)
         node.create_timer(0.005, self.check_deadlines)
         node.create_timer(params.summary_period, self.summary)
+        watch_live(node, EgoNodeParams, self.set_live)
+
+    def set_live(self, name: str, value: Any) -> None:
+        """A live parameter changed (u_ego, deadline_ms): the next request uses it."""
+        if name == "u_ego":
+            self.planner.u_ego = value
+        elif name == "deadline_ms":
+            self.planner.deadline_ns = int(value * 1e6)
+        self.log.info(f"parameter {name} := {value}")
 
     def now_ns(self) -> int:
         return int(self.node.get_clock().now().nanoseconds)
