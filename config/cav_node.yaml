@@ -9,6 +9,7 @@
     head_precision: "fp32"     # fp32 | bf16 (heads' dense convs; bf16 needs a CPU with bf16)
     grid_extent: 50.0          # m, half size of the map's raster grid
     grid_resolution: 0.4       # m
+    intensity_scale: 0.0       # 0: uint8 / 255, uint16 / 65535, float as is; > 0: that factor
     u_coop: 1.0                # answer requested cells where u < u_coop (paper: 1.0)
     cpm_encoding: "compact"    # compact | float32
     keypoint_encoding: "compact"   # stage-two keypoints: compact | float32

@@ -31,6 +31,10 @@ class CavNodeParams:
     )  # fmt: skip
     grid_extent: float = param(50.0, "half size (m) of the map's raster grid", lo=5.0, hi=200.0)
     grid_resolution: float = param(0.4, "cell size (m) of the map's raster grid", lo=0.1, hi=2.0)
+    intensity_scale: float = param(
+        0.0, "factor on the clouds' intensity; 0: integer types / their maximum (uint8: /255, "
+        "uint16: /65535), float as is (the model expects [0, 1])", lo=0.0, hi=1e6,
+    )  # fmt: skip
     u_coop: float = param(
         1.0, "answer requested cells where u < u_coop (live)", lo=0.01, hi=1.0, live=True
     )

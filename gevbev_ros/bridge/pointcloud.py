@@ -58,12 +58,15 @@ def to_pointcloud2(cloud: PointCloud, stamp_ns: int) -> PointCloud2:
     return float32_pointcloud2(data, list(FIELDS), stamp_ns, cloud.frame_id)
 
 
-def from_pointcloud2(msg: Any) -> PointCloud:
+def from_pointcloud2(msg: Any, intensity_scale: float = 0.0) -> PointCloud:
     """PointCloud of a PointCloud2 with x, y, z and (optionally) intensity of any numeric type.
 
-    Any point layout (extra fields, padding) is accepted; a missing intensity reads as 0.
-    Raises CloudFormatError for missing x/y/z, big-endian data or a data size that does not
-    match width * height * point_step.
+    Any point layout is accepted: extra fields (ring, time, reflectivity, ...), padding inside
+    a point and at the end of a row (row_step > width * point_step), organised clouds
+    (height > 1). intensity_scale > 0 multiplies the intensity; 0 reads an integer intensity
+    as a fraction of its type's maximum (uint8 / 255, uint16 / 65535: the model's [0, 1]) and a
+    float one as it is. A missing intensity reads as 0. Raises CloudFormatError for missing
+    x/y/z, big-endian data, a field that does not fit its point or too little data.
     """
     fields = {f.name: f for f in msg.fields}
     missing = [name for name in FIELDS[:3] if name not in fields]
@@ -73,12 +76,15 @@ def from_pointcloud2(msg: Any) -> PointCloud:
         )
     if msg.is_bigendian:
         raise CloudFormatError("big-endian PointCloud2 is not supported")
-    n = int(msg.width) * int(msg.height)
-    step = int(msg.point_step)
+    width, height = int(msg.width), int(msg.height)
+    n, step = width * height, int(msg.point_step)
+    row = max(int(msg.row_step), width * step)
     raw = from_seq(msg.data, np.uint8)
-    if n and (step <= 0 or raw.size < n * step):
+    need = (height - 1) * row + width * step if n else 0
+    if n and (step <= 0 or raw.size < need):
         raise CloudFormatError(
-            f"PointCloud2 data has {raw.size} bytes, expected width*height*point_step = {n * step}"
+            f"PointCloud2 data has {raw.size} bytes, expected {need} "
+            f"(height {height}, row_step {msg.row_step}, width {width}, point_step {step})"
         )
     if n == 0:
         return PointCloud(
@@ -97,9 +103,17 @@ def from_pointcloud2(msg: Any) -> PointCloud:
             "itemsize": step,
         }
     )
-    rec = np.frombuffer(raw[: n * step].tobytes(), dtype, count=n)
+    if row == width * step:
+        packed = raw[: n * step]
+    else:  # rows padded: the points of each row, row by row
+        packed = np.concatenate([raw[r * row : r * row + width * step] for r in range(height)])
+    rec = np.frombuffer(packed.tobytes(), dtype, count=n)
     xyz = np.stack([rec["x"], rec["y"], rec["z"]], axis=1).astype(np.float32)
-    intensity = (
-        rec["intensity"].astype(np.float32) if "intensity" in names else np.zeros(n, np.float32)
-    )
-    return PointCloud(xyz.reshape(n, 3), intensity, msg.header.frame_id)
+    if "intensity" not in names:
+        return PointCloud(xyz, np.zeros(n, np.float32), msg.header.frame_id)
+    values = rec["intensity"]
+    scale = intensity_scale
+    if scale <= 0.0:
+        scale = 1.0 / np.iinfo(values.dtype).max if values.dtype.kind in "iu" else 1.0
+    intensity = (values.astype(np.float64) * scale).astype(np.float32)
+    return PointCloud(xyz, intensity, msg.header.frame_id)

@@ -170,7 +170,7 @@ class CavNode:
 
         started = time.monotonic()
         try:
-            cloud = from_pointcloud2(msg)
+            cloud = from_pointcloud2(msg, self.params.intensity_scale)
         except CloudFormatError as exc:
             self.counters.add("bad_cloud")
             self.log.error(f"cloud {stamp_ns}: {exc}")
