@@ -42,10 +42,10 @@ def run(
         draw_observed_shared,
         rasterize_shared,
     )
+    from gevbev_core.model.checkpoint import load_checkpoint
     from gevbev_core.model.gevbev import GevBEV, ModelConfig
     from gevbev_core.model.runtime import Perception
     from gevbev_core.model.voxelize import PointBatch
-    from gevbev_core.train.loop import load_checkpoint
 
     torch.set_num_threads(threads)
     if ckpt is None:

@@ -13,45 +13,101 @@ __all__ = ["add_cpm_sweep", "add_eval", "add_train"]
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
-    """One stage of training; a GevbevError (bad data, config, checkpoint) is printed as
-    `gevbev train: ...` and gives exit code 1."""
+    """One stage of training (under torchrun: this process's rank of it); a GevbevError (bad
+    data, config, checkpoint) is printed as `gevbev train: ...` and gives exit code 1."""
+    import math
+
+    import torch.distributed as dist
+
     from gevbev_core.errors import GevbevError
-    from gevbev_core.model.gevbev import ModelConfig
-    from gevbev_core.train.heads import HeadsConfig, train_heads
-    from gevbev_core.train.loop import TrainConfig, train
-    from gevbev_core.train.stage_two import StageTwoConfig, train_stage_two
+    from gevbev_core.train.loop import TrainConfig, init_distributed, run
 
     if args.stage != "one" and args.init is None:
         print(f"gevbev train: --stage {args.stage} needs --init CKPT", file=sys.stderr)
         return 2
-    common: dict[str, Any] = {
-        "batch_size": args.batch_size,
-        "lr": args.lr,
-        "seed": args.seed,
-        "threads": args.threads,
+    if (args.data is None) == (args.stream is None):
+        print("gevbev train: give one of --data DIR and --stream SENSORS", file=sys.stderr)
+        return 2
+    if args.stream is not None and args.stage == "two":
+        print(
+            "gevbev train: --stage two trains on --data (its cache), not --stream", file=sys.stderr
+        )
+        return 2
+    given = {
+        k: v
+        for k, v in {
+            "steps": args.steps,
+            "batch_size": args.batch_size,
+            "micro_batch": args.micro_batch,
+            "lr": args.lr,
+            "seed": args.seed,
+            "threads": args.threads,
+            "device": args.device,
+            "checkpoint_minutes": args.checkpoint_minutes,
+            "stop_after_minutes": args.stop_after_minutes,
+            "log_every": args.log_every,
+        }.items()
+        if v is not None
     }
-    steps = {"steps": args.max_steps} if args.max_steps else {}  # else the config's default
     try:
-        if args.stage == "two":
-            config = StageTwoConfig(every=args.every, **steps, **common)
-            train_stage_two(args.data, args.init, args.out, config)
-        elif args.stage == "heads":
-            heads = HeadsConfig(workers=args.workers, device=args.device, **steps, **common)
-            train_heads(args.data, args.init, args.out, args.variant, heads)
-        else:
-            model = ModelConfig.for_variant(args.variant, paper_backbone=args.paper_backbone)
-            one = TrainConfig(
-                epochs=args.epochs,
-                workers=args.workers,
-                max_steps=args.max_steps,
-                device=args.device,
-                **common,
-            )
-            train(args.data, args.out, model, one)
+        ranks = init_distributed(args.device)
+        stage, source, defaults = _stage(args, ranks)
+        if "steps" not in given and args.data is not None and args.stage != "two":
+            batch = given.get("batch_size", defaults.get("batch_size", 2))
+            defaults["steps"] = math.ceil(args.epochs * len(source) / batch)
+        config = TrainConfig(**{**defaults, **given})
+        log = print if ranks.rank == 0 else (lambda _: None)
+        run(stage, source, args.out, config, ranks=ranks, log=log)
     except GevbevError as exc:
         print(f"gevbev train: {exc}", file=sys.stderr)
         return 1
+    finally:
+        if dist.is_initialized():
+            dist.destroy_process_group()
     return 0
+
+
+def _stage(args: argparse.Namespace, ranks: Any) -> tuple[Any, Any, dict[str, Any]]:
+    """The stage, this rank's sample source and the stage's default TrainConfig fields."""
+    import torch
+
+    from gevbev_core.model.gevbev import GevBEV, ModelConfig
+    from gevbev_core.train.source import FolderSource, ListSource
+    from gevbev_core.train.stream import StreamConfig, StreamSource
+
+    seed = args.seed or 0
+    shard = {"rank": ranks.rank, "world_size": ranks.world_size}
+    if args.stage == "two":
+        from gevbev_core.train.stage_two import STAGE_TWO_DEFAULTS, StageTwo
+
+        two = StageTwo(
+            args.data,
+            args.init,
+            every=args.every,
+            log=print if ranks.rank == 0 else (lambda _: None),
+        )
+        return two, ListSource(two.samples, seed=seed, **shard), dict(STAGE_TWO_DEFAULTS)
+    if args.stage == "heads":
+        from gevbev_core.train.heads import HEADS_DEFAULTS, HeadsStage
+
+        stage: Any = HeadsStage(args.init, args.variant, seed)
+        defaults = dict(HEADS_DEFAULTS)
+    else:
+        from gevbev_core.train.stage_one import StageOne
+
+        model = ModelConfig.for_variant(args.variant, paper_backbone=args.paper_backbone)
+        torch.manual_seed(seed)  # the initial weights
+        stage, defaults = StageOne(GevBEV(model)), {}
+    config = stage.model.config
+    if args.stream is not None:
+        lidar = tuple(args.stream.split(","))
+        stream = StreamConfig(seed=seed, lidar=lidar, workers=args.workers)
+        return stage, StreamSource(config, stream, **shard), defaults
+    return (
+        stage,
+        FolderSource(args.data, config, seed=seed, workers=args.workers, **shard),
+        defaults,
+    )
 
 
 def add_train(sub: argparse._SubParsersAction) -> None:
@@ -59,30 +115,48 @@ def add_train(sub: argparse._SubParsersAction) -> None:
 
     p = sub.add_parser(
         "train",
-        help="train a GevBEV model on OPV2V-format scenarios",
+        help="train a GevBEV model (stage one, stage two or map heads); torchrun: data-parallel",
         description="Trains on every (frame, CAV) of the scenarios under --data (a split or a "
-        "scenario folder); checkpoints to --out every 200 steps and resumes from it. "
-        "--stage two trains the stage-two RoI head on the frozen stage one of --init "
-        "(--max-steps steps, default 2000) and writes the whole model to --out. --stage "
-        "heads trains fresh --variant road and object heads (gevbev, evibev, bev) on the "
-        "frozen rest of --init (--max-steps steps, default 600): the head ablation.",
+        "scenario folder), epoch after epoch, or on fresh synthetic towns generated while it "
+        "trains (--stream carla | material | carla,material: the sensor mix); checkpoints to "
+        "--out every --checkpoint-minutes and resumes from it exactly (same settings). --stage "
+        "two trains the stage-two RoI head on the frozen stage one of --init and writes the "
+        "whole model to --out. --stage heads trains fresh --variant road and object heads "
+        "(gevbev, evibev, bev) on the frozen rest of --init: the head ablation. Under "
+        "`torchrun --nproc-per-node N` each process trains 1/N of every batch "
+        "(gradients averaged over the processes: gloo on the CPU, nccl with --device cuda).",
     )
     p.add_argument("--stage", default="one", choices=("one", "two", "heads"))
     p.add_argument(
         "--init", type=Path, help="stage two / heads: the trained checkpoint to build on"
     )
     p.add_argument("--every", type=int, default=1, help="stage two: every k-th frame")
-    p.add_argument("--data", type=Path, required=True)
+    p.add_argument("--data", type=Path, default=None, help="OPV2V-format split or scenario")
+    p.add_argument(
+        "--stream",
+        default=None,
+        choices=("carla", "material", "carla,material"),
+        help="train on fresh synthetic towns of these sensors instead of --data",
+    )
     p.add_argument("--variant", default="gevbev", choices=VARIANTS)
     p.add_argument("--out", type=Path, required=True, help="checkpoint file (.pt)")
-    p.add_argument("--epochs", type=int, default=10)
-    p.add_argument("--batch-size", type=int, default=2)
-    p.add_argument("--lr", type=float, default=1e-3)
-    p.add_argument("--max-steps", type=int, default=0, help="stop after N steps (0: no cap)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--epochs", type=float, default=10, help="--data: epochs, unless --steps")
+    p.add_argument("--steps", type=int, default=None, help="optimizer steps of the whole run")
+    p.add_argument("--batch-size", type=int, default=None, help="samples per step, all ranks")
+    p.add_argument("--micro-batch", type=int, default=None, help="samples per forward pass")
+    p.add_argument("--lr", type=float, default=None)
+    p.add_argument("--seed", type=int, default=None)
     p.add_argument("--workers", type=int, default=1, help="data loading processes")
-    p.add_argument("--threads", type=int, default=2, help="torch CPU threads")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default 2)")
     p.add_argument("--device", default="auto", help="auto | cpu | cuda")
+    p.add_argument("--log-every", type=int, default=None, help="steps between progress lines")
+    p.add_argument("--checkpoint-minutes", type=float, default=None, help="default 10")
+    p.add_argument(
+        "--stop-after-minutes",
+        type=float,
+        default=None,
+        help="checkpoint and stop after this long (resume later with the same command)",
+    )
     p.add_argument(
         "--paper-backbone", action="store_true", help="the paper's U-Net widths (slower)"
     )
@@ -105,7 +179,7 @@ def _with_model(
     """job(model) with the checkpoint (the shipped weights by default); a GevbevError is
     printed as `gevbev COMMAND: ...` and gives None."""
     from gevbev_core.errors import GevbevError
-    from gevbev_core.train.loop import load_checkpoint
+    from gevbev_core.model.checkpoint import load_checkpoint
     from gevbev_ros.weights import DEFAULT_WEIGHTS
 
     try:

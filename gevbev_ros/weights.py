@@ -23,7 +23,7 @@ def _path(checkpoint: str) -> Path:
 def load_roi_head(checkpoint: str) -> RoiHead | None:
     """The stage-two RoI head of `checkpoint` (shipped weights when empty), eval mode on the
     CPU; None when the model has no stage two."""
-    from gevbev_core.train.loop import load_checkpoint
+    from gevbev_core.model.checkpoint import load_checkpoint
 
     model, _ = load_checkpoint(_path(checkpoint))
     return model.roi_head.eval() if model.roi_head is not None else None

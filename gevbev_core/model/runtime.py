@@ -41,7 +41,7 @@ class Perception:
         path: Path, device: str = "cpu", threads: int = 0, head_precision: str = "fp32"
     ) -> Perception:
         """Load `path` for inference; head_precision: GevBEV.set_head_precision."""
-        from gevbev_core.train.loop import load_checkpoint
+        from gevbev_core.model.checkpoint import load_checkpoint
 
         if threads > 0:
             torch.set_num_threads(threads)

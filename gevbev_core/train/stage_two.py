@@ -12,43 +12,34 @@ from typing import Any
 import numpy as np
 import torch
 from numpy.typing import NDArray
+from torch import Tensor, nn
 
 from gevbev_core.data.opv2v import Opv2vScenario
 from gevbev_core.data.sample import CropRange, build_sample
 from gevbev_core.data.types import ScenarioFrame
 from gevbev_core.errors import ConfigError
+from gevbev_core.model.checkpoint import load_checkpoint
 from gevbev_core.model.det_head import late_fusion
 from gevbev_core.model.gevbev import GevBEV
 from gevbev_core.model.keypoints import keypoint_rows
 from gevbev_core.model.roi_head import RoiHeadConfig
 from gevbev_core.model.voxelize import PointBatch
 from gevbev_core.train.data import as_ego, find_scenarios
-from gevbev_core.train.loop import (
-    OptimSettings,
-    adamw_multistep,
-    load_checkpoint,
-    save_checkpoint,
-)
 
-__all__ = ["CavCache", "EgoSample", "StageTwoConfig", "cache_frame", "train_stage_two"]
+__all__ = ["STAGE_TWO_DEFAULTS", "CavCache", "EgoSample", "StageTwo", "cache_frame"]
+
+#: TrainConfig of `gevbev train --stage two` unless given.
+STAGE_TWO_DEFAULTS: dict[str, Any] = {
+    "steps": 2000,
+    "batch_size": 4,
+    "milestones": (0.6, 0.9),
+    "log_every": 100,
+}
+#: Checkpoint entries that are weights or optimiser state, not the record of a run.
+_WEIGHTS = ("model", "optimizer", "scheduler", "sources")
 
 F32 = NDArray[np.float32]
 F64 = NDArray[np.float64]
-
-
-@dataclass(frozen=True, kw_only=True)
-class StageTwoConfig(OptimSettings):
-    """Optimisation of the RoI head (AdamW as stage one; lr x 0.1 at the milestones)."""
-
-    steps: int = 2000
-    batch_size: int = 4
-    milestones: tuple[float, ...] = (0.6, 0.9)
-    log_every: int = 100
-    every: int = 1  # every k-th frame of each scenario
-
-    def __post_init__(self) -> None:
-        if self.steps < 1 or self.batch_size < 1 or self.lr <= 0 or self.every < 1:
-            raise ConfigError("StageTwoConfig: need steps, batch_size, every >= 1 and lr > 0")
 
 
 @dataclass(frozen=True)
@@ -170,101 +161,91 @@ def _frames(data: Path, every: int) -> list[tuple[Opv2vScenario, int]]:
     return frames
 
 
-def train_stage_two(
-    data: Path,
-    init: Path,
-    out: Path,
-    config: StageTwoConfig,
-    roi: RoiHeadConfig | None = None,
-    *,
-    log: Callable[[str], None] = print,
-) -> dict[str, Any]:
-    """Train the RoI head on the frames under `data` with the stage one of checkpoint `init`
-    frozen (eval mode); write the whole model (stage one + RoI head) to `out`.
+class StageTwo:
+    """The loop's Stage (loop.Stage) training the RoI head `roi` on the frozen stage one of
+    checkpoint `init`. Building it is FPV-RCNN's first phase: stage one runs once on every
+    CAV of the `every`-th frames under `data` and its proposals and keypoints (P0) are kept
+    in memory (`samples`, one EgoSample per frame and ego, the source's values). A step's
+    samples are their fused proposals plus jittered GT boxes as RoIs, all CAVs' keypoints
+    moved into the ego frame."""
 
-    Phase 1 runs stage one once per CAV-frame and keeps proposals and keypoints (P0) in
-    memory; phase 2 trains on (frame, ego) samples: fused proposals plus jittered GT boxes as
-    RoIs, all CAVs' keypoints moved into the ego frame. Returns {"steps", "history", ...}.
-    """
-    torch.set_num_threads(config.threads)
-    torch.manual_seed(config.seed)
-    model, init_state = _stage_one_model(init, roi or RoiHeadConfig())
-    head = model.roi_head
-    assert head is not None
-    model.eval()
-    frames = _frames(data, config.every)
-    log(f"stage two: caching stage one on {len(frames)} frames of {data} (frozen {init})")
-    samples: list[EgoSample] = []
-    start = time.monotonic()
-    for i, (sc, fi) in enumerate(frames):
-        samples += cache_frame(model, sc.read_frame(fi))
-        if (i + 1) % 20 == 0 or i + 1 == len(frames):
-            el = time.monotonic() - start
-            rate = (i + 1) / el
-            log(
-                f"cache {i + 1}/{len(frames)} frames {rate:.2f} frames/s, "
-                f"ETA {(len(frames) - i - 1) / rate / 60:.1f} min"
-            )
-    cache_s = time.monotonic() - start
-    n_kpt = [len(c.xyz) for s in samples for c in s.caches]
-    log(
-        f"{len(samples)} samples; keypoints per CAV mean {np.mean(n_kpt):.0f} "
-        f"max {max(n_kpt)}; cached in {cache_s / 60:.1f} min"
-    )
-    params = list(head.parameters())
-    optimizer, scheduler = adamw_multistep(params, config, config.steps)
-    rng = np.random.default_rng(config.seed)
-    head.train()
-    history: list[dict[str, float]] = []
-    sums: dict[str, float] = {}
-    count, t0 = 0, time.monotonic()
-    for step in range(1, config.steps + 1):
-        pick = rng.choice(len(samples), min(config.batch_size, len(samples)), replace=False)
-        rois, gts, xyzs, p0s = _batch([samples[i] for i in pick], head.config, rng)
-        roi_t = torch.from_numpy(np.concatenate(rois)).float()
-        roi_b = torch.from_numpy(np.concatenate([np.full(len(r), b) for b, r in enumerate(rois)]))
-        xyz_t = torch.from_numpy(np.concatenate(xyzs))
-        k_b = torch.from_numpy(np.concatenate([np.full(len(x), b) for b, x in enumerate(xyzs)]))
-        feats = head.keypoint_features(torch.from_numpy(np.concatenate(p0s)).float())
-        res = head(roi_t, roi_b, xyz_t, feats, k_b, rng=rng)
-        loss, terms = head.loss(res, roi_t, roi_b, gts)
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()  # type: ignore[no-untyped-call]
-        torch.nn.utils.clip_grad_norm_(params, 10.0)
-        optimizer.step()
-        scheduler.step()
-        for k, v in {"loss": float(loss.detach()), **terms}.items():
-            sums[k] = sums.get(k, 0.0) + v
-        count += 1
-        if step % config.log_every == 0 or step == config.steps:
-            mean = {k: v / count for k, v in sums.items()}
-            history.append({"step": step, **mean})
-            rate = step / (time.monotonic() - t0)
-            log(
-                f"step {step}/{config.steps} lr {scheduler.get_last_lr()[0]:.1e} loss "
-                f"{mean['loss']:.4f} (iou {mean['iou']:.4f}, reg {mean['reg']:.4f}; "
-                f"{mean['rois']:.0f} RoIs, {mean['positives']:.0f} positives per step) "
-                f"{rate:.1f} steps/s, ETA {(config.steps - step) / rate / 60:.1f} min"
-            )
-            sums, count = {}, 0
-    model.eval()
-    train_s = time.monotonic() - t0
-    save_checkpoint(
-        out,
-        {
-            "model_config": model.config.to_dict(),
-            "model": model.state_dict(),
-            # Stage one's record, so the file tells how its frozen part was trained.
-            **{k: init_state.get(k) for k in ("train_config", "step", "items", "history")},
-            "stage_two": {
-                "init": str(init),
-                "config": dataclasses.asdict(config),
-                "history": history,
-                "samples": len(samples),
-                "cache_seconds": cache_s,
-                "train_seconds": train_s,
-            },
-        },
-    )
-    log(f"stage two done: {config.steps} steps in {train_s / 60:.1f} min -> {out}")
-    return {"steps": config.steps, "history": history, "samples": len(samples)}
+    name = "two"
+
+    def __init__(
+        self,
+        data: Path,
+        init: Path,
+        roi: RoiHeadConfig | None = None,
+        *,
+        every: int = 1,
+        log: Callable[[str], None] = print,
+    ) -> None:
+        if every < 1:
+            raise ConfigError(f"stage two: every must be >= 1, got {every}")
+        self.model, init_state = _stage_one_model(init, roi or RoiHeadConfig())
+        head = self.model.roi_head
+        assert head is not None
+        self.module: nn.Module = head
+        self.model.eval()
+        frames = _frames(data, every)
+        log(f"stage two: caching stage one on {len(frames)} frames of {data} (frozen {init})")
+        self.samples: list[EgoSample] = []
+        cpu, start = time.process_time(), time.monotonic()
+        for i, (sc, fi) in enumerate(frames):
+            self.samples += cache_frame(self.model, sc.read_frame(fi))
+            if (i + 1) % 20 == 0 or i + 1 == len(frames):
+                rate = (i + 1) / (time.monotonic() - start)
+                log(
+                    f"cache {i + 1}/{len(frames)} frames {rate:.2f} frames/s, "
+                    f"ETA {(len(frames) - i - 1) / rate / 60:.1f} min"
+                )
+        self.setup_seconds = time.process_time() - cpu
+        n_kpt = [len(c.xyz) for s in self.samples for c in s.caches] or [0]
+        log(
+            f"{len(self.samples)} samples; keypoints per CAV mean {np.mean(n_kpt):.0f} max "
+            f"{max(n_kpt)}; cached in {(time.monotonic() - start) / 60:.1f} min"
+        )
+        for p in self.model.parameters():
+            p.requires_grad_(p in set(head.parameters()))
+        self.init, self.every = init, every
+        self.init_record = {k: v for k, v in init_state.items() if k not in _WEIGHTS}
+
+    def prepare(self) -> None:
+        self.model.eval()
+        self.module.train()
+
+    def loss(
+        self,
+        net: nn.Module,
+        batch: list[EgoSample],
+        *,
+        kl_weight: float,
+        generator: torch.Generator,
+        rng: np.random.Generator,
+        device: torch.device,
+    ) -> tuple[Tensor, dict[str, float]]:
+        head = self.model.roi_head
+        assert head is not None
+        rois, gts, xyzs, p0s = _batch(batch, head.config, rng)
+
+        def cat(parts: Sequence[np.ndarray], dtype: torch.dtype | None = None) -> Tensor:
+            return torch.from_numpy(np.concatenate(parts)).to(device, dtype)
+
+        roi_t = cat(rois, torch.float32)
+        roi_b = cat([np.full(len(r), b) for b, r in enumerate(rois)])
+        k_b = cat([np.full(len(x), b) for b, x in enumerate(xyzs)])
+        feats = head.keypoint_features(cat(p0s, torch.float32))
+        res = net(roi_t, roi_b, cat(xyzs), feats, k_b, rng=rng)
+        return head.loss(res, roi_t, roi_b, gts)
+
+    def summary(self, m: dict[str, float]) -> str:
+        return (
+            f"iou {m['iou']:.4f}, reg {m['reg']:.4f}; {m['rois']:.0f} RoIs, "
+            f"{m['positives']:.0f} positives per micro-batch"
+        )
+
+    def record(self) -> dict[str, Any]:
+        return {
+            "stage_two": {"every": self.every, "samples": len(self.samples)},
+            "init": {**self.init_record, "path": str(self.init)},
+        }

@@ -335,6 +335,11 @@ class StreamSource:
         return towns_seen(self.config, self.rank, self.world_size, self.position)
 
     @property
+    def worker_seconds(self) -> float:
+        """Seconds the worker processes spent generating the samples yielded so far."""
+        return self.generate_s if self.config.workers else 0.0
+
+    @property
     def worker_pids(self) -> list[int]:
         return [int(p.pid) for p in self._procs]
 

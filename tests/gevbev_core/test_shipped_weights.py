@@ -12,7 +12,7 @@ import pytest
 
 from gevbev_core.data.synth import generate
 from gevbev_core.eval.run import evaluate
-from gevbev_core.train.loop import load_checkpoint
+from gevbev_core.model.checkpoint import load_checkpoint
 
 WEIGHTS = Path(__file__).resolve().parents[2] / "gevbev_core" / "weights" / "gevbev.pt"
 # Fused IoU_all (%) on this scene with the shipped weights (stage one at step 2000 + stage

@@ -54,8 +54,8 @@ def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A checkpoint of a randomly initialised model (stage one only): fast to load."""
     import torch
 
+    from gevbev_core.model.checkpoint import save_checkpoint
     from gevbev_core.model.gevbev import GevBEV, ModelConfig
-    from gevbev_core.train.loop import save_checkpoint
 
     torch.manual_seed(0)
     model = GevBEV(ModelConfig())

@@ -12,7 +12,7 @@ import torch
 
 from gevbev_core.data.synth import generate
 from gevbev_core.eval import evaluate
-from gevbev_core.train.loop import load_checkpoint
+from gevbev_core.model.checkpoint import load_checkpoint
 from gevbev_ros.weights import DEFAULT_WEIGHTS
 
 

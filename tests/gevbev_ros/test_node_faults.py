@@ -10,8 +10,8 @@ from pathlib import Path
 import pytest
 import torch
 
+from gevbev_core.model.checkpoint import save_checkpoint
 from gevbev_core.model.gevbev import GevBEV, ModelConfig
-from gevbev_core.train.loop import save_checkpoint
 from gevbev_ros.topics import cav_remaps, ego_remaps, node_arguments, vehicle_namespace
 
 DRIVER = str(Path(__file__).with_name("fault_driver.py"))

@@ -10,9 +10,12 @@ import pytest
 import torch
 
 from gevbev_core.errors import ConfigError
+from gevbev_core.model.checkpoint import load_checkpoint, save_checkpoint
 from gevbev_core.model.gevbev import GevBEV, ModelConfig
-from gevbev_core.train.heads import HeadsConfig, train_heads, with_fresh_heads
-from gevbev_core.train.loop import load_checkpoint, save_checkpoint
+from gevbev_core.train.heads import HeadsStage, with_fresh_heads
+from gevbev_core.train.loop import TrainConfig, run
+from gevbev_core.train.source import FolderSource
+from tests.gevbev_core.train.tiny import tiny_model
 
 HEADS = ("road_head.", "object_head.")
 
@@ -27,33 +30,32 @@ def _init(tmp_path: Path, config: ModelConfig) -> tuple[Path, dict[str, torch.Te
 
 @pytest.mark.parametrize("variant", ["bev", "gevbev"])
 def test_heads_train_on_a_frozen_model(scene: Path, tmp_path: Path, variant: str) -> None:
-    init, before = _init(tmp_path, ModelConfig())
+    init, before = _init(tmp_path, tiny_model())
     out = tmp_path / "heads.pt"
-    result = train_heads(
-        scene, init, out, variant, HeadsConfig(steps=3, workers=0, log_every=1), log=lambda _: None
-    )
-    assert result["steps"] == 3 and len(result["history"]) == 3
+    stage = HeadsStage(init, variant, seed=0)
+    source = FolderSource(scene, stage.model.config, workers=0)
+    config = TrainConfig(steps=3, threads=1, log_every=1)
+    result = run(stage, source, out, config, log=lambda _: None)
+    assert result["step"] == 3 and len(result["history"]) == 3
     model, state = load_checkpoint(out)
     assert model.config.variant == variant
     assert model.road_head.config.variant == variant == model.object_head.config.variant
-    assert state["heads"]["variant"] == variant and state["heads"]["init"] == str(init)
+    assert state["stage"] == "heads" and state["heads"]["variant"] == variant
+    assert state["init"]["path"] == str(init)
     after = model.state_dict()
     for key, value in before.items():
         if not key.startswith(HEADS):  # backbone, detection: bit for bit (BN stats too)
             assert torch.equal(after[key], value), key
     # The heads were trained: they left their fresh initialisation.
-    fresh = with_fresh_heads(init, variant, HeadsConfig().seed)[0].state_dict()
+    fresh = with_fresh_heads(init, variant, 0)[0].state_dict()
     weights = [k for k in after if k.startswith(HEADS) and k.endswith("weight")]
     assert weights and any(not torch.equal(fresh[k], after[k]) for k in weights)
 
 
-def test_heads_refuse_unknown_variants_and_models_without_free_space(
-    scene: Path, tmp_path: Path
-) -> None:
-    init, _ = _init(tmp_path, ModelConfig())
+def test_heads_refuse_unknown_variants_and_models_without_free_space(tmp_path: Path) -> None:
+    init, _ = _init(tmp_path, tiny_model())
     with pytest.raises(ConfigError, match="variant"):
-        train_heads(scene, init, tmp_path / "x.pt", "gevbev-nofs", HeadsConfig(steps=1))
-    nofs, _ = _init(tmp_path, dataclasses.replace(ModelConfig(), variant="gevbev-nofs"))
+        HeadsStage(init, "gevbev-nofs", seed=0)
+    nofs, _ = _init(tmp_path, dataclasses.replace(tiny_model(), variant="gevbev-nofs"))
     with pytest.raises(ConfigError, match="free-space"):
-        train_heads(scene, nofs, tmp_path / "y.pt", "gevbev", HeadsConfig(steps=1))
-    assert not (tmp_path / "x.pt").exists() and not (tmp_path / "y.pt").exists()
+        HeadsStage(nofs, "gevbev", seed=0)

@@ -1,16 +1,26 @@
-"""Training: a few steps lower the loss on a fixed batch; checkpoints reload to identical outputs;
-the training loop resumes where it stopped."""
+"""The training loop: a few steps lower the loss on a fixed batch; checkpoints reload to
+identical outputs; KL annealing ends at 1; a resumed run continues the uninterrupted run's
+loss trajectory; a checkpoint of other settings is refused."""
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
+import pytest
 import torch
 
+from gevbev_core.errors import ConfigError
+from gevbev_core.model.checkpoint import load_checkpoint, save_checkpoint
 from gevbev_core.model.gevbev import GevBEV, ModelConfig
 from gevbev_core.train.data import collate, list_items, load_item
-from gevbev_core.train.loop import TrainConfig, load_checkpoint, save_checkpoint, train
+from gevbev_core.train.loop import TrainConfig, run, train_device
+from gevbev_core.train.source import FolderSource
+from gevbev_core.train.stage_one import StageOne
+from tests.gevbev_core.train.tiny import tiny_model
+
+TINY = dict(batch_size=2, micro_batch=1, threads=1, log_every=1, milestones=(0.5,))
 
 
 def _loss(model: GevBEV, points, targets) -> float:
@@ -24,7 +34,7 @@ def _loss(model: GevBEV, points, targets) -> float:
 
 def test_training_steps_lower_the_loss_on_a_fixed_batch(scene: Path) -> None:
     torch.manual_seed(0)
-    config = ModelConfig()
+    config = tiny_model()
     model = GevBEV(config).train()
     items = list_items(scene)
     batch = [load_item(items[i], config, np.random.default_rng(i), augment=False) for i in (0, 1)]
@@ -58,13 +68,53 @@ def test_checkpoint_reloads_to_identical_outputs(scene: Path, tmp_path: Path) ->
     np.testing.assert_array_equal(a.detections.boxes, b.detections.boxes)
 
 
-def test_training_resumes_from_its_checkpoint(scene: Path, tmp_path: Path) -> None:
+def _train(scene: Path, out: Path, config: TrainConfig) -> dict:
+    torch.manual_seed(7)
+    stage = StageOne(GevBEV(tiny_model()))
+    source = FolderSource(scene, stage.model.config, seed=3, workers=0)
+    return run(stage, source, out, config, log=lambda _: None)
+
+
+def test_kl_annealing_reaches_one_at_the_last_step(scene: Path, tmp_path: Path) -> None:
+    res = _train(scene, tmp_path / "a.pt", TrainConfig(steps=3, **TINY))
+    assert [h["kl_weight"] for h in res["history"]] == pytest.approx([1 / 3, 2 / 3, 1.0])
+    half = _train(scene, tmp_path / "b.pt", TrainConfig(steps=2, annealing=0.5, **TINY))
+    assert [h["kl_weight"] for h in half["history"]] == [1.0, 1.0]
+
+
+def test_a_resumed_run_continues_the_same_loss_trajectory(scene: Path, tmp_path: Path) -> None:
+    config = TrainConfig(steps=4, **TINY)
+    whole = _train(scene, tmp_path / "whole.pt", config)
+    out = tmp_path / "split.pt"
+    first = _train(scene, out, dataclasses.replace(config, stop_after_steps=2))
+    assert not first["done"] and first["step"] == 2
+    state = torch.load(out, weights_only=False)
+    assert state["step"] == 2 and state["sources"][0]["position"] == 4
+    assert state["samples_seen"] == 4 and state["cpu_seconds"] > 0
+    rest = _train(scene, out, config)  # other weights at start: the checkpoint's win
+    assert rest["done"] and rest["step"] == 4
+    losses = [[h["loss"] for h in r["history"]] for r in (whole, rest)]
+    assert len(losses[0]) == 4
+    np.testing.assert_allclose(losses[1], losses[0], rtol=1e-5)
+    a = load_checkpoint(tmp_path / "whole.pt")[0].state_dict()
+    b = load_checkpoint(out)[0].state_dict()
+    for key, value in a.items():
+        torch.testing.assert_close(b[key], value, rtol=1e-4, atol=1e-6, msg=key)
+
+
+def test_a_checkpoint_of_other_settings_is_refused(scene: Path, tmp_path: Path) -> None:
     out = tmp_path / "run.pt"
-    cfg = TrainConfig(epochs=1, max_steps=1, batch_size=2, workers=0, log_every=1, threads=1)
-    train(scene, out, ModelConfig(), cfg, log=lambda _: None)
-    assert torch.load(out, weights_only=False)["step"] == 1
-    logs: list[str] = []
-    cfg2 = TrainConfig(epochs=1, max_steps=2, batch_size=1, workers=0, log_every=1, threads=1)
-    train(scene, out, ModelConfig(), cfg2, log=logs.append)
-    assert any("resuming" in line and "at step 1" in line for line in logs)
-    assert torch.load(out, weights_only=False)["step"] == 2
+    _train(scene, out, TrainConfig(steps=1, **TINY))
+    with pytest.raises(ConfigError, match="lr"):
+        _train(scene, out, TrainConfig(steps=1, **{**TINY, "lr": 5e-4}))
+    save_checkpoint(out, {"model_config": tiny_model().to_dict(), "model": {}, "stage": "two"})
+    with pytest.raises(ConfigError, match="another stage"):
+        _train(scene, out, TrainConfig(steps=1, **TINY))
+
+
+def test_cuda_asked_for_without_a_gpu_says_so() -> None:
+    if torch.cuda.is_available():
+        pytest.skip("this machine has CUDA")
+    with pytest.raises(ConfigError, match=r"sees no CUDA device.*--device cpu"):
+        train_device("cuda")
+    assert train_device("auto").type == "cpu"
