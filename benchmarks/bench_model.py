@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import time
 from pathlib import Path
@@ -17,6 +18,8 @@ from typing import Any
 
 import numpy as np
 import torch
+
+V1 = "addc89b"
 
 
 def _cloud(beams: int, seed: int) -> Any:
@@ -34,7 +37,14 @@ def _cloud(beams: int, seed: int) -> Any:
 
 
 def run(
-    ckpt: Path | None, *, beams: int, runs: int, threads: int, seed: int, head_precision: str
+    ckpt: Path | None,
+    *,
+    beams: int,
+    runs: int,
+    threads: int,
+    seed: int,
+    head_precision: str,
+    network: str | None = None,
 ) -> dict[str, Any]:
     from gevbev_core.data.types import GridSpec
     from gevbev_core.evidential.field import (
@@ -51,7 +61,13 @@ def run(
     if ckpt is None:
         shipped = Path(__file__).resolve().parent.parent / "gevbev_core" / "weights" / "gevbev.pt"
         ckpt = shipped if shipped.is_file() else None
-    model = load_checkpoint(ckpt)[0] if ckpt else GevBEV(ModelConfig()).eval()
+    if network is not None:  # an untrained network: its latency only
+        from gevbev_core.model.networks import network_config
+
+        torch.manual_seed(0)
+        model = GevBEV(network_config(network)).eval()
+    else:
+        model = load_checkpoint(ckpt)[0] if ckpt else GevBEV(ModelConfig()).eval()
     model.set_head_precision(head_precision)
     perception = Perception(model)
     cloud = _cloud(beams, seed)
@@ -83,10 +99,8 @@ def run(
             del vox
             feats = bb(points)
             t = lap("backbone (all)", t)
-            road = model.road_head(feats.p2)
-            t = lap("road head", t)
-            obj = model.object_head(feats.p2)
-            t = lap("object head", t)
+            road, obj = model.map_heads(feats.p2)
+            t = lap("road + object heads", t)
             det = model.det_head(feats.p4)
             dets = model.det_head.decode(det)
             t = lap("detection head + decode", t)
@@ -129,8 +143,60 @@ def run(
         "head_precision": head_precision,
         "runs": runs,
         "variant": model.config.variant,
+        "network": network or "checkpoint",
         "stages": stages,
         "target_total_ms": 100,
+    }
+
+
+def against_v1(
+    rounds: int, child_args: list[str], *, runs: int, threads: int, seed: int
+) -> dict[str, Any]:
+    """v1 (commit addc89b: its code and shipped weights, in a temporary git worktree) and this
+    tree (child_args) as child processes, interleaved for `rounds` rounds: per round each one's
+    median total, and the ratio new / v1 of the medians over rounds."""
+    import subprocess
+    import sys
+    import tempfile
+
+    root = Path(__file__).resolve().parents[1]
+    common = ["--no-write", "--runs", str(runs), "--threads", str(threads), "--seed", str(seed)]
+    totals: dict[str, list[float]] = {"v1": [], "new": []}
+    points: dict[str, int] = {}
+    with tempfile.TemporaryDirectory(prefix="gevbev-bench-model-") as tmp:
+        v1 = Path(tmp) / "v1"
+        git = ["git", "-C", str(root), "worktree"]
+        subprocess.run([*git, "add", "--detach", "-q", str(v1), V1], check=True)
+        try:
+            for r in range(rounds):
+                for name, code, extra in (("v1", v1, []), ("new", root, child_args)):
+                    out = Path(tmp) / f"{name}{r}.json"
+                    cmd = [sys.executable, "-m", "benchmarks.bench_model", *common, *extra]
+                    done = subprocess.run(
+                        [*cmd, "--json", str(out)],
+                        cwd=code,
+                        env={**os.environ, "PYTHONPATH": str(code)},
+                        capture_output=True,
+                        text=True,
+                        check=False,
+                    )
+                    if done.returncode != 0:
+                        raise RuntimeError(f"bench_model child {name} failed:\n{done.stderr}")
+                    res = json.loads(out.read_text())
+                    totals[name].append(res["stages"]["total"]["median_ms"])
+                    points[name] = res["points_in"]
+                    print(f"round {r + 1}/{rounds} {name}: {totals[name][-1]:.1f} ms", flush=True)
+        finally:
+            subprocess.run([*git, "remove", "--force", str(v1)], check=False)
+    med = {k: statistics.median(v) for k, v in totals.items()}
+    return {
+        "rounds": rounds,
+        "totals_ms": totals,
+        "median_ms": med,
+        "ratio_new_over_v1": med["new"] / med["v1"],
+        "points_in": points,
+        "new_args": child_args,
+        "target_ratio": 0.43,
     }
 
 
@@ -139,12 +205,24 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--ckpt", type=Path, default=None, help="checkpoint (default: the shipped weights)"
     )
+    p.add_argument(
+        "--network",
+        default=None,
+        help="time an untrained network of gevbev_core/model/networks.py instead of --ckpt",
+    )
     p.add_argument("--beams", type=int, default=64, choices=(32, 64))
     p.add_argument("--runs", type=int, default=15)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--seed", type=int, default=4242)
     p.add_argument("--json", type=Path, default=None)
     p.add_argument("--no-write", action="store_true", help="leave docs/benchmarks alone")
+    p.add_argument(
+        "--v1-rounds",
+        type=int,
+        default=0,
+        help="also time v1 (addc89b's code and weights) against this configuration in child "
+        "processes, interleaved, this many rounds; the record gets the ratio",
+    )
     p.add_argument(
         "--head-precision",
         default="fp32",
@@ -159,16 +237,30 @@ def main(argv: list[str] | None = None) -> int:
         threads=args.threads,
         seed=args.seed,
         head_precision=args.head_precision,
+        network=args.network,
     )
     print(json.dumps(result, indent=1))
+    if args.v1_rounds:
+        child = ["--head-precision", args.head_precision]
+        child += ["--network", args.network] if args.network else []
+        child += ["--ckpt", str(args.ckpt.resolve())] if args.ckpt else []
+        result["v1"] = against_v1(
+            args.v1_rounds, child, runs=args.runs, threads=args.threads, seed=args.seed
+        )
+        v = result["v1"]
+        print(
+            f"v1 {v['median_ms']['v1']:.1f} ms, new {v['median_ms']['new']:.1f} ms: new / v1 = "
+            f"{v['ratio_new_over_v1']:.2f} (target <= 0.43)"
+        )
     if args.json:
         args.json.write_text(json.dumps(result, indent=1) + "\n")
     if not args.no_write:
         from benchmarks.record import write_record
 
         rows = [{"stage": k, **v} for k, v in result["stages"].items()]
+        what = f"untrained network {args.network}" if args.network else "the checkpoint"
         notes = (
-            f"{result['beams']}-beam synthetic cloud, {result['points_in']} points in, "
+            f"{what}; {result['beams']}-beam synthetic cloud, {result['points_in']} points in, "
             f"{result['points_model']} to the model (with free-space points, cropped), "
             f"{result['threads']} torch threads, heads {result['head_precision']}, "
             f"{result['runs']} runs after 3 warm-ups; "
@@ -176,7 +268,21 @@ def main(argv: list[str] | None = None) -> int:
             "total counts it once); the pair path is the general evidence sum on the same cells, "
             "timed for comparison and not in the total."
         )
+        if "v1" in result:
+            v = result["v1"]
+            notes += (
+                f"\n\nAgainst v1 (addc89b's code and shipped weights, temporary worktree), "
+                f"{v['rounds']} interleaved rounds of child processes (same cloud: "
+                f"{v['points_in']} points in), median totals: v1 {v['median_ms']['v1']:.1f} ms, "
+                f"new {v['median_ms']['new']:.1f} ms, **new / v1 = "
+                f"{v['ratio_new_over_v1']:.2f}** (target <= 0.43); per round: v1 "
+                f"{v['totals_ms']['v1']}, new {v['totals_ms']['new']}."
+            )
         print(write_record("bench_model", "GevBEV forward latency per CAV frame", rows, notes))
+        name = "bench_model.json"
+        (Path(__file__).resolve().parent.parent / "docs" / "benchmarks" / name).write_text(
+            json.dumps(result, indent=1) + "\n"
+        )
     return 0
 
 

@@ -21,7 +21,9 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
     from gevbev_core.errors import GevbevError
     from gevbev_core.train.loop import TrainConfig, init_distributed, run
+    from gevbev_core.train.memory import keep_freed_memory
 
+    keep_freed_memory()  # less CPU per step: docs/benchmarks/bench_train.md
     if args.stage != "one" and args.init is None:
         print(f"gevbev train: --stage {args.stage} needs --init CKPT", file=sys.stderr)
         return 2
@@ -71,7 +73,8 @@ def _stage(args: argparse.Namespace, ranks: Any) -> tuple[Any, Any, dict[str, An
     """The stage, this rank's sample source and the stage's default TrainConfig fields."""
     import torch
 
-    from gevbev_core.model.gevbev import GevBEV, ModelConfig
+    from gevbev_core.model.gevbev import GevBEV
+    from gevbev_core.model.networks import network_config
     from gevbev_core.train.source import FolderSource, ListSource
     from gevbev_core.train.stream import StreamConfig, StreamSource
 
@@ -95,7 +98,7 @@ def _stage(args: argparse.Namespace, ranks: Any) -> tuple[Any, Any, dict[str, An
     else:
         from gevbev_core.train.stage_one import StageOne
 
-        model = ModelConfig.for_variant(args.variant, paper_backbone=args.paper_backbone)
+        model = network_config(args.network, args.variant)
         torch.manual_seed(seed)  # the initial weights
         stage, defaults = StageOne(GevBEV(model)), {}
     config = stage.model.config
@@ -112,6 +115,7 @@ def _stage(args: argparse.Namespace, ranks: Any) -> tuple[Any, Any, dict[str, An
 
 def add_train(sub: argparse._SubParsersAction) -> None:
     from gevbev_core.model.gevbev import VARIANTS
+    from gevbev_core.model.networks import NETWORKS
 
     p = sub.add_parser(
         "train",
@@ -158,7 +162,11 @@ def add_train(sub: argparse._SubParsersAction) -> None:
         help="checkpoint and stop after this long (resume later with the same command)",
     )
     p.add_argument(
-        "--paper-backbone", action="store_true", help="the paper's U-Net widths (slower)"
+        "--network",
+        default="fast",
+        choices=NETWORKS,
+        help="stage one: fast (the shipped weights' CPU backbone), lite (0.4 m voxels, "
+        "faster), paper (the paper's U-Net widths, slower); gevbev_core/model/networks.py",
     )
     p.set_defaults(handler=_cmd_train)
 

@@ -33,10 +33,11 @@ class BackboneOutput:
     - point_index: int64[M] row in the input PointBatch of each P0 row (increasing): points
       outside the grid (x, y, z range) have no features.
     - point_batch: int64[M] batch index; point_xyz: float32[M, 3] their coordinates.
-    - p2: Sparse2D at stride 2 (0.4 m cells, config.p2_channels = 64) after height compression:
-      input of the distribution head (coordinate expansion, evidence, Gaussians).
-    - p4: Sparse2D at stride 4 (0.8 m cells, config.p4_channels = 64): input of the detection
-      head (anchors at the cell centres).
+    - p2: Sparse2D at stride config.bev_strides[0] (2 by default: 0.4 m cells;
+      config.p2_channels = 64) after height compression: input of the distribution heads
+      (coordinate expansion, evidence, Gaussians).
+    - p4: Sparse2D at stride config.bev_strides[1] (4 by default: 0.8 m cells,
+      config.p4_channels = 64): input of the detection head (anchors at the cell centres).
     - p2_voxels / p4_voxels: the uncompressed 3D decoder tensors at strides 2 / 4, coords
       (b, z, y, x), for keypoint or voxel-level consumers.
     - voxels: the stride-1 voxel assignment (coords, point -> voxel map).
@@ -71,15 +72,16 @@ class Backbone(nn.Module):
         emb = self.voxel_encoder.out_channels
         self.unet = SparseUNet(config, emb)
         d4, d2, _ = config.decoder
+        width = {1: config.p1_channels, 2: d2, 4: d4}  # of the decoder level at each stride
         self.p2_compression = HeightCompression(
-            d2,
+            width[config.bev_strides[0]],
             config.p2_compress_steps,
             config.p2_compress_channels,
             slope=config.leaky_slope,
             momentum=mom,
         )
         self.p4_compression = HeightCompression(
-            d4,
+            width[config.bev_strides[1]],
             config.p4_compress_steps,
             config.p4_compress_channels,
             slope=config.leaky_slope,
@@ -117,13 +119,18 @@ class Backbone(nn.Module):
         return out
 
     def compress(self, unet: UNetFeatures) -> tuple[Sparse2D, Sparse2D]:
-        """Height compression of the stride-2 and stride-4 decoder outputs into BEV maps."""
+        """Height compression of the decoder outputs at config.bev_strides (map, detection)
+        into the BEV maps P2 and P4 (named after the default strides 2 and 4)."""
         grid = self.config.grid
-        p2 = self.p2_compression(unet.p2)
-        p4 = self.p4_compression(unet.p4)
+        levels = {1: unet.p1, 2: unet.p2, 4: unet.p4}
+        s_map, s_det = self.config.bev_strides
+        map_level, det_level = levels[s_map], levels[s_det]
+        assert map_level is not None and det_level is not None  # BackboneConfig checks it
+        p2 = self.p2_compression(map_level)
+        p4 = self.p4_compression(det_level)
         return (
-            Sparse2D(p2, bev_grid(grid, 2, p2.spatial_shape), 2),
-            Sparse2D(p4, bev_grid(grid, 4, p4.spatial_shape), 4),
+            Sparse2D(p2, bev_grid(grid, s_map, p2.spatial_shape), s_map),
+            Sparse2D(p4, bev_grid(grid, s_det, p4.spatial_shape), s_det),
         )
 
     def forward(self, points: PointBatch) -> BackboneOutput:

@@ -82,8 +82,13 @@ class BackboneConfig:
     - decoder_stride1: whether the stride-1 decoder level is computed. Without it, P0 is
       [Linear-BN-ReLU of P2 at the point's stride-2 voxel, point embedding] (saves ~35 % of
       the decoder; no head reads stride 1 voxels).
+    - bev_strides: the decoder levels height-compressed into the two BEV maps, (map, detection):
+      (2, 4) (default: P2 feeds the road and object heads, P4 the detection head) or (1, 2)
+      (the stride-1 output p1 and stride 2: for voxels twice as large, the same BEV cell sizes
+      with one 3D level fewer at full resolution; needs decoder_stride1).
     - p2_compress_steps / p4_compress_steps: z kernel = z stride of each height-compression
-      conv; their product must equal the z extent at that stride (15 and 8 for the default grid).
+      conv of the map / detection level; their product must equal the z extent at that
+      level's stride (15 and 8 for the default grid).
     - p2_compress_channels / p4_compress_channels: output width of each compression conv.
     - leaky_slope: negative slope of LeakyReLU; bn_momentum: BatchNorm momentum (reference 0.1).
     """
@@ -96,6 +101,7 @@ class BackboneConfig:
     p1_channels: int = 32
     down_kernel: int = 3
     decoder_stride1: bool = True
+    bev_strides: tuple[int, int] = (2, 4)
     p2_compress_steps: tuple[int, ...] = (3, 5)
     p2_compress_channels: tuple[int, ...] = (64, 64)
     p4_compress_steps: tuple[int, ...] = (8,)
@@ -124,12 +130,29 @@ class BackboneConfig:
         )
         _require(0.0 <= self.leaky_slope < 1.0, "BackboneConfig.leaky_slope must be in [0, 1)")
         _require(0.0 < self.bn_momentum <= 1.0, "BackboneConfig.bn_momentum must be in (0, 1]")
+        _require(
+            tuple(self.bev_strides) in ((2, 4), (1, 2)),
+            f"BackboneConfig.bev_strides must be (2, 4) or (1, 2), got {self.bev_strides!r}",
+        )
+        _require(
+            self.bev_strides[0] != 1 or self.decoder_stride1,
+            "BackboneConfig.bev_strides (1, 2) needs decoder_stride1 (the stride-1 output)",
+        )
         shapes = self.level_shapes()
-        for stride, steps, chans in (
-            (2, self.p2_compress_steps, self.p2_compress_channels),
-            (4, self.p4_compress_steps, self.p4_compress_channels),
+        for name, stride, steps, chans in (
+            (
+                "p2_compress",
+                self.bev_strides[0],
+                self.p2_compress_steps,
+                self.p2_compress_channels,
+            ),
+            (
+                "p4_compress",
+                self.bev_strides[1],
+                self.p4_compress_steps,
+                self.p4_compress_channels,
+            ),
         ):
-            name = f"p{stride}_compress"
             _require(
                 len(steps) >= 1 and len(steps) == len(chans),
                 f"BackboneConfig.{name}_steps and _channels need the same length >= 1, "

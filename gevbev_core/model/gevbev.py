@@ -16,6 +16,7 @@ from gevbev_core.data.augment import FreeSpaceConfig
 from gevbev_core.errors import ConfigError
 from gevbev_core.evidential.field import EvidenceField
 from gevbev_core.model.backbone import Backbone, BackboneOutput
+from gevbev_core.model.compress import Sparse2D
 from gevbev_core.model.config import BackboneConfig
 from gevbev_core.model.det_head import DetectionHead, Detections, DetHeadConfig, DetOutput
 from gevbev_core.model.dist_head import DistHeadConfig, DistOutput, DistributionHead
@@ -36,7 +37,9 @@ class ModelConfig:
     """The whole model. variant picks the heads' variant and free space (paper ablations):
     gevbev (full), evibev (no Gaussian spread), bev (softmax + cross-entropy), gevbev-nofs
     (gevbev without free-space augmentation). Head configs' `variant` is set from it.
-    roi_head: stage two (keypoints + RoI refinement), None for a stage-one-only model."""
+    roi_head: stage two (keypoints + RoI refinement), None for a stage-one-only model.
+    shared_expansion: the road and object heads share one coordinate expansion, computed once
+    (their expansion settings must agree); each keeps its own MLP."""
 
     variant: Variant = "gevbev"
     backbone: BackboneConfig = field(default_factory=BackboneConfig.fast)
@@ -46,6 +49,7 @@ class ModelConfig:
     free_space: FreeSpaceConfig | None = field(default_factory=FreeSpaceConfig)
     weights: tuple[float, float, float] = (1.0, 1.0, 1.0)  # road, object, detection
     roi_head: RoiHeadConfig | None = None
+    shared_expansion: bool = False
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
@@ -57,6 +61,11 @@ class ModelConfig:
                 object.__setattr__(self, name, dataclasses.replace(cfg, variant=head_variant))
         if self.variant == "gevbev-nofs" and self.free_space is not None:
             object.__setattr__(self, "free_space", None)
+        expansion = ("in_channels", "channels", "expansion_kernels", "leaky_slope", "executor")
+        if self.shared_expansion and any(
+            getattr(self.road_head, k) != getattr(self.object_head, k) for k in expansion
+        ):
+            raise ConfigError(f"shared_expansion: the heads' {expansion} must agree")
 
     @staticmethod
     def for_variant(variant: str, *, paper_backbone: bool = False) -> ModelConfig:
@@ -83,6 +92,7 @@ class ModelConfig:
                 free_space=FreeSpaceConfig(**tuples(fs)) if fs is not None else None,
                 weights=tuple(data.get("weights", (1.0, 1.0, 1.0))),
                 roi_head=RoiHeadConfig.from_dict(roi, source=source) if roi else None,
+                shared_expansion=bool(data.get("shared_expansion", False)),
             )
         except (KeyError, TypeError) as exc:
             raise ConfigError(f"{source}: bad model configuration ({exc})") from exc
@@ -146,6 +156,8 @@ class GevBEV(nn.Module):
         self.object_head = DistributionHead(config.object_head)
         self.det_head = DetectionHead(config.det_head)
         self.roi_head = RoiHead(config.roi_head) if config.roi_head is not None else None
+        if config.shared_expansion:
+            self.object_head.expansion = self.road_head.expansion
 
     def set_head_precision(self, precision: str) -> None:
         """Precision of the distribution heads' dense expansion convs at inference: "fp32"
@@ -164,14 +176,17 @@ class GevBEV(nn.Module):
         for head in (self.road_head, self.object_head):
             head.expansion.dense_dtype = dtype
 
+    def map_heads(self, p2: Sparse2D) -> tuple[DistOutput, DistOutput]:
+        """The road and object heads' outputs on P2 (a shared expansion computed once)."""
+        if not self.config.shared_expansion:
+            return self.road_head(p2), self.object_head(p2)
+        expanded = self.road_head.expand(p2)
+        return self.road_head.predict(expanded), self.object_head.predict(expanded)
+
     def forward(self, points: PointBatch) -> ModelOutput:
         feats = self.backbone(points)
-        return ModelOutput(
-            backbone=feats,
-            road=self.road_head(feats.p2),
-            object=self.object_head(feats.p2),
-            det=self.det_head(feats.p4),
-        )
+        road, obj = self.map_heads(feats.p2)
+        return ModelOutput(backbone=feats, road=road, object=obj, det=self.det_head(feats.p4))
 
     def loss(
         self,

@@ -66,7 +66,10 @@ class _Heads(nn.Module):
         self.road, self.object = road, obj
 
     def forward(self, p2: Sparse2D) -> tuple[DistOutput, DistOutput]:
-        return self.road(p2), self.object(p2)
+        if self.object.expansion is not self.road.expansion:
+            return self.road(p2), self.object(p2)
+        expanded = self.road.expand(p2)  # shared (ModelConfig.shared_expansion): once
+        return self.road.predict(expanded), self.object.predict(expanded)
 
 
 class HeadsStage:

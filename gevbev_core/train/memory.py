@@ -1,0 +1,42 @@
+"""glibc malloc settings for training: keep freed memory instead of returning it.
+
+A training step allocates and frees the same large buffers every step. By default glibc
+serves allocations above its mmap threshold with fresh mappings and trims the heap top, so
+every step faults its memory in again page by page (docs/platform-notes.md: ~1M minor faults
+and over a second of system time per step on this VM). keep_freed_memory() raises the mmap
+threshold to glibc's maximum and disables trimming, so freed blocks are reused; the process
+keeps its peak heap. Measured by `python -m benchmarks bench_train` (docs/benchmarks).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+
+__all__ = ["keep_freed_memory"]
+
+# mallopt parameters (malloc.h)
+_M_TRIM_THRESHOLD = -1
+_M_TOP_PAD = -2
+_M_MMAP_THRESHOLD = -3
+#: glibc's largest mmap threshold on 64-bit (DEFAULT_MMAP_THRESHOLD_MAX, 4 MiB * 8).
+_MMAP_MAX = 32 * 2**20
+_TOP_PAD = 256 * 2**20
+_NO_TRIM = 2**31 - 1
+
+
+def keep_freed_memory() -> bool:
+    """Set the mallopt values above in this process; False where libc is not glibc (nothing
+    is changed there)."""
+    name = ctypes.util.find_library("c")
+    try:
+        libc = ctypes.CDLL(name or "libc.so.6")
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):
+        return False
+    mallopt.argtypes = [ctypes.c_int, ctypes.c_int]
+    mallopt.restype = ctypes.c_int
+    ok = mallopt(_M_MMAP_THRESHOLD, _MMAP_MAX) == 1
+    ok &= mallopt(_M_TRIM_THRESHOLD, _NO_TRIM) == 1
+    ok &= mallopt(_M_TOP_PAD, _TOP_PAD) == 1
+    return bool(ok)
