@@ -3,9 +3,10 @@
 A training step allocates and frees the same large buffers every step. By default glibc
 serves allocations above its mmap threshold with fresh mappings and trims the heap top, so
 every step faults its memory in again page by page (docs/platform-notes.md: ~1M minor faults
-and over a second of system time per step on this VM). keep_freed_memory() raises the mmap
-threshold to glibc's maximum and disables trimming, so freed blocks are reused; the process
-keeps its peak heap. Measured by `python -m benchmarks bench_train` (docs/benchmarks).
+and over a second of system time per step on this VM). keep_freed_memory() fixes the mmap
+threshold at 32 MiB (the most glibc's dynamic threshold grows to on 64-bit,
+DEFAULT_MMAP_THRESHOLD_MAX), disables trimming and pads heap growth, so freed blocks are
+reused; the process keeps its peak heap. Measured by `python -m benchmarks bench_train` (docs/benchmarks).
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ __all__ = ["keep_freed_memory"]
 _M_TRIM_THRESHOLD = -1
 _M_TOP_PAD = -2
 _M_MMAP_THRESHOLD = -3
-#: glibc's largest mmap threshold on 64-bit (DEFAULT_MMAP_THRESHOLD_MAX, 4 MiB * 8).
+#: glibc's DEFAULT_MMAP_THRESHOLD_MAX on 64-bit (4 MiB * sizeof(long)).
 _MMAP_MAX = 32 * 2**20
 _TOP_PAD = 256 * 2**20
 _NO_TRIM = 2**31 - 1
