@@ -184,19 +184,30 @@ def _parse_noise(text: str) -> tuple[float, float]:
 def _with_model(
     command: str, ckpt: Path | None, job: Callable[[Any], Any], head_precision: str = "fp32"
 ) -> Any:
-    """job(model) with the checkpoint (the shipped weights by default); a GevbevError is
-    printed as `gevbev COMMAND: ...` and gives None."""
+    """job(model) with the checkpoint (the shipped weights by default), after printing how it
+    was trained; a GevbevError is printed as `gevbev COMMAND: ...` and gives None."""
     from gevbev_core.errors import GevbevError
-    from gevbev_core.model.checkpoint import load_checkpoint
+    from gevbev_core.model.checkpoint import checkpoint_summary, load_checkpoint
     from gevbev_ros.weights import DEFAULT_WEIGHTS
 
     try:
-        model, _ = load_checkpoint(ckpt or DEFAULT_WEIGHTS)
+        path = ckpt or DEFAULT_WEIGHTS
+        model, state = load_checkpoint(path)
+        print(f"checkpoint {path}: {_fmt_summary(checkpoint_summary(state))}")
         model.set_head_precision(head_precision)
         return job(model)
     except GevbevError as exc:
         print(f"gevbev {command}: {exc}", file=sys.stderr)
         return None
+
+
+def _fmt_summary(summary: dict[str, Any]) -> str:
+    """One line of checkpoint_summary: what is recorded, "n/a" where it is not."""
+    keys = ("stage", "variant", "step", "samples_seen", "towns_seen", "cpu_hours")
+    text = ", ".join(f"{k} {'n/a' if summary.get(k) is None else summary[k]}" for k in keys)
+    if "init" in summary:
+        text += f"; built on ({_fmt_summary(summary['init'])})"
+    return text
 
 
 def _write_json(path: Path, data: object) -> str:

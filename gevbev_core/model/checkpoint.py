@@ -62,11 +62,15 @@ def checkpoint_summary(state: dict[str, Any]) -> dict[str, Any]:
     built on (`init`). Missing figures are None (older checkpoints did not record them)."""
     cfg = state.get("model_config", {})
     cpu = state.get("cpu_seconds")
+    samples = state.get("samples_seen")
+    batch = (state.get("train_config") or {}).get("batch_size")
+    if samples is None and state.get("step") is not None and batch is not None:
+        samples = int(state["step"]) * int(batch)  # before samples_seen was recorded
     out: dict[str, Any] = {
         "stage": state.get("stage"),
         "variant": cfg.get("variant"),
         "step": state.get("step"),
-        "samples_seen": state.get("samples_seen"),
+        "samples_seen": samples,
         "towns_seen": state.get("towns_seen"),
         "cpu_hours": None if cpu is None else round(cpu / 3600, 3),
         "data": state.get("data"),

@@ -6,7 +6,8 @@ every step faults its memory in again page by page (docs/platform-notes.md: ~1M 
 and over a second of system time per step on this VM). keep_freed_memory() fixes the mmap
 threshold at 32 MiB (the most glibc's dynamic threshold grows to on 64-bit,
 DEFAULT_MMAP_THRESHOLD_MAX), disables trimming and pads heap growth, so freed blocks are
-reused; the process keeps its peak heap. Measured by `python -m benchmarks bench_train` (docs/benchmarks).
+reused; the process keeps its peak heap. Measured by `python -m benchmarks bench_train`
+(docs/benchmarks).
 """
 
 from __future__ import annotations

@@ -35,6 +35,11 @@ def test_cli_json_equals_the_in_process_result(tiny_split: Path, tmp_path: Path)
     run = subprocess.run(cmd, check=False, capture_output=True, text=True, timeout=600)
     assert run.returncode == 0, run.stderr[-3000:]
     assert "split validate" in run.stdout and "OpenCOOD" in run.stdout
+    # How the shipped model was trained (stage one's 2000 steps of 2 samples).
+    assert (
+        f"checkpoint {DEFAULT_WEIGHTS}: stage n/a, variant gevbev, step 2000, samples_seen 4000"
+        in run.stdout
+    )
     cli = json.loads(out.read_text())
     model, _ = load_checkpoint(DEFAULT_WEIGHTS)
     before = torch.get_num_threads()
