@@ -13,13 +13,20 @@ from benchmarks.record import DOCS, git_commit, machine
 BENCHMARKS = [
     "bench_synth",
     "bench_data",
+    "bench_train",
     "bench_convert",
     "bench_backbone",
     "bench_model",
     "bench_cpm",
     "bench_cpm_latency",
 ]
-WRITE_OWN_RECORD = {"bench_convert", "bench_data", "bench_model", "bench_cpm_latency"}
+WRITE_OWN_RECORD = {
+    "bench_convert",
+    "bench_data",
+    "bench_train",
+    "bench_model",
+    "bench_cpm_latency",
+}
 
 
 def main() -> int:
