@@ -99,16 +99,14 @@ class CoordinateExpansion(nn.Module):
         low = None if self.training else self.dense_dtype
         for conv, bn in self._layers():
             k = conv.kernel_size[0]
-            # The grid in torch's contiguous NCHW layout (a channels-last one, the permuted
-            # [B, H, W, C], made oneDNN reorder it for every conv and its backward).
-            x_in = feats.new_zeros((b, feats.shape[1], h, w))
-            x_in.permute(0, 2, 3, 1)[idx[:, 0], idx[:, 1], idx[:, 2]] = feats
+            grid = feats.new_zeros((b, h, w, feats.shape[1]))
+            grid = grid.index_put((idx[:, 0], idx[:, 1], idx[:, 2]), feats)
             # Sparse weight [C_out, ky, kx, C_in] is torch's cross-correlation kernel
             # [C_out, C_in, ky, kx]: input cell = output cell - padding + offset.
-            w_in = conv.weight.permute(0, 3, 1, 2).contiguous()
+            x_in, w_in = grid.permute(0, 3, 1, 2), conv.weight.permute(0, 3, 1, 2)
             if low is not None:
                 x_in, w_in = x_in.to(low), w_in.to(low)
-            y = F.conv2d(x_in, w_in, padding=k // 2).to(feats.dtype)
+            y = F.conv2d(x_in, w_in, padding=k // 2).to(grid.dtype)
             # A regular conv's output sites: every cell whose window holds an active input.
             occ = F.max_pool2d(occ, k, stride=1, padding=k // 2)
             idx = torch.nonzero(occ[:, 0] > 0)  # sorted by (b, y, x)
