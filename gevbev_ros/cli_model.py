@@ -23,7 +23,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     from gevbev_core.train.loop import TrainConfig, init_distributed, run
     from gevbev_core.train.memory import keep_freed_memory
 
-    keep_freed_memory()  # less CPU per step: docs/benchmarks/bench_train.md
+    keep_freed_memory()  # measured in docs/benchmarks/bench_train.md (not resolved there)
     if args.stage != "one" and args.init is None:
         print(f"gevbev train: --stage {args.stage} needs --init CKPT", file=sys.stderr)
         return 2
