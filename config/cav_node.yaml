@@ -19,3 +19,5 @@
     publish_viewer_layers: true
     summary_period: 5.0        # s
     input_timeout: 10.0        # s: /diagnostics ERROR when no cloud came for this long
+    security: "off"            # CPM signatures: off | sign | enforce (docs/security.md)
+    keys_dir: ""               # key store of gevbev keys init / issue (unless off)

@@ -16,3 +16,5 @@
     ego_length: 4.41           # m, the ego's own car (dropped from the fused boxes)
     ego_width: 1.98            # m
     ego_offset_x: 0.0          # m, its centre ahead of the LiDAR
+    security: "off"            # CPM signatures: off | sign | enforce (docs/security.md)
+    keys_dir: ""               # key store of gevbev keys init / issue (unless off)

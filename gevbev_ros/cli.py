@@ -8,6 +8,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
+from gevbev_ros.cli_keys import add_keys
 from gevbev_ros.cli_model import add_cpm_sweep, add_eval, add_train
 
 Handler = Callable[[argparse.Namespace], int]
@@ -163,6 +164,8 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         deadline_ms=args.deadline_ms,
         echo=args.verbose,
         kill=(args.kill_cav, args.kill_after) if args.kill_cav else None,
+        security=args.security,
+        keys_dir=args.keys,
     )
     if args.link is not None:
         return _demo_on_link(args, config)
@@ -243,6 +246,15 @@ def _add_demo(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--json", type=Path, default=None, help="write the results as JSON")
     p.add_argument("--kill-cav", default=None, help="fault injection: SIGKILL this cav_node")
     p.add_argument("--kill-after", type=float, default=3.0, help="... this many s into the bag")
+    p.add_argument(
+        "--security",
+        choices=("off", "sign", "enforce"),
+        default="enforce",
+        help="signed CPMs (docs/security.md): enforce refuses what fails the checks",
+    )
+    p.add_argument(
+        "--keys", type=Path, default=None, help="key store (default: a new demo CA per run)"
+    )
     p.add_argument("--verbose", action="store_true", help="echo the processes' output")
     p.add_argument(
         "--link",
@@ -306,6 +318,7 @@ SUBCOMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [
     add_cpm_sweep,
     _add_bench,
     _add_demo,
+    add_keys,
 ]
 
 

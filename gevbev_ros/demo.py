@@ -21,7 +21,7 @@ from typing import Any, TypedDict
 
 import numpy as np
 
-from gevbev_ros.meter import STAGE_TWO
+from gevbev_ros.meter import SECURITY, STAGE_TWO
 from gevbev_ros.procs import Child, ProcessGroup
 from gevbev_ros.rosenv import REPO_ROOT, random_domain_id, ros_environment
 from gevbev_ros.topics import (
@@ -61,6 +61,11 @@ class DemoConfig:
     timeout_s: float = 480.0
     echo: bool = False
     kill: tuple[str, float] | None = None  # fault injection: SIGKILL cav_node ID after S s
+    security: str = "enforce"  # the nodes' parameter security: off | sign | enforce
+    keys_dir: Path | None = None  # key store (vehicles missing there are issued); None: a new one
+    # further processes on the demo's domain (name, python arguments), e.g. a test's attacker;
+    # each gets GEVBEV_KEYS_DIR in its environment
+    companions: tuple[tuple[str, tuple[str, ...]], ...] = ()
 
 
 def bag_topics(bag: Path) -> dict[str, str]:
@@ -89,6 +94,9 @@ def run_demo(config: DemoConfig) -> dict[str, Any]:
     started = time.monotonic()
     with tempfile.TemporaryDirectory(prefix="gevbev-demo-") as tmp:
         meter_json = Path(tmp) / "meter.json"
+        keys = demo_keys(config.keys_dir or Path(tmp) / "keys", cavs)
+        env["GEVBEV_KEYS_DIR"] = str(keys)
+        trust = {"security": config.security, "keys_dir": str(keys)}
         try:
             meter = group.start(
                 "cpm_meter",
@@ -109,10 +117,12 @@ def run_demo(config: DemoConfig) -> dict[str, Any]:
                 deadline_ms=config.deadline_ms,
                 u_ego=config.u_ego,
                 checkpoint=ckpt,
+                **trust,
             )
             monitor = start_gt_monitor(group, ego)
-            nodes = [start_cav_node(group, c, ckpt) for c in cavs]
-            wait_ready([meter, ego_node, monitor, *nodes])
+            nodes = [start_cav_node(group, c, ckpt, **trust) for c in cavs]
+            extra = [group.start(name, list(args)) for name, args in config.companions]
+            wait_ready([meter, ego_node, monitor, *nodes, *extra])
             clouds = [f"/cav_{c}/lidar/points" for c in cavs]
             player = group.start(
                 "bag_play",
@@ -161,7 +171,12 @@ def run_demo(config: DemoConfig) -> dict[str, Any]:
         meter_data = json.loads(meter_json.read_text())
     finals = [node_final(n.lines) for n in nodes]
     finals = [f for f in finals if f]  # a killed node leaves none
+    ego_final = node_final(ego_node.lines, "ego_node")
     result = summarize(meter_data["messages"], finals, frames=frames, cavs=cavs)
+    result["security"] = security_summary(
+        config.security, meter_data["messages"], [ego_final, *finals]
+    )
+    result["ego_counters"] = ego_final.get("counters", {})
     result.update(
         {
             "bag": str(config.bag),
@@ -226,11 +241,26 @@ def _stalls(lines: Any) -> int:
     return 0
 
 
+def demo_keys(directory: Path, cavs: list[str]) -> Path:
+    """A key store with a certificate for every CAV: the demo CA made if missing, each
+    vehicle without a certificate there issued one."""
+    from gevbev_core.trust import init_ca, issue
+    from gevbev_core.trust.keystore import vehicle_ids
+
+    if not (directory / "ca.key").is_file():
+        init_ca(directory)
+    have = set(vehicle_ids(directory))
+    for cav in cavs:
+        if cav not in have:
+            issue(directory, cav)
+    return directory
+
+
 def start_cav_node(
     group: ProcessGroup, cav: str, checkpoint: Path, where: Where | None = None, **params: object
 ) -> Child:
     """A cav_node process (/cav_<id>/cav_node) with one torch thread (the vehicles share this
-    machine's cores); params are further ROS parameters; where: its namespace and
+    machine's cores); params are further ROS parameters (security, keys_dir, ...); where: its namespace and
     environment (the radio link)."""
     args = node_arguments(
         namespace=vehicle_namespace(cav),
@@ -289,13 +319,38 @@ def _wait_idle(meter: Any, config: DemoConfig, started: float) -> None:
 _METER_LINE = re.compile(r"cpm_meter: (\d+) msgs")
 
 
-def node_final(lines: Any) -> dict[str, Any]:
-    """The JSON of a cav_node's last "cav_node final: {...}" output line ({} if none)."""
+def node_final(lines: Any, node: str = "cav_node") -> dict[str, Any]:
+    """The JSON of a node's last "<node> final: {...}" output line ({} if none)."""
+    mark = f"{node} final: "
     for line in reversed(list(lines)):
-        if "cav_node final: " in line:
-            data: dict[str, Any] = json.loads(line.split("cav_node final: ", 1)[1])
+        if mark in line:
+            data: dict[str, Any] = json.loads(line.split(mark, 1)[1])
             return data
     return {}
+
+
+def security_summary(
+    mode: str, messages: list[dict[str, Any]], finals: list[dict[str, Any]]
+) -> dict[str, Any]:
+    """{mode, signature_bytes_per_msg (mean SecurityBlock bytes of the metered CPMs),
+    signature_bytes_share (of all CPM bytes), rejected / flagged: {reason: count} summed over
+    the nodes}."""
+    cpms = [m for m in messages if SECURITY in m.get("layer_bytes", {})]
+    sec = [m["layer_bytes"][SECURITY] for m in cpms]
+    total = sum(m["bytes"] for m in cpms)
+    out: dict[str, Any] = {
+        "mode": mode,
+        "signature_bytes_per_msg": float(np.mean(sec)) if sec else None,
+        "signature_bytes_share": sum(sec) / total if total else None,
+        "cpm_messages": len(cpms),
+    }
+    for kind in ("rejected", "flagged"):
+        counts: dict[str, int] = {}
+        for f in finals:
+            for reason, n in f.get("security", {}).get(kind, {}).items():
+                counts[reason] = counts.get(reason, 0) + n
+        out[kind] = dict(sorted(counts.items()))
+    return out
 
 
 def summarize(
@@ -419,6 +474,14 @@ def print_table(r: dict[str, Any]) -> None:
         f"{num(lat['p90'], '.1f')}, max {num(lat['max'], '.1f')}; model inference per CAV "
         f"frame (ms): p50 {num(inf['p50'])}, p90 {num(inf['p90'])}"
     )
+    sec = r.get("security")
+    if sec:
+        print(
+            f"security {sec['mode']}: SecurityBlock {num(sec['signature_bytes_per_msg'])} B per "
+            f"CPM message on average ({num(100 * (sec['signature_bytes_share'] or 0), '.1f')} % "
+            f"of the CPM bytes, {sec['cpm_messages']} messages); refused "
+            f"{sec['rejected'] or 'none'}"
+        )
     print(
         f"frames fused {r['fused_frames']}/{r['frames']}, responses {r['responses']}, late "
         f"{r['late']}, missing {r['missing']}, dropped clouds {r['drops']}; processes "

@@ -18,6 +18,8 @@ MAP_EVALUATION = "gevbev_msgs/msg/MapEvaluation"
 LAYERS = ("road", "object")
 #: The response's stage-two part: proposals and keypoints (no paper count: the paper gives none).
 STAGE_TWO = "stage_two"
+#: A CPM's SecurityBlock (signature, certificate or its digest; docs/security.md).
+SECURITY = "security"
 
 
 @dataclass
@@ -72,7 +74,8 @@ def measure(
     """Record of one raw message; CPM messages are decoded for their per-layer breakdown.
 
     Layer bytes are the standalone CDR size of the layer's part (CellEvidence of a response,
-    the packed mask of a request) without the 4-byte encapsulation header.
+    the packed mask of a request; the SecurityBlock of either) without the 4-byte
+    encapsulation header.
     """
     stamped = msg_class is not None and starts_with_header(msg_class)
     record = MeterRecord(topic, msgtype, header_stamp_ns(raw) if stamped else -1, len(raw))
@@ -93,11 +96,13 @@ def measure(
             record.layer_bytes[layer] = len(serialize_message(part)) - 4
             record.layer_cells[layer] = int(part.num_cells)
         record.layer_bytes[STAGE_TWO] = stage_two_bytes(msg)
+        record.layer_bytes[SECURITY] = len(serialize_message(msg.security)) - 4
     elif msgtype == CPM_REQUEST:
         record.sender = msg.ego_id
         record.mode = request_mode(int(msg.strategy), float(msg.u_threshold))
         modes[(msg.ego_id, int(msg.seq))] = record.mode
         record.layer_bytes = {"road": len(msg.road_mask), "object": len(msg.object_mask)}
+        record.layer_bytes[SECURITY] = len(serialize_message(msg.security)) - 4
         record.layer_cells = {"road": int(msg.road_count), "object": int(msg.object_count)}
     elif msgtype == MAP_EVALUATION:
         record.sender = msg.ego_id
@@ -196,7 +201,7 @@ def write_csv(records: list[MeterRecord], path: Path) -> None:
         writer.writerow(
             ["topic", "msgtype", "stamp_ns", "sender", "bytes"]
             + [f"{kind}_{layer}" for kind in ("bytes", "cells", "paper") for layer in LAYERS]
-            + [f"bytes_{STAGE_TWO}"]
+            + [f"bytes_{STAGE_TWO}", f"bytes_{SECURITY}"]
         )
         for r in records:
             writer.writerow(
@@ -204,7 +209,7 @@ def write_csv(records: list[MeterRecord], path: Path) -> None:
                 + [r.layer_bytes.get(layer, "") for layer in LAYERS]
                 + [r.layer_cells.get(layer, "") for layer in LAYERS]
                 + [r.paper_bytes.get(layer, "") for layer in LAYERS]
-                + [r.layer_bytes.get(STAGE_TWO, "")]
+                + [r.layer_bytes.get(STAGE_TWO, ""), r.layer_bytes.get(SECURITY, "")]
             )
 
 

@@ -20,7 +20,17 @@ ENCODINGS = ("compact", "float32")
 
 
 @dataclass(frozen=True)
-class CavNodeParams:
+class SecurityParams:
+    """Signed CPMs (gevbev_core.trust, docs/security.md)."""
+
+    security: str = param(
+        "off", "CPM signatures: off | sign (sign, check, accept all) | enforce (refuse failures)"
+    )
+    keys_dir: str = param("", "key store of gevbev keys init / issue (needed unless off)")
+
+
+@dataclass(frozen=True)
+class CavNodeParams(SecurityParams):
     cav_id: str = param("", "CAV id: frames are cav_<id>/lidar (required)")
     checkpoint: str = param("", "model checkpoint (.pt); empty: the shipped default weights")
     device: str = param("cpu", "torch device: cpu or cuda")
@@ -79,7 +89,7 @@ class EgoCarParams:
 
 
 @dataclass(frozen=True)
-class EgoNodeParams(EgoCarParams):
+class EgoNodeParams(EgoCarParams, SecurityParams):
     ego_id: str = param("", "the ego CAV id (its frame is cav_<id>/lidar)")
     cavs: list[str] = param([""], "cooperative CAV ids expected to answer (for 'missing')")  # noqa: RUF009
     modes: list[str] = param(list(MODES), "request modes; the first is the fused output")  # noqa: RUF009

@@ -12,6 +12,7 @@ set(msg_files
   "msg/EvidenceLayer.msg"
   "msg/EvidentialMap.msg"
   "msg/CellEvidence.msg"
+  "msg/SecurityBlock.msg"
   "msg/CpmRequest.msg"
   "msg/CpmResponse.msg"
   "msg/BoxArray.msg"

@@ -17,12 +17,13 @@ __all__ = ["Admission", "Arrival", "Pending", "PendingTable", "WireSize"]
 @dataclass(frozen=True)
 class WireSize:
     """Bytes of one received response: total (as received), its road and object cell
-    evidence and its stage-two part (proposals + keypoints)."""
+    evidence, its stage-two part (proposals + keypoints) and its security block."""
 
     total: int = 0
     road: int = 0
     object: int = 0
     stage_two: int = 0
+    security: int = 0
 
 
 @dataclass(frozen=True)

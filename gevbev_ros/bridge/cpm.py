@@ -332,8 +332,9 @@ _STAGE_TWO_ARRAYS = (
 
 
 def wire_size(msg: Any, received: int) -> WireSize:
-    """WireSize of a CpmResponse received as `received` bytes: its layers' standalone CDR
-    size (without the 4-byte encapsulation header) and its stage-two part."""
+    """WireSize of a CpmResponse received as `received` bytes: its layers' and its security
+    block's standalone CDR size (without the 4-byte encapsulation header) and its stage-two
+    part."""
     from rclpy.serialization import serialize_message
 
     return WireSize(
@@ -341,4 +342,5 @@ def wire_size(msg: Any, received: int) -> WireSize:
         road=len(serialize_message(msg.road)) - 4,
         object=len(serialize_message(msg.object)) - 4,
         stage_two=stage_two_bytes(msg),
+        security=len(serialize_message(msg.security)) - 4,
     )

@@ -11,10 +11,15 @@ from gevbev_ros.bridge.geometry import header
 
 
 def fusion_stats_to_msg(
-    outcome: FusionOutcome, boxes: FusedBoxes | None, latency_ms: float, frame_id: str
+    outcome: FusionOutcome,
+    boxes: FusedBoxes | None,
+    latency_ms: float,
+    frame_id: str,
+    rejected: int = 0,
 ) -> FusionStats:
     """FusionStats of one fused request: per fused sender its bytes and cells, what was
-    dropped, the refinement's counts (boxes: the stage-two result, None if not fused)."""
+    dropped, the refinement's counts (boxes: the stage-two result, None if not fused);
+    rejected: responses the trust checks refused so far."""
     p, stats = outcome.pending, outcome.result.stats
     request, used = p.request, outcome.used
 
@@ -43,4 +48,6 @@ def fusion_stats_to_msg(
         responses_invalid=outcome.invalid,
         missing=list(stats.missing),
         latency_ms=float(latency_ms),
+        security_bytes=per_sender([a.wire.security for a in used]),
+        responses_rejected=int(rejected),
     )

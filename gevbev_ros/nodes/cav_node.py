@@ -50,13 +50,16 @@ class CavNode:
         from gevbev_core.cooperative import Responder
         from gevbev_core.cooperative.poses import PoseBook
         from gevbev_core.data.types import GridSpec
+        from gevbev_core.trust import Gate
         from gevbev_ros.bridge.cpm import KeypointPacker
         from gevbev_ros.bridge.msgtypes import default_qos
+        from gevbev_ros.bridge.security import request_qos
         from gevbev_ros.weights import load_perception
 
         if not params.cav_id:
             raise ValueError("cav_node: parameter cav_id is required (e.g. -p cav_id:=641)")
         self.node, self.params, self.log = node, params, node.get_logger()
+        self.gate = Gate.open(params.security, params.keys_dir, params.cav_id)
         self.perception = load_perception(
             params.checkpoint, params.device, params.threads, params.head_precision
         )
@@ -70,6 +73,7 @@ class CavNode:
         self.packer = KeypointPacker()
         self.encoding = params.cpm_encoding  # live, as are u_coop and keypoint_encoding
         self.keypoint_encoding = params.keypoint_encoding
+        self.request_class = CpmRequest
         self.counters = Counters()
         self.health = Health(["points"], WARN_ON, stale_s=params.input_timeout)
         self.lock, self.wake, self.stopping = threading.Lock(), threading.Event(), False
@@ -93,7 +97,9 @@ class CavNode:
         cloud_qos = default_qos("sensor_msgs/msg/PointCloud2", "")
         node.create_subscription(PointCloud2, "~/input/points", self.on_cloud, cloud_qos)
         node.create_subscription(PoseStamped, "~/input/pose", self.on_pose, rel)
-        node.create_subscription(CpmRequest, "~/input/cpm_request", self.on_request, rel)
+        node.create_subscription(
+            CpmRequest, "~/input/cpm_request", self.on_request, request_qos(), raw=True
+        )
         node.create_timer(params.summary_period, self.summary)
         watch_live(node, CavNodeParams, self.set_live)
         self.worker = threading.Thread(target=self.run, name="inference", daemon=True)
@@ -131,12 +137,16 @@ class CavNode:
             self.counters.add("bad_pose")
             self.log.error(f"pose: {exc}")
 
-    def on_request(self, msg: Any) -> None:
+    def on_request(self, raw: bytes) -> None:
         from gevbev_core.errors import CpmDecodeError
         from gevbev_ros.bridge.cpm import request_from_msg
+        from gevbev_ros.bridge.security import receive
 
-        if msg.ego_id == self.params.cav_id:
-            return  # our own request (we are the ego's cav_node): nothing to decode
+        msg = receive(
+            raw, self.request_class, self.gate, self.counters, skip=self.own_request, log=self.log
+        )
+        if msg is None:
+            return
         try:
             request = request_from_msg(msg)
         except (CpmDecodeError, ValueError) as exc:
@@ -145,6 +155,10 @@ class CavNode:
             return
         self.counters.add("requests")
         self.publish_answers(self.responder.submit(request))
+
+    def own_request(self, ego_id: str, key: tuple[object, ...]) -> bool:
+        """Our own request (we are the ego's cav_node): nothing to check or decode."""
+        return ego_id == self.params.cav_id
 
     # ------------------------------------------------------------------ inference thread
     def run(self) -> None:
@@ -269,7 +283,7 @@ class CavNode:
         """Publish the responses among `answers`; count the rest by what became of them."""
         from gevbev_core.cooperative import AnswerKind
         from gevbev_ros.bridge.cpm import response_to_msg
-        from gevbev_ros.bridge.wire import wire_bytes
+        from gevbev_ros.bridge.security import sign_to_wire
 
         for a in answers:
             if a.kind not in (AnswerKind.ANSWERED, AnswerKind.OLDER_FRAME):
@@ -285,7 +299,7 @@ class CavNode:
                     keypoint_encoding=self.keypoint_encoding,  # type: ignore[arg-type]
                     packer=self.packer,
                 )  # fmt: skip
-                data = wire_bytes(msg)
+                data = sign_to_wire(msg, self.gate)
                 t_msg = time.monotonic()
                 self.pub_resp.publish(data)
             except Exception as exc:
@@ -327,6 +341,7 @@ class CavNode:
             "published_responses": self.published,
             "answer_ms": self.answer_ms,
             "answer_stages_ms": self.answer_stages,
+            "security": self.gate.summary(),
         }
 
     def close(self) -> None:

@@ -14,6 +14,7 @@ runs on a worker thread. Topics are private (the demo remaps them, docs/dataflow
 
 from __future__ import annotations
 
+import json
 import sys
 from collections import OrderedDict
 from collections.abc import Sequence
@@ -44,7 +45,9 @@ class EgoNode:
 
         from gevbev_core.cooperative import PendingTable, RequestMode, RequestPlanner
         from gevbev_core.data.types import GridSpec
+        from gevbev_core.trust import Gate
         from gevbev_ros.bridge.msgtypes import default_qos
+        from gevbev_ros.bridge.security import request_qos
         from gevbev_ros.weights import load_roi_head
 
         if not params.ego_id:
@@ -52,6 +55,7 @@ class EgoNode:
         if not params.modes or any(m not in MODES for m in params.modes):
             raise ValueError(f"ego_node: modes must be among {MODES}, got {params.modes}")
         self.node, self.params, self.log = node, params, node.get_logger()
+        self.gate = Gate.open(params.security, params.keys_dir, params.ego_id)
         self.modes = [RequestMode(m) for m in params.modes]
         self.grid = GridSpec.centered(params.grid_extent, params.grid_resolution)
         self.frame_id = f"cav_{params.ego_id}/lidar"
@@ -92,7 +96,7 @@ class EgoNode:
         sub(BoxArray, "~/input/proposals", self.on_own("proposals"), rel)
         if self.roi_head is not None:
             sub(PointCloud2, "~/input/keypoints", self.on_own("keypoints"), rel)
-        qos = default_qos("gevbev_msgs/msg/CpmResponse", "")
+        qos = request_qos()
         for cav in self.expected:
             sub(CpmResponse, f"~/input/cpm_response/cav_{cav}", self.on_response, qos, raw=True)
         node.create_timer(0.005, self.check_deadlines)
@@ -148,7 +152,7 @@ class EgoNode:
         from gevbev_core.cpm.select import road_cells_in_frame
         from gevbev_ros.bridge.cpm import request_to_msg
         from gevbev_ros.bridge.evidential import map_from_msg
-        from gevbev_ros.bridge.wire import wire_bytes
+        from gevbev_ros.bridge.security import sign_to_wire
 
         try:
             data = map_from_msg(msg)
@@ -173,24 +177,26 @@ class EgoNode:
                 self.counters.add(f"no_hd_map_for_{mode.value}")
                 continue
             self.table.open(Pending(mode.value, request, view, now))
-            self.pub_request.publish(wire_bytes(request_to_msg(request, data.frame_id)))
+            self.pub_request.publish(
+                sign_to_wire(request_to_msg(request, data.frame_id), self.gate)
+            )
             self.counters.add(f"requests_{mode.value}")
 
-    def on_response(self, raw: bytes) -> None:
-        from rclpy.serialization import deserialize_message
+    def not_ours(self, sender_id: str, key: tuple[object, ...]) -> bool:
+        """A response to another ego: neither checked nor decoded."""
+        return key[0] != self.params.ego_id
 
+    def on_response(self, raw: bytes) -> None:
         from gevbev_core.cooperative import Admission, Arrival
         from gevbev_core.errors import CpmDecodeError
         from gevbev_ros.bridge.cpm import response_from_msg, wire_size
+        from gevbev_ros.bridge.security import receive
 
         arrival_ns = self.now_ns()
-        try:
-            msg = deserialize_message(raw, self.response_class)
-        except Exception as exc:
-            self.counters.add("undecodable_responses")
-            self.log.error(f"undecodable CpmResponse ({len(raw)} bytes): {exc}")
-            return
-        if msg.ego_id != self.params.ego_id:
+        msg = receive(
+            raw, self.response_class, self.gate, self.counters, skip=self.not_ours, log=self.log
+        )
+        if msg is None:
             return
         seq = int(msg.request_seq)
         request = self.table.request(seq)
@@ -201,6 +207,10 @@ class EgoNode:
                 response = response_from_msg(msg, request, keypoint_channels=channels)
             except (CpmDecodeError, ValueError) as exc:
                 problem = str(exc)
+            if response is not None and (reason := self.gate.plausible(response, request)):
+                self.counters.add(f"rejected_{reason.value}")
+                self.log.warning(f"response from {msg.sender_id!r} to seq {seq}: {reason.value}")
+                return
         arrival = Arrival(msg.sender_id, arrival_ns, response, wire_size(msg, len(raw)), problem)
         admission, done = self.table.add(seq, arrival)
         if admission in (Admission.LATE, Admission.UNKNOWN):
@@ -262,7 +272,11 @@ class EgoNode:
         self.counters.add("responses_missing", len(stats.missing))
         self.latencies.append(latency_ms)
         self.pub_stats.publish(
-            wire_bytes(fusion_stats_to_msg(out, boxes, latency_ms, self.frame_id))
+            wire_bytes(
+                fusion_stats_to_msg(
+                    out, boxes, latency_ms, self.frame_id, self.gate.rejected.total()
+                )
+            )
         )
 
     def publish_boxes(self, out: Any) -> Any:
@@ -319,6 +333,13 @@ class EgoNode:
             name = f"gevbev/ego_node/{self.params.ego_id}"
             self.pub_diag.publish(health_to_msg(report, name, self.params.ego_id, self.now_ns()))
 
+    def final(self) -> dict[str, Any]:
+        return {
+            "ego_id": self.params.ego_id,
+            "counters": dict(self.counters.values),
+            "security": self.gate.summary(),
+        }
+
     def close(self) -> None:
         self.worker.shutdown(wait=True, cancel_futures=False)
 
@@ -329,6 +350,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     def done(ego: EgoNode) -> None:
         ego.close()
         ego.summary(publish=False)  # the context may already be shut down (Ctrl-C)
+        print(f"ego_node final: {json.dumps(ego.final())}", flush=True)
 
     return run_node(
         "ego_node", lambda n: EgoNode(n, declare(n, EgoNodeParams)), argv, on_exit=done

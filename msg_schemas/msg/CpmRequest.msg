@@ -24,3 +24,6 @@ builtin_interfaces/Time deadline    # responses arriving later are not fused
 string[] recipients                 # CAV ids asked to answer; empty = every CAV in range
 bool stage_two                      # also answer with proposals and keypoints (stage two);
                                     # the ego asks for them once per frame (primary mode)
+
+# Trust (docs/security.md): keep it the LAST field; new fields go above it.
+SecurityBlock security              # signature over the CDR bytes of every field above

@@ -29,3 +29,6 @@ uint8 keypoint_encoding             # KEYPOINTS_*
 float32[] keypoint_xyz              # [Q * 3] m, sender frame
 float32[] keypoint_features         # [Q * C] learned features
 uint8[] keypoint_packed             # COMPACT payload
+
+# Trust (docs/security.md): keep it the LAST field; new fields go above it.
+SecurityBlock security              # signature over the CDR bytes of every field above

@@ -13,6 +13,7 @@ MSG_TYPES = (
     "EvidenceLayer",
     "EvidentialMap",
     "CellEvidence",
+    "SecurityBlock",
     "CpmRequest",
     "CpmResponse",
     "BoxArray",
@@ -50,6 +51,18 @@ def _cells(m: Any, n: int) -> Any:
     )
 
 
+def _security(m: Any, certificate: bool) -> Any:
+    rng = np.random.default_rng(11)
+    b = m.SecurityBlock
+    return b(
+        signer=b.SIGNER_CERTIFICATE if certificate else b.SIGNER_DIGEST,
+        certificate=to_seq(rng.integers(0, 256, 119 if certificate else 0), np.uint8),
+        digest=to_seq(rng.integers(0, 256, 8), np.uint8),
+        generation_time=1_700_000_000_123_456_789,
+        signature=to_seq(rng.integers(0, 256, 64), np.uint8),
+    )
+
+
 def sample(name: str) -> Any:
     """A populated instance of gevbev_msgs/msg/<name>."""
     import gevbev_msgs.msg as m
@@ -75,6 +88,8 @@ def sample(name: str) -> Any:
         )
     if name == "CellEvidence":
         return _cells(m, 777)
+    if name == "SecurityBlock":
+        return _security(m, certificate=True)
     if name == "CpmRequest":
         mask = np.random.default_rng(3).integers(0, 256, 62500 // 8, dtype=np.uint8)
         return m.CpmRequest(
@@ -92,6 +107,7 @@ def sample(name: str) -> Any:
             object_mask=to_seq(np.array([7, 0, 0]), np.uint8),
             deadline=Time(sec=1700000000, nanosec=173456789),
             recipients=["650", "659"],
+            security=_security(m, certificate=True),
         )
     if name == "CpmResponse":
         rng = np.random.default_rng(5)
@@ -111,6 +127,7 @@ def sample(name: str) -> Any:
             keypoint_feature_dim=32,
             keypoint_xyz=to_seq(rng.normal(0, 20, 3 * 300), np.float32),
             keypoint_features=to_seq(rng.normal(0, 1, 32 * 300), np.float32),
+            security=_security(m, certificate=False),
         )
     if name == "BoxArray":
         rng = np.random.default_rng(7)
@@ -143,6 +160,8 @@ def sample(name: str) -> Any:
             responses_invalid=0,
             missing=["663"],
             latency_ms=12.5,
+            security_bytes=to_seq(np.array([96, 96]), np.uint32),
+            responses_rejected=3,
         )
     if name == "MapEvaluation":
         return m.MapEvaluation(

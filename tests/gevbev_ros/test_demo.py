@@ -56,3 +56,8 @@ def test_demo_on_one_core_fuses_every_frame_and_beats_the_ego_alone(
         assert round(r["iou_fused"][layer], 1) == printed[2]
         assert set(r["bytes_per_frame"][layer]) == {"share_all", "cpm_all", "cpm_road"}
     assert r["drops"] == 0 and r["fused_frames"] == 8
+    # signed CPMs (enforce, the demo's default): nothing honest refused, the overhead shown
+    sec = r["security"]
+    assert sec["mode"] == "enforce" and sec["rejected"] == {} and sec["cpm_messages"] == 72
+    assert 100 <= sec["signature_bytes_per_msg"] <= 230  # digest ~100 B, + 119 B certificate
+    assert f"security enforce: SecurityBlock {sec['signature_bytes_per_msg']:,.0f} B" in text

@@ -1,0 +1,180 @@
+"""Signed CPMs on the wire: the SecurityBlock <-> SecurityData, signing a message's exact CDR
+body, and reading a received one's sender, key and security block without deserializing it."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+from gevbev_msgs.msg import SecurityBlock
+
+from gevbev_core.trust import Gate, Reason, SecurityData, SignerKind
+from gevbev_ros.bridge.arrays import to_seq
+from gevbev_ros.bridge.cdr import CdrError, Cursor, Writer, walk
+from gevbev_ros.bridge.wire import pad_cdr, wire_bytes
+
+__all__ = [
+    "MAX_BYTES",
+    "SignedHead",
+    "read_signed",
+    "receive",
+    "request_qos",
+    "security_to_msg",
+    "sign_to_wire",
+]
+
+SECURITY_FIELD = "security"
+#: Per message type: the field naming the sender and the fields that make its replay key.
+_IDENTITY = {
+    "CpmRequest": ("ego_id", ("seq",)),
+    "CpmResponse": ("sender_id", ("ego_id", "request_seq")),
+}
+#: The largest message a checking node reads, by type (bytes): a request's two masks of a
+#: 1000 x 1000 grid packed (2 x 125 kB) with room to spare; a response with float32
+#: evidence for every cell of a 500 x 500 grid in both layers (6 MB) and a full stage-two
+#: share. Anything larger is refused unread as oversize.
+MAX_BYTES = {"CpmRequest": 1 << 20, "CpmResponse": 16 << 20}
+#: Subscription depth for CPMs: a flood overwrites its own backlog, it does not queue up.
+QUEUE_DEPTH = 10
+
+
+def security_to_msg(sec: SecurityData) -> Any:
+    import numpy as np
+
+    return SecurityBlock(
+        signer=int(sec.signer),
+        certificate=to_seq(np.frombuffer(sec.certificate, np.uint8), np.uint8),
+        digest=to_seq(np.frombuffer(sec.digest, np.uint8), np.uint8),
+        generation_time=int(sec.generation_ns),
+        signature=to_seq(np.frombuffer(sec.signature, np.uint8), np.uint8),
+    )
+
+
+def _body(data: bytes, msg_class: Any) -> tuple[bytes, Any]:
+    layout = walk(data, msg_class)
+    if list(layout.offsets)[-1] != SECURITY_FIELD:
+        raise CdrError(f"{msg_class.__name__}: its last field is not {SECURITY_FIELD}")
+    return data[4 : layout.offsets[SECURITY_FIELD]], layout
+
+
+def sign_to_wire(msg: Any, gate: Gate) -> bytes:
+    """The wire bytes of `msg` (a CpmRequest / CpmResponse, its security block ignored) with
+    the security block of `gate` (empty when security is off) over the exact bytes sent
+    before it. Serialized once: the serializer leaves its padding bytes unset, so a second
+    serialization of the same message need not repeat the signed bytes."""
+    from rclpy.serialization import serialize_message
+
+    if gate.signer is None:
+        msg.security = SecurityBlock()
+        return wire_bytes(msg)
+    msg.security = SecurityBlock()
+    data = serialize_message(msg)
+    body, layout = _body(data, type(msg))
+    sec = gate.sign(body)
+    out = Writer(data[: layout.offsets[SECURITY_FIELD]], layout.little)
+    out.u8(int(sec.signer))
+    out.octets(sec.certificate)
+    out.octets(sec.digest)
+    out.u64(sec.generation_ns)
+    out.octets(sec.signature)
+    return pad_cdr(bytes(out.out))
+
+
+@dataclass(frozen=True)
+class SignedHead:
+    """What a receiver checks before deserializing: the claimed sender, the replay key, the
+    signed body bytes and the security block; security_bytes: the block's size on the wire."""
+
+    sender_id: str
+    key: tuple[object, ...]
+    body: bytes
+    security: SecurityData
+    security_bytes: int
+
+
+def read_signed(data: bytes, msg_class: Any) -> SignedHead:
+    """The SignedHead of received bytes of `msg_class`; CdrError if they are malformed."""
+    sender_field, key_fields = _IDENTITY[msg_class.__name__]
+    body, layout = _body(data, msg_class)
+    cur = Cursor(data, layout.offsets[SECURITY_FIELD], layout.little)
+    signer = cur.u8()
+    if signer not in (k.value for k in SignerKind):
+        raise CdrError(f"SecurityBlock.signer {signer} is unknown")
+    cert, digest, gen, sig = cur.octets(), cur.octets(), cur.u64(), cur.octets()
+    key = tuple(layout.string(f) if f.endswith("_id") else layout.uint32(f) for f in key_fields)
+    return SignedHead(
+        layout.string(sender_field),
+        key,
+        body,
+        SecurityData(SignerKind(signer), cert, digest, gen, sig),
+        layout.end - layout.offsets[SECURITY_FIELD],
+    )
+
+
+def request_qos() -> Any:
+    """Reliable keep-last QUEUE_DEPTH: what the CPM subscriptions use."""
+    from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+    return QoSProfile(
+        depth=QUEUE_DEPTH, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE
+    )
+
+
+Skip = Callable[[str, tuple[object, ...]], bool]
+
+
+def receive(
+    raw: bytes, msg_class: Any, gate: Gate, counters: Any, *, skip: Skip | None = None,
+    log: Any = None,
+) -> Any | None:  # fmt: skip
+    """The deserialized message of received bytes, or None: not for us (skip(sender, key)
+    true), refused by `gate` (enforce: counted in counters as rejected_<reason>), or
+    undecodable (counted as undecodable_<type>). The cheap checks (size, layout, sender,
+    freshness, replay) come before the signature, the signature before deserializing."""
+    from rclpy.serialization import deserialize_message
+
+    name = msg_class.__name__
+    sender_field, key_fields = _IDENTITY[name]
+
+    def count(reason: Reason, why: str) -> None:
+        key = f"rejected_{reason.value}"
+        counters.add(key)
+        n = counters[key]
+        if log is not None and n & (n - 1) == 0:  # the 1st, 2nd, 4th, ... (floods)
+            log.warning(f"{name} refused ({reason.value}, {n} so far): {why}")
+
+    def refuse(reason: Reason, why: str) -> bool:
+        if not gate.refuse(reason):
+            return False
+        count(reason, why)
+        return True
+
+    if gate.checking:
+        if len(raw) > MAX_BYTES[name] and refuse(Reason.OVERSIZE, f"{len(raw)} bytes"):
+            return None
+        try:
+            head: SignedHead | None = read_signed(raw, msg_class)
+        except CdrError as exc:
+            if refuse(Reason.UNDECODABLE, str(exc)):
+                return None
+            head = None
+        if head is not None:
+            if skip is not None and skip(head.sender_id, head.key):
+                return None
+            reason = gate.admit(head.sender_id, head.key, head.body, head.security)
+            if reason is not None:
+                count(reason, f"from {head.sender_id!r}, key {head.key}")
+                return None
+    try:
+        msg = deserialize_message(raw, msg_class)
+    except Exception as exc:
+        counters.add(f"undecodable_{name.removeprefix('Cpm').lower()}s")
+        if log is not None:
+            log.error(f"undecodable {name} ({len(raw)} bytes): {exc}")
+        return None
+    if skip is not None and not gate.checking:
+        key = tuple(getattr(msg, f) for f in key_fields)
+        if skip(getattr(msg, sender_field), key):
+            return None
+    return msg
