@@ -189,6 +189,11 @@ def run_demo(config: DemoConfig) -> dict[str, Any]:
             "stale_shm_files": group.stale_shm(),
             "killed": config.kill[0] if config.kill else None,
             "published_responses": {f["cav_id"]: f["published_responses"] for f in finals},
+            "fusion_stats": [
+                {"mode": m["mode"], **m["extra"]}
+                for m in meter_data["messages"]
+                if m["msgtype"].endswith("/FusionStats")
+            ],
             "metered_responses": [
                 [m["sender"], m["topic"], m["bytes"], _seq_of(m)]
                 for m in meter_data["messages"]

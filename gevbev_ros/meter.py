@@ -123,6 +123,10 @@ def measure(
             "invalid": int(msg.responses_invalid),
             "missing": list(msg.missing),
             "senders": list(msg.senders),
+            "response_bytes": [int(v) for v in msg.response_bytes],
+            "object_cells": [int(v) for v in msg.object_cells],
+            "security_bytes": [int(v) for v in msg.security_bytes],
+            "rejected": int(msg.responses_rejected),
             "keypoints_used": int(msg.keypoints_used),
             "boxes_refined": int(msg.boxes_refined),
         }

@@ -98,4 +98,9 @@ def _yaml(value: object) -> str:
         return "[" + ",".join(f"'{v}'" if isinstance(v, str) else _yaml(v) for v in value) + "]"
     if isinstance(value, bool):
         return "true" if value else "false"
+    if isinstance(value, str) and value.lower() in _YAML_WORDS:
+        return f"'{value}'"  # text, not the boolean or null YAML would read
     return str(value)
+
+
+_YAML_WORDS = frozenset({"off", "on", "yes", "no", "y", "n", "true", "false", "null", "~"})

@@ -55,8 +55,10 @@ class SecurityMode(StrEnum):
 
     @staticmethod
     def parse(value: str, where: str) -> SecurityMode:
+        """The mode named `value`; "False" too means off (YAML 1.1 reads `-p security:=off`
+        as the boolean false)."""
         try:
-            return SecurityMode(value)
+            return SecurityMode("off" if value == "False" else value)
         except ValueError:
             raise TrustError(
                 f"{where}: security {value!r} unknown: use off, sign or enforce"

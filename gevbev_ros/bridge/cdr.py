@@ -55,8 +55,10 @@ class Layout:
             raise CdrError(f"field {name}: not UTF-8") from exc
 
 
-def walk(data: bytes, msg_class: Any) -> Layout:
-    """The Layout of `data`, the serialized bytes of one `msg_class` message."""
+def walk(data: bytes, msg_class: Any, lengths: list[int] | None = None) -> Layout:
+    """The Layout of `data`, the serialized bytes of one `msg_class` message; the offsets of
+    every string and sequence length field are appended to `lengths` when given (where a
+    fuzzer sets huge lengths)."""
     if len(data) < _ENCAP or data[0] != 0 or data[1] not in (0, 1):
         raise CdrError("not a plain CDR encapsulation (representation 0x0000 / 0x0001)")
     little = data[1] == 1
@@ -65,7 +67,7 @@ def walk(data: bytes, msg_class: Any) -> Layout:
     for name, node in _plan(msg_class):
         off = _align_to(off, node[1])
         offsets[name] = off
-        off = _skip(data, off, node, little)
+        off = _skip(data, off, node, little, lengths)
     return Layout(data, little, offsets, off)
 
 
@@ -108,25 +110,27 @@ def _align_to(off: int, n: int) -> int:
     return off + (-(off - _ENCAP) % n) if n > 1 else off
 
 
-def _length(data: bytes, off: int, little: bool) -> int:
+def _length(data: bytes, off: int, little: bool, lengths: list[int] | None) -> int:
+    if lengths is not None:
+        lengths.append(off)
     if off + 4 > len(data):
         raise CdrError(f"length field at byte {off} past the end ({len(data)} bytes)")
     n: int = struct.unpack_from("<I" if little else ">I", data, off)[0]
     return n
 
 
-def _skip(data: bytes, off: int, node: Node, little: bool) -> int:
+def _skip(data: bytes, off: int, node: Node, little: bool, lengths: list[int] | None) -> int:
     """Offset after one value of plan `node` starting at (aligned) `off`."""
     kind = node[0]
     if kind == "basic":
         end = off + node[2]
     elif kind == "string":
-        end = off + 4 + node[2] * _length(data, off, little)
+        end = off + 4 + node[2] * _length(data, off, little, lengths)
     elif kind in ("seq", "array"):
         if kind == "array":
             element, n, end = node[2], node[3], off
         else:
-            element, n, end = node[2], _length(data, off, little), off + 4
+            element, n, end = node[2], _length(data, off, little, lengths), off + 4
         if element[0] == "basic":
             size = element[2]
             end = (_align_to(end, size) if n else end) + n * size
@@ -134,11 +138,11 @@ def _skip(data: bytes, off: int, node: Node, little: bool) -> int:
             if n > len(data):  # every element takes at least one byte
                 raise CdrError(f"sequence of {n} elements at byte {off} past the end")
             for _ in range(n):
-                end = _skip(data, _align_to(end, element[1]), element, little)
+                end = _skip(data, _align_to(end, element[1]), element, little, lengths)
     else:
         end = off
         for _, field in node[2]:
-            end = _skip(data, _align_to(end, field[1]), field, little)
+            end = _skip(data, _align_to(end, field[1]), field, little, lengths)
     if end > len(data):
         raise CdrError(f"field at byte {off} ends at {end}, past the end ({len(data)} bytes)")
     return end

@@ -136,6 +136,8 @@ class CavNode:
         except ValueError as exc:
             self.counters.add("bad_pose")
             self.log.error(f"pose: {exc}")
+            return
+        self.counters.add("poses")
 
     def on_request(self, raw: bytes) -> None:
         from gevbev_core.errors import CpmDecodeError

@@ -123,6 +123,8 @@ class EgoNode:
         except ValueError as exc:
             self.counters.add("bad_hd_map")
             self.log.error(f"hd_map: {exc}")
+            return
+        self.counters.add("hd_maps")
 
     def on_own(self, kind: str) -> Any:
         """Callback keeping the ego's own proposals / keypoints of the last frames by stamp."""
@@ -139,6 +141,7 @@ class EgoNode:
                 self.counters.add(f"bad_{kind}")
                 self.log.error(f"own {kind}: {exc}")
                 return
+            self.counters.add(f"own_{kind}")
             self.own[(kind, ns_from_time(msg.header.stamp))] = value
             while len(self.own) > 20:
                 self.own.popitem(last=False)

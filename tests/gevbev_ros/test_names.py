@@ -34,6 +34,9 @@ def test_the_demo_layout_keeps_the_shared_names() -> None:
     )
     assert args == ["--ros-args", "-r", "__ns:=/cav_7", "-r", "~/a:=/b", "-p", "cavs:=['1']",
                     "-p", "x:=true"]  # fmt: skip
+    # words YAML would read as booleans stay text: security:=off is not false
+    assert node_arguments(params={"security": "off", "id": "641"})[1:] == [
+        "-p", "security:='off'", "-p", "id:=641"]  # fmt: skip
 
 
 def _graph(node: object, name: str, ns: str, timeout: float = 60.0) -> tuple[set, set]:

@@ -269,6 +269,42 @@ def test_decode_compact_random_bytes_never_crash() -> None:
         assert c.size == k and np.all(req[c]) and np.all(np.isfinite(e)) and np.all(e >= 0)
 
 
+def test_decode_compact_mutated_valid_payloads_both_outcomes() -> None:
+    """Random bytes never decode (above); mutations of VALID payloads do, often enough that
+    the check of the decoded output runs: bit flips, byte overwrites, truncation and
+    extension of real encodings, every compressor, both code widths."""
+    rng = np.random.default_rng(5)
+    outcomes = {"decoded": 0, "refused": 0}
+    for i in range(3000):
+        req, cells, ev = plausible_layer(rng, 40, 40)
+        compressor = ("zlib", "lzma", "none")[i % 3]
+        data = bytearray(
+            encode_compact(req, cells, ev, bits=(8, 16)[i % 2], compressor=compressor)
+        )
+        kind = rng.integers(4)
+        if kind == 0:  # flip 1-3 bits anywhere
+            for pos in rng.integers(0, 8 * len(data), rng.integers(1, 4)):
+                data[pos // 8] ^= 1 << (pos % 8)
+        elif kind == 1:  # overwrite a byte (header fields included)
+            data[rng.integers(len(data))] = rng.integers(256)
+        elif kind == 2:
+            del data[rng.integers(len(data)) :]
+        else:
+            data += rng.integers(0, 256, rng.integers(1, 9), dtype=np.uint8).tobytes()
+        try:
+            c, e = decode_compact(bytes(data), req)
+        except CpmDecodeError:
+            outcomes["refused"] += 1
+            continue
+        outcomes["decoded"] += 1
+        assert c.dtype == np.uint32 and np.all(np.diff(c.astype(np.int64)) > 0)
+        assert np.all(req[c]) and e.shape == (c.size, 2)
+        assert np.all(np.isfinite(e)) and np.all(e >= 0)
+    # both outcomes, each in a good share of the cases
+    # measured with this seed: 420 decoded, 2,580 refused
+    assert min(outcomes.values()) >= 300, outcomes
+
+
 def test_decompression_bomb_is_cut_off() -> None:
     req = np.ones(N, bool)  # the largest honest payload: N / 8 + 2 N bytes
     bomb = zlib.compress(b"\0" * 50_000_000, 9)

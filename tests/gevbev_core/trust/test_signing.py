@@ -124,3 +124,4 @@ def test_gate_modes(store: Path) -> None:
     with pytest.raises(TrustError, match="gevbev keys"):
         Gate.open("enforce", store, "641")  # no key of that vehicle there
     assert SecurityMode("enforce") is SecurityMode.ENFORCE
+    assert SecurityMode.parse("False", "-p security:=off") is SecurityMode.OFF  # YAML 1.1
