@@ -96,7 +96,6 @@ def run_demo(config: DemoConfig) -> dict[str, Any]:
         meter_json = Path(tmp) / "meter.json"
         keys = demo_keys(config.keys_dir or Path(tmp) / "keys", cavs)
         env["GEVBEV_KEYS_DIR"] = str(keys)
-        trust = {"security": config.security, "keys_dir": str(keys)}
         try:
             meter = group.start(
                 "cpm_meter",
@@ -117,10 +116,14 @@ def run_demo(config: DemoConfig) -> dict[str, Any]:
                 deadline_ms=config.deadline_ms,
                 u_ego=config.u_ego,
                 checkpoint=ckpt,
-                **trust,
+                security=config.security,
+                keys_dir=str(keys),
             )
             monitor = start_gt_monitor(group, ego)
-            nodes = [start_cav_node(group, c, ckpt, **trust) for c in cavs]
+            nodes = [
+                start_cav_node(group, c, ckpt, security=config.security, keys_dir=str(keys))
+                for c in cavs
+            ]
             extra = [group.start(name, list(args)) for name, args in config.companions]
             wait_ready([meter, ego_node, monitor, *nodes, *extra])
             clouds = [f"/cav_{c}/lidar/points" for c in cavs]
@@ -265,8 +268,8 @@ def start_cav_node(
     group: ProcessGroup, cav: str, checkpoint: Path, where: Where | None = None, **params: object
 ) -> Child:
     """A cav_node process (/cav_<id>/cav_node) with one torch thread (the vehicles share this
-    machine's cores); params are further ROS parameters (security, keys_dir, ...); where: its namespace and
-    environment (the radio link)."""
+    machine's cores); params are further ROS parameters (security, keys_dir, ...); where:
+    its namespace and environment (the radio link)."""
     args = node_arguments(
         namespace=vehicle_namespace(cav),
         remaps=cav_remaps(cav),
