@@ -19,6 +19,7 @@ BENCHMARKS = [
     "bench_model",
     "bench_cpm",
     "bench_cpm_latency",
+    "bench_security",
 ]
 WRITE_OWN_RECORD = {
     "bench_convert",
@@ -26,6 +27,7 @@ WRITE_OWN_RECORD = {
     "bench_train",
     "bench_model",
     "bench_cpm_latency",
+    "bench_security",
 }
 
 

@@ -14,6 +14,7 @@
     cpm_encoding: "compact"    # compact | float32
     keypoint_encoding: "compact"   # stage-two keypoints: compact | float32
     keep_frames: 10            # recent predictions kept to answer requests
+    max_points: 2000000        # clouds with more points are refused (memory bound)
     max_keypoints: 0           # stage-two keypoints shared per frame at most; 0: the model's cap
     publish_cells: true        # observed-cell raster in the EvidentialMap
     publish_viewer_layers: true

@@ -155,6 +155,7 @@ def run_demo(config: DemoConfig) -> dict[str, Any]:
             if player.proc.returncode != 0:
                 raise DemoError("bag_play failed:\n" + "\n".join(player.lines))
             _wait_idle(meter, config, started)
+            peak_rss = group.peak_rss_mb()
         finally:
             codes = group.stop_all()
         bad = {
@@ -190,10 +191,11 @@ def run_demo(config: DemoConfig) -> dict[str, Any]:
             "deadline_ms": config.deadline_ms,
             "exit_codes": codes,
             "stale_shm_files": group.stale_shm(),
+            "peak_rss_mb": peak_rss,
             "killed": config.kill[0] if config.kill else None,
             "published_responses": {f["cav_id"]: f["published_responses"] for f in finals},
             "fusion_stats": [
-                {"mode": m["mode"], **m["extra"]}
+                {"mode": m["mode"], "received_s": m.get("received_s", 0.0), **m["extra"]}
                 for m in meter_data["messages"]
                 if m["msgtype"].endswith("/FusionStats")
             ],

@@ -35,6 +35,7 @@ class MeterRecord:
     layer_cells: dict[str, int] = field(default_factory=dict)
     mode: str = ""  # CPM request mode: cpm_all, cpm_road, share_all
     extra: dict[str, Any] = field(default_factory=dict)  # FusionStats / MapEvaluation fields
+    received_s: float = 0.0  # wall clock (time.time()) when the meter received it
 
     @property
     def paper_bytes(self) -> dict[str, int]:

@@ -55,6 +55,9 @@ class CavNodeParams(SecurityParams):
         "compact", "stage-two keypoints on the wire (live)", choices=ENCODINGS, live=True
     )
     keep_frames: int = param(10, "recent predictions kept to answer requests", lo=1, hi=200)
+    max_points: int = param(
+        2_000_000, "clouds with more points are refused (memory bound)", lo=1, hi=100_000_000
+    )
     max_keypoints: int = param(
         0, "stage-two keypoints shared per frame at most; 0: the model's own cap", lo=0, hi=65536
     )

@@ -105,6 +105,20 @@ class ProcessGroup:
         self.children.append(child)
         return child
 
+    def peak_rss_mb(self) -> dict[str, float]:
+        """Peak resident memory (VmHWM, MiB) of every child still running, by name."""
+        out = {}
+        for child in self.children:
+            if child.proc.poll() is None:
+                try:
+                    status = Path(f"/proc/{child.proc.pid}/status").read_text()
+                except OSError:
+                    continue
+                for line in status.splitlines():
+                    if line.startswith("VmHWM:"):
+                        out[child.name] = round(int(line.split()[1]) / 1024, 1)
+        return out
+
     def stop_all(self) -> dict[str, int]:
         # which shared-memory files our children use, noted while they still run: other
         # programs on the host create and leave their own meanwhile

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from collections.abc import Hashable
 from pathlib import Path
 
@@ -71,6 +72,21 @@ class Gate:
         if self.mode is SecurityMode.SIGN:
             self.flagged.add(reason)
         return False
+
+    def precheck(self, generation_ns: int | None) -> Reason | None:
+        """Enforce only, before anything is parsed: a message without a 64-byte signature
+        at its end (generation_ns None) is unsigned, one whose generation time lies outside
+        the window is stale; the reason it is refused (counted), or None."""
+        if self.mode is not SecurityMode.ENFORCE or self.verifier is None:
+            return None
+        if generation_ns is None:
+            reason = Reason.UNSIGNED
+        elif not self.verifier.replay.fresh(generation_ns, time.time_ns()):
+            reason = Reason.STALE
+        else:
+            return None
+        self.refuse(reason)
+        return reason
 
     def admit(
         self, sender_id: str, key: Hashable, body: bytes, security: SecurityData

@@ -47,8 +47,11 @@ class ReplayWindow:
         self.past_ns, self.future_ns, self.max_entries = past_ns, future_ns, max_entries
         self._seen: OrderedDict[tuple[str, Hashable], int] = OrderedDict()
 
+    def fresh(self, generation_ns: int, now_ns: int) -> bool:
+        return now_ns - self.past_ns <= generation_ns <= now_ns + self.future_ns
+
     def check(self, sender: str, key: Hashable, generation_ns: int, now_ns: int) -> Reason | None:
-        if not now_ns - self.past_ns <= generation_ns <= now_ns + self.future_ns:
+        if not self.fresh(generation_ns, now_ns):
             return Reason.STALE
         if (sender, key) in self._seen:
             return Reason.REPLAY

@@ -3,6 +3,7 @@ body, and reading a received one's sender, key and security block without deseri
 
 from __future__ import annotations
 
+import struct
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -17,14 +18,17 @@ from gevbev_ros.bridge.wire import pad_cdr, wire_bytes
 __all__ = [
     "MAX_BYTES",
     "SignedHead",
+    "cpm_qos",
     "read_signed",
     "receive",
-    "request_qos",
     "security_to_msg",
     "sign_to_wire",
+    "subscribe_draining",
+    "tail_generation_ns",
 ]
 
 SECURITY_FIELD = "security"
+_ENCAP_BYTES = 4
 #: Per message type: the field naming the sender and the fields that make its replay key.
 _IDENTITY = {
     "CpmRequest": ("ego_id", ("seq",)),
@@ -35,8 +39,11 @@ _IDENTITY = {
 #: evidence for every cell of a 500 x 500 grid in both layers (6 MB) and a full stage-two
 #: share. Anything larger is refused unread as oversize.
 MAX_BYTES = {"CpmRequest": 1 << 20, "CpmResponse": 16 << 20}
-#: Subscription depth for CPMs: a flood overwrites its own backlog, it does not queue up.
-QUEUE_DEPTH = 10
+#: Subscription depths (keep last) for CPMs: deep enough to hold a 1 kHz flood through a
+#: ~0.1 s stall of the executor (a real request then still waits in the queue), bounded so a
+#: flood overwrites its own backlog instead of growing it: at most REQUEST_DEPTH x 1 MiB of
+#: requests at a cav_node, RESPONSE_DEPTH x 16 MiB of responses per CAV at the ego.
+REQUEST_DEPTH, RESPONSE_DEPTH = 100, 20
 
 
 def security_to_msg(sec: SecurityData) -> Any:
@@ -81,6 +88,23 @@ def sign_to_wire(msg: Any, gate: Gate) -> bytes:
     return pad_cdr(bytes(out.out))
 
 
+def tail_generation_ns(data: bytes) -> int | None:
+    """The generation time of a CPM whose last field, the signature, holds 64 bytes, read
+    from its end without parsing the rest (the u64 generation time, then the signature's
+    length 64 and its bytes close every signed message); None when the bytes do not end
+    that way (unsigned, or not a CPM at all)."""
+    if len(data) < _ENCAP_BYTES + 76 or data[0] != 0 or data[1] not in (0, 1):
+        return None
+    end = len(data) - (data[3] & 3)  # pad_cdr's count in the encapsulation options
+    if (end - 76 - _ENCAP_BYTES) % 8:
+        return None
+    order = "<" if data[1] == 1 else ">"
+    if struct.unpack_from(order + "I", data, end - 68)[0] != 64:
+        return None
+    generation: int = struct.unpack_from(order + "Q", data, end - 76)[0]
+    return generation
+
+
 @dataclass(frozen=True)
 class SignedHead:
     """What a receiver checks before deserializing: the claimed sender, the replay key, the
@@ -112,16 +136,41 @@ def read_signed(data: bytes, msg_class: Any) -> SignedHead:
     )
 
 
-def request_qos() -> Any:
-    """Reliable keep-last QUEUE_DEPTH: what the CPM subscriptions use."""
+def cpm_qos(depth: int = REQUEST_DEPTH) -> Any:
+    """Reliable keep-last `depth`: what the CPM subscriptions use."""
     from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 
     return QoSProfile(
-        depth=QUEUE_DEPTH, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE
+        depth=depth, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE
     )
 
 
 Skip = Callable[[str, tuple[object, ...]], bool]
+
+
+def subscribe_draining(
+    node: Any, msg_class: Any, topic: str, callback: Callable[[bytes], None], qos: Any
+) -> Any:
+    """A raw subscription whose callback, once woken, also takes every message already
+    queued (up to the queue's depth): one wake-up of the executor, and one turn of the GIL
+    (a node's inference thread holds it in 5 ms slices), serve a whole backlog, so a flood
+    is refused as fast as it arrives instead of overwriting real messages in the queue."""
+    from rclpy.exceptions import InvalidHandle
+
+    def drain(raw: bytes) -> None:
+        callback(raw)
+        for _ in range(qos.depth):
+            try:
+                with sub.handle:
+                    taken = sub.handle.take_message(msg_class, True)
+            except InvalidHandle:  # destroyed while shutting down
+                return
+            if taken is None:
+                return
+            callback(taken[0])
+
+    sub = node.create_subscription(msg_class, topic, drain, qos, raw=True)
+    return sub
 
 
 def receive(
@@ -130,8 +179,9 @@ def receive(
 ) -> Any | None:  # fmt: skip
     """The deserialized message of received bytes, or None: not for us (skip(sender, key)
     true), refused by `gate` (enforce: counted in counters as rejected_<reason>), or
-    undecodable (counted as undecodable_<type>). The cheap checks (size, layout, sender,
-    freshness, replay) come before the signature, the signature before deserializing."""
+    undecodable (counted as undecodable_<type>). The cheap checks come first: size, then
+    (enforce) a signature and a fresh generation time at the message's end, then the layout,
+    sender and replay key; the signature before deserializing."""
     from rclpy.serialization import deserialize_message
 
     name = msg_class.__name__
@@ -152,6 +202,9 @@ def receive(
 
     if gate.checking:
         if len(raw) > MAX_BYTES[name] and refuse(Reason.OVERSIZE, f"{len(raw)} bytes"):
+            return None
+        if (reason := gate.precheck(tail_generation_ns(raw))) is not None:
+            count(reason, f"{len(raw)} bytes")
             return None
         try:
             head: SignedHead | None = read_signed(raw, msg_class)

@@ -53,7 +53,7 @@ class CavNode:
         from gevbev_core.trust import Gate
         from gevbev_ros.bridge.cpm import KeypointPacker
         from gevbev_ros.bridge.msgtypes import default_qos
-        from gevbev_ros.bridge.security import request_qos
+        from gevbev_ros.bridge.security import cpm_qos, subscribe_draining
         from gevbev_ros.weights import load_perception
 
         if not params.cav_id:
@@ -97,9 +97,7 @@ class CavNode:
         cloud_qos = default_qos("sensor_msgs/msg/PointCloud2", "")
         node.create_subscription(PointCloud2, "~/input/points", self.on_cloud, cloud_qos)
         node.create_subscription(PoseStamped, "~/input/pose", self.on_pose, rel)
-        node.create_subscription(
-            CpmRequest, "~/input/cpm_request", self.on_request, request_qos(), raw=True
-        )
+        subscribe_draining(node, CpmRequest, "~/input/cpm_request", self.on_request, cpm_qos())
         node.create_timer(params.summary_period, self.summary)
         watch_live(node, CavNodeParams, self.set_live)
         self.worker = threading.Thread(target=self.run, name="inference", daemon=True)
@@ -122,6 +120,13 @@ class CavNode:
 
         self.counters.add("clouds")
         self.health.heard("points")
+        points = int(msg.width) * int(msg.height)
+        if points > self.params.max_points:  # refused before it replaces a waiting cloud
+            self.counters.add("cloud_too_large")
+            self.log.error(
+                f"cloud of {points:,} points refused (max_points {self.params.max_points:,})"
+            )
+            return
         with self.lock:
             if self.cloud is not None:
                 self.counters.add("dropped_stale")

@@ -81,6 +81,7 @@ class Meter:
             self.last_message = time.monotonic()
             try:
                 rec = measure(topic, msgtype, raw, self.classes[topic], self.modes)
+                rec.received_s = time.time()
                 self.records.append(rec)
             except Exception as exc:
                 self.errors += 1

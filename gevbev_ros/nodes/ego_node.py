@@ -47,7 +47,7 @@ class EgoNode:
         from gevbev_core.data.types import GridSpec
         from gevbev_core.trust import Gate
         from gevbev_ros.bridge.msgtypes import default_qos
-        from gevbev_ros.bridge.security import request_qos
+        from gevbev_ros.bridge.security import RESPONSE_DEPTH, cpm_qos, subscribe_draining
         from gevbev_ros.weights import load_roi_head
 
         if not params.ego_id:
@@ -96,9 +96,10 @@ class EgoNode:
         sub(BoxArray, "~/input/proposals", self.on_own("proposals"), rel)
         if self.roi_head is not None:
             sub(PointCloud2, "~/input/keypoints", self.on_own("keypoints"), rel)
-        qos = request_qos()
+        qos = cpm_qos(RESPONSE_DEPTH)
         for cav in self.expected:
-            sub(CpmResponse, f"~/input/cpm_response/cav_{cav}", self.on_response, qos, raw=True)
+            topic = f"~/input/cpm_response/cav_{cav}"
+            subscribe_draining(node, CpmResponse, topic, self.on_response, qos)
         node.create_timer(0.005, self.check_deadlines)
         node.create_timer(params.summary_period, self.summary)
         watch_live(node, EgoNodeParams, self.set_live)

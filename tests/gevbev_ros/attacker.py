@@ -31,7 +31,7 @@ class Attacker:
         from gevbev_msgs.msg import CpmRequest, CpmResponse
 
         from gevbev_core.trust import Gate
-        from gevbev_ros.bridge.security import request_qos
+        from gevbev_ros.bridge.security import cpm_qos
 
         self.node, self.mode, self.victim, self.report = node, mode, victim, report
         self.sent: list[list[int]] = []
@@ -39,12 +39,12 @@ class Attacker:
         has_key = keys and (Path(keys) / "vehicles" / "666.cert").is_file()
         self.gate = Gate.open("enforce" if has_key else "off", keys, "666")
         topic = f"/cav_{victim}/cpm/response"
-        self.pub = node.create_publisher(CpmResponse, topic, request_qos())
+        self.pub = node.create_publisher(CpmResponse, topic, cpm_qos())
         self.seen: set[bytes] = set()
         if mode == "spoof":
-            node.create_subscription(CpmRequest, "/cpm/request", self.on_request, request_qos())
+            node.create_subscription(CpmRequest, "/cpm/request", self.on_request, cpm_qos())
         else:
-            node.create_subscription(CpmResponse, topic, self.on_response, request_qos(), raw=True)
+            node.create_subscription(CpmResponse, topic, self.on_response, cpm_qos(), raw=True)
         self.write()
 
     def write(self) -> None:

@@ -304,3 +304,18 @@ def test_absurd_requests_and_responses(nodes: Nodes) -> None:
     run()
     assert nodes.outcomes.get("traced", 0) >= 300, nodes.outcomes
     assert nodes.cav.counters["bad_request"] > 0
+
+
+@pytest.mark.parametrize("nodes", ["sign"], indirect=True)
+def test_ten_million_point_cloud_is_refused_before_it_is_queued(nodes: Nodes) -> None:
+    from gevbev_ros.bridge.pointcloud import float32_pointcloud2
+
+    points = np.zeros((10_000_000, 4), np.float32)  # x, y, z, intensity: 160 MB
+    msg = float32_pointcloud2(points, ["x", "y", "z", "intensity"], 5, f"cav_{COOP}/lidar")
+    del points
+    nodes.cav.on_cloud(msg)
+    assert nodes.cav.counters["cloud_too_large"] == 1 and nodes.cav.cloud is None
+    small = float32_pointcloud2(np.zeros((100, 4), np.float32), ["x", "y", "z", "intensity"],
+                                6, f"cav_{COOP}/lidar")  # fmt: skip
+    nodes.cav.on_cloud(small)  # a real-sized cloud right after is taken
+    assert nodes.cav.counters["clouds"] == 2 and nodes.cav.counters["cloud_too_large"] == 1

@@ -11,7 +11,7 @@ from rclpy.serialization import deserialize_message, serialize_message
 from gevbev_core.trust import Gate, Reason, SignerKind, init_ca, issue
 from gevbev_ros.bridge.arrays import to_seq
 from gevbev_ros.bridge.cdr import CdrError, walk
-from gevbev_ros.bridge.security import read_signed, sign_to_wire
+from gevbev_ros.bridge.security import read_signed, sign_to_wire, tail_generation_ns
 from gevbev_ros.bridge.typestore import typestore
 from tests.gevbev_ros.msg_samples import MSG_TYPES, fields_equal, msg_class, sample
 
@@ -109,3 +109,21 @@ def test_unsigned_when_off_and_requests_sign_too(store: Path) -> None:
     head = read_signed(sign_to_wire(sample("CpmRequest"), ego), msg_class("CpmRequest"))
     cav = Gate.open("enforce", store, "650")
     assert cav.admit(head.sender_id, head.key, head.body, head.security) is None
+
+
+def test_generation_time_read_from_the_end(store: Path) -> None:
+    """The precheck reads the generation time of a signed message from its last 76 bytes:
+    equal to the parsed block's at every length (every padding), None when unsigned."""
+    gate = Gate.open("enforce", store, "650")
+    for n in range(9):
+        msg = sample("CpmResponse")
+        msg.sender_id = "6" * (n + 1)
+        msg.keypoint_packed = to_seq(np.arange(n), np.uint8)
+        wire = sign_to_wire(msg, gate)
+        assert (
+            tail_generation_ns(wire)
+            == read_signed(wire, msg_class("CpmResponse")).security.generation_ns
+        )
+    off = Gate.open("off", "", "650")
+    assert tail_generation_ns(sign_to_wire(sample("CpmResponse"), off)) is None
+    assert tail_generation_ns(b"\x00\x01\x00\x00" + bytes(100)) is None
