@@ -254,6 +254,11 @@ U32 = st.integers(0, 2**32 - 1)
 def test_absurd_requests_and_responses(nodes: Nodes) -> None:
     from gevbev_msgs.msg import CpmRequest, CpmResponse
 
+    # the valid messages first: they carry the signers' certificates (the absurd ones, signed
+    # within the second, name them by digest only)
+    feed(nodes, nodes.response, CpmResponse, nodes.ego.on_response, raw_sub=True)
+    feed(nodes, nodes.request, CpmRequest, nodes.cav.on_request, raw_sub=True)
+
     @FUZZ
     @given(
         st.fixed_dictionaries(
@@ -275,6 +280,7 @@ def test_absurd_requests_and_responses(nodes: Nodes) -> None:
                 "kenc": st.integers(0, 255),
                 "packed": st.binary(max_size=200),
                 "seq": st.sampled_from([nodes.seq, 0, 2**32 - 1]),
+                "rseq": U32,
             }
         )
     )
@@ -284,7 +290,7 @@ def test_absurd_requests_and_responses(nodes: Nodes) -> None:
         r.u_threshold, r.strategy, r.mask_encoding = v["u"], v["strategy"], v["enc"]
         r.road_count, r.road_mask = v["count"], v["mask"]
         r.ego_pose.position.x, r.ego_pose.orientation.w = v["x"], v["qw"]
-        r.seq = v["seq"]
+        r.seq = v["rseq"]  # a fresh key mostly: not refused as a replay
         feed(nodes, sign_to_wire(r, nodes.asker), CpmRequest, nodes.cav.on_request,
              raw_sub=True)  # fmt: skip
         m = deserialize_message(nodes.response, CpmResponse)

@@ -57,11 +57,14 @@ def test_spoofed_and_replayed_responses(
         # every request of every frame fused with the real CAV's answer
         assert all(s["senders"] == [VICTIM] for s in stats), stats
         assert r["fused_frames"] == r["frames"] == 8
-        # every forged and every replayed message refused, by reason
-        assert set(rejected) == {"replay", "sender_mismatch"}, rejected
-        assert rejected["replay"] >= requests
-        assert rejected["replay"] + rejected["sender_mismatch"] == len(spoofs) + len(replays)
-        assert r["ego_counters"]["rejected_sender_mismatch"] == rejected["sender_mismatch"]
+        # every forged and every replayed message refused, by reason: a spoof that comes after
+        # the real answer is a replay of its key; one that names its certificate by digest
+        # only, after its certificate was refused so, is unknown
+        kinds = {"replay", "sender_mismatch", "unknown_certificate"}
+        assert set(rejected) <= kinds and rejected["replay"] >= requests, rejected
+        assert sum(rejected.values()) == len(spoofs) + len(replays), rejected
+        mismatch = rejected.get("sender_mismatch", 0)
+        assert r["ego_counters"].get("rejected_sender_mismatch", 0) == mismatch
     else:
         # the threat is real: without signatures the forged evidence is fused
         assert len(fused_spoofs) >= r["frames"], (fused_spoofs, stats)
