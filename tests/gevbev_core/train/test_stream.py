@@ -147,7 +147,9 @@ def test_ctrl_c_stops_the_trainer_and_its_workers() -> None:
         pids = [int(p) for p in proc.stdout.readline().split()]
         assert len(pids) == 2 and all(_alive(p) for p in pids)
         os.killpg(proc.pid, signal.SIGINT)
-        proc.wait(timeout=60)
+        # 12 s on an idle 2-core machine; over 60 s seen at load average 6-10 (a worker
+        # mid-town is joined for up to 10 s, then terminated), so a wide margin.
+        proc.wait(timeout=180)
     finally:
         proc.kill()
     assert proc.returncode != 0
