@@ -17,15 +17,14 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import subprocess
-import sys
 import tempfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from benchmarks.child import run_json_child
 from benchmarks.record import DOCS, write_record
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -97,20 +96,9 @@ print(json.dumps({"times": out, "points": points}))
 
 def run_child(code: Path, *, lidar: str, seed: int, frames: int) -> dict[str, Any]:
     """One child run of the data path of the tree `code`: per-stage seconds per call."""
-    env = {**os.environ, "PYTHONPATH": str(code), "OMP_NUM_THREADS": "1"}
-    env.update(OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1")
-    arg = json.dumps({"lidar": lidar, "seed": seed, "frames": frames, "stages": STAGES})
-    done = subprocess.run(
-        [sys.executable, "-c", CHILD, arg],
-        capture_output=True,
-        text=True,
-        check=False,
-        cwd=code,
-        env=env,
-    )
-    if done.returncode != 0:
-        raise RuntimeError(f"bench_data child ({code}, {lidar}) failed:\n{done.stderr}")
-    return dict(json.loads(done.stdout.strip().splitlines()[-1]))
+    arg = {"lidar": lidar, "seed": seed, "frames": frames, "stages": STAGES}
+    one_thread = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    return run_json_child("bench_data", code, CHILD, arg, one_thread)
 
 
 def stage_costs(runs: list[dict[str, Any]], frames: int) -> dict[str, float]:

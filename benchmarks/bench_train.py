@@ -20,15 +20,14 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import subprocess
-import sys
 import tempfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from benchmarks.child import run_json_child
 from benchmarks.record import DOCS, write_record
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -154,19 +153,8 @@ print(json.dumps({"cpu_per_sample": cpu / n, "wall_per_sample": wall / n,
 
 def run_child(code: Path, data: Path, args: dict[str, Any]) -> dict[str, Any]:
     """One child run of the training step of the tree `code`."""
-    env = {**os.environ, "PYTHONPATH": str(code), "OMP_WAIT_POLICY": "PASSIVE"}
-    arg = json.dumps({"data": str(data), "stages": STAGES, **args})
-    done = subprocess.run(
-        [sys.executable, "-c", CHILD, arg],
-        capture_output=True,
-        text=True,
-        check=False,
-        cwd=code,
-        env=env,
-    )
-    if done.returncode != 0:
-        raise RuntimeError(f"bench_train child ({code}, {args}) failed:\n{done.stderr}")
-    return dict(json.loads(done.stdout.strip().splitlines()[-1]))
+    arg = {"data": str(data), "stages": STAGES, **args}
+    return run_json_child("bench_train", code, CHILD, arg, {"OMP_WAIT_POLICY": "PASSIVE"})
 
 
 def main() -> int:
