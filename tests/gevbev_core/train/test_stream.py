@@ -124,8 +124,11 @@ def test_a_dead_worker_is_an_error_and_leaves_no_process() -> None:
     assert s.worker_pids == [] and not _alive(pid)
 
 
+# SIGINT back to Python's handler first: a suite started in the background by a shell without
+# job control (nohup make test &) runs with SIGINT ignored, and children inherit that.
 SCRIPT = """
-import itertools, sys, time
+import itertools, signal, sys, time
+signal.signal(signal.SIGINT, signal.default_int_handler)
 from gevbev_core.model.gevbev import ModelConfig
 from gevbev_core.train.stream import StreamConfig, StreamSource
 source = StreamSource(ModelConfig(), StreamConfig(seed=5, pool=2, frames_per_town=2, cavs=2,
@@ -137,11 +140,6 @@ for k, sample in enumerate(source):
 """
 
 
-@pytest.mark.skip(
-    reason="known bug, 2026-12-22: inside the full suite the script does not exit after SIGINT "
-    "(3 of 4 full runs since the training-loop landing, even with 180 s); alone, and after the "
-    "train tests, it exits in 10-12 s. Cause not found yet: see the closing note of that stop"
-)
 def test_ctrl_c_stops_the_trainer_and_its_workers() -> None:
     # Its own session, so that the SIGINT reaches its whole process group as Ctrl-C does.
     proc = subprocess.Popen(
@@ -152,9 +150,9 @@ def test_ctrl_c_stops_the_trainer_and_its_workers() -> None:
         pids = [int(p) for p in proc.stdout.readline().split()]
         assert len(pids) == 2 and all(_alive(p) for p in pids)
         os.killpg(proc.pid, signal.SIGINT)
-        # 12 s on an idle 2-core machine; over 60 s seen at load average 6-10 (a worker
-        # mid-town is joined for up to 10 s, then terminated), so a wide margin.
-        proc.wait(timeout=180)
+        # 12 s on an idle 2-core machine (a worker mid-town is joined for up to 10 s, then
+        # terminated); the 'over 60 s' of earlier runs was the inherited SIG_IGN above.
+        proc.wait(timeout=90)
     finally:
         proc.kill()
     assert proc.returncode != 0
