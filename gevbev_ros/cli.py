@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from gevbev_ros.cli_keys import add_keys
-from gevbev_ros.cli_model import add_cpm_sweep, add_eval, add_train
+from gevbev_ros.cli_model import COMMANDS as MODEL_COMMANDS
 
 Handler = Callable[[argparse.Namespace], int]
 
@@ -25,12 +25,10 @@ def _cmd_run(args: argparse.Namespace) -> int:
     return 0  # not reached: exec replaces this process
 
 
-def _add_run(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser(
-        "run",
-        help="run a package executable like `ros2 run` (found through the ament index)",
-        description="gevbev run [PACKAGE] EXECUTABLE [args ...] [--ros-args ...]; "
-        "PACKAGE defaults to gevbev_ros.",
+def _add_run(p: argparse.ArgumentParser) -> None:
+    p.description = (
+        "gevbev run [PACKAGE] EXECUTABLE [args ...] [--ros-args ...]; "
+        "PACKAGE defaults to gevbev_ros."
     )
     p.add_argument("package_or_executable")
     p.add_argument("args", nargs=argparse.REMAINDER)
@@ -76,12 +74,10 @@ def _cmd_synth(args: argparse.Namespace) -> int:
     return 0
 
 
-def _add_synth(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser(
-        "synth",
-        help="generate synthetic scenes in the OPV2V on-disk format",
-        description="Procedural towns, traffic and ray-cast LiDAR written as OPV2V scenarios "
-        "(<out>/<split>/<scenario>/<cav>/<ts>.pcd|.bin|.yaml|_bev.png, hd_map.png).",
+def _add_synth(p: argparse.ArgumentParser) -> None:
+    p.description = (
+        "Procedural towns, traffic and ray-cast LiDAR written as OPV2V scenarios "
+        "(<out>/<split>/<scenario>/<cav>/<ts>.pcd|.bin|.yaml|_bev.png, hd_map.png)."
     )
     p.add_argument("--out", type=Path, required=True, help="dataset root folder")
     p.add_argument("--scenarios", type=int, default=1)
@@ -132,12 +128,10 @@ def _cmd_convert(args: argparse.Namespace) -> int:
     return 0
 
 
-def _add_convert(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser(
-        "convert",
-        help="convert an OPV2V / V2V4Real scenario folder to a rosbag2 MCAP bag",
-        description="Writes a rosbag2 directory (metadata.yaml + .mcap with embedded schemas, "
-        "zstd chunks). Nothing is left at --out if it fails.",
+def _add_convert(p: argparse.ArgumentParser) -> None:
+    p.description = (
+        "Writes a rosbag2 directory (metadata.yaml + .mcap with embedded schemas, "
+        "zstd chunks). Nothing is left at --out if it fails."
     )
     p.add_argument("scenario", type=Path, help="scenario folder (<split>/<scenario>)")
     p.add_argument("--out", type=Path, required=True, help="bag directory to create")
@@ -217,15 +211,13 @@ def _demo_on_link(args: argparse.Namespace, config: Any) -> int:
     return 0
 
 
-def _add_demo(sub: argparse._SubParsersAction) -> None:
+def _add_demo(p: argparse.ArgumentParser) -> None:
     from gevbev_ros.demo import MODES, SAMPLE_BAG
 
-    p = sub.add_parser(
-        "demo",
-        help="run the main job on a bag over DDS and print the byte table",
-        description="Starts bag_play, one cav_node per CAV, the ego_node and the cpm_meter as "
+    p.description = (
+        "Starts bag_play, one cav_node per CAV, the ego_node and the cpm_meter as "
         "separate processes on their own DDS domain (loopback only), replays the bag, stops "
-        "everything and prints the CPM byte table, IoUs and latencies.",
+        "everything and prints the CPM byte table, IoUs and latencies."
     )
     p.add_argument("--bag", type=Path, default=SAMPLE_BAG, help="rosbag2 directory")
     p.add_argument(
@@ -278,7 +270,8 @@ def _add_demo(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(handler=_cmd_demo)
 
 
-def _cmd_bench(args: argparse.Namespace) -> int:
+def _bench(argv: list[str]) -> int:
+    """`gevbev bench ARGS`: benchmarks/bench_model.py's own command line, ARGS as they are."""
     from gevbev_ros.rosenv import REPO_ROOT
 
     if not (REPO_ROOT / "benchmarks" / "bench_model.py").is_file():
@@ -289,47 +282,42 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     sys.path.insert(0, str(REPO_ROOT))
     from benchmarks.bench_model import main as bench_main
 
-    rest = list(args.args)
-    if args.json:
-        rest += ["--json", str(args.json)]
-    return bench_main(rest)
+    return bench_main(argv)
 
 
-def _add_bench(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser(
-        "bench",
-        help="per-frame latency of one CAV's forward pass by stage (benchmarks/bench_model.py)",
-    )
-    p.add_argument("--json", type=Path, default=None)
-    p.add_argument(
-        "args",
-        nargs=argparse.REMAINDER,
-        help="--ckpt, --beams, --runs, --threads, --head-precision",
-    )
-    p.set_defaults(handler=_cmd_bench)
+def _add_bench(p: argparse.ArgumentParser) -> None:
+    # main() hands `gevbev bench ...` to _bench before parsing: this is for the listing only
+    p.add_argument("args", nargs=argparse.REMAINDER, help="see gevbev bench --help")
 
 
-SUBCOMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [
-    _add_run,
-    _add_synth,
-    _add_convert,
-    add_train,
-    add_eval,
-    add_cpm_sweep,
-    _add_bench,
-    _add_demo,
-    add_keys,
-]
+#: name -> (one-line help, the function adding its arguments), in the order --help lists them
+COMMANDS: dict[str, tuple[str, Callable[[argparse.ArgumentParser], None]]] = {
+    "run": ("run a package executable like `ros2 run` (found through the ament index)", _add_run),
+    "synth": ("generate synthetic scenes in the OPV2V on-disk format", _add_synth),
+    "convert": ("convert an OPV2V / V2V4Real scenario folder to a rosbag2 MCAP bag", _add_convert),
+    **MODEL_COMMANDS,
+    "bench": (
+        "per-frame latency of one CAV's forward pass by stage (benchmarks/bench_model.py)",
+        _add_bench,
+    ),
+    "demo": ("run the main job on a bag over DDS and print the byte table", _add_demo),
+    "keys": ("demo CA and vehicle key pairs for signed CPMs (docs/security.md)", add_keys),
+}
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The `gevbev` parser. Only `command`'s arguments are added (all when None): they may
+    import torch or numpy for their defaults and choices, which `gevbev --help` does not need
+    (it stays well under 1 s)."""
     parser = argparse.ArgumentParser(
         prog="gevbev",
         description="GevBEV cooperative perception: evidential BEV maps over ROS 2.",
     )
     sub = parser.add_subparsers(title="commands", metavar="COMMAND", required=True)
-    for add in SUBCOMMANDS:
-        add(sub)
+    for name, (help_line, add_arguments) in COMMANDS.items():
+        p = sub.add_parser(name, help=help_line)
+        if command is None or command == name:
+            add_arguments(p)
     return parser
 
 
@@ -338,7 +326,11 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     # before torch loads OpenMP: busy-waiting threads are many times slower on shared cores
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-    args = build_parser().parse_args(argv)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    command = next((a for a in argv if not a.startswith("-")), "")  # the first positional
+    if command == "bench":  # its arguments are bench_model's (--runs N, --json F, ...)
+        return _bench(argv[argv.index(command) + 1 :])
+    args = build_parser(command).parse_args(argv)
     handler: Handler = args.handler
     return handler(args)
 

@@ -47,13 +47,11 @@ def _cmd_keys(args: argparse.Namespace) -> int:
     return 0
 
 
-def add_keys(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser(
-        "keys",
-        help="demo CA and vehicle key pairs for signed CPMs (docs/security.md)",
-        description="init DIR: a new demo CA (ECDSA P-256) in DIR; issue DIR --vehicle ID: a "
+def add_keys(p: argparse.ArgumentParser) -> None:
+    p.description = (
+        "init DIR: a new demo CA (ECDSA P-256) in DIR; issue DIR --vehicle ID: a "
         "vehicle key pair with a short-lived certificate signed by that CA; show DIR: the "
-        "certificates in DIR. Nodes read DIR through their keys_dir parameter.",
+        "certificates in DIR. Nodes read DIR through their keys_dir parameter."
     )
     p.add_argument("action", choices=("init", "issue", "show"))
     p.add_argument("dir", type=Path, help="key store directory")

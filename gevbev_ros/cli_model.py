@@ -9,7 +9,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-__all__ = ["add_cpm_sweep", "add_eval", "add_train"]
+__all__ = ["COMMANDS", "add_cpm_sweep", "add_eval", "add_train"]
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
@@ -113,14 +113,12 @@ def _stage(args: argparse.Namespace, ranks: Any) -> tuple[Any, Any, dict[str, An
     )
 
 
-def add_train(sub: argparse._SubParsersAction) -> None:
+def add_train(p: argparse.ArgumentParser) -> None:
     from gevbev_core.model.gevbev import VARIANTS
     from gevbev_core.model.networks import NETWORKS
 
-    p = sub.add_parser(
-        "train",
-        help="train a GevBEV model (stage one, stage two or map heads); torchrun: data-parallel",
-        description="Trains on every (frame, CAV) of the scenarios under --data (a split or a "
+    p.description = (
+        "Trains on every (frame, CAV) of the scenarios under --data (a split or a "
         "scenario folder), epoch after epoch, or on fresh synthetic towns generated while it "
         "trains (--stream carla | material | carla,material: the sensor mix); checkpoints to "
         "--out every --checkpoint-minutes and resumes from it exactly (same settings). --stage "
@@ -128,7 +126,7 @@ def add_train(sub: argparse._SubParsersAction) -> None:
         "whole model to --out. --stage heads trains fresh --variant road and object heads "
         "(gevbev, evibev, bev) on the frozen rest of --init: the head ablation. Under "
         "`torchrun --nproc-per-node N` each process trains 1/N of every batch "
-        "(gradients averaged over the processes: gloo on the CPU, nccl with --device cuda).",
+        "(gradients averaged over the processes: gloo on the CPU, nccl with --device cuda)."
     )
     p.add_argument("--stage", default="one", choices=("one", "two", "heads"))
     p.add_argument(
@@ -298,12 +296,8 @@ def _fmt_off(v: object) -> str:
     return "  n/a" if v is None else f"{v:.3f}"
 
 
-def add_eval(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser(
-        "eval",
-        help="evaluate a checkpoint: IoU_all/IoU_obs, calibration, AP (ego-only and fused)",
-        description="DATA: a split folder of scenarios or one scenario folder.",
-    )
+def add_eval(p: argparse.ArgumentParser) -> None:
+    p.description = "DATA: a split folder of scenarios or one scenario folder."
     p.add_argument("--data", type=Path, required=True)
     p.add_argument("--ckpt", type=Path, default=None, help="checkpoint (default: shipped weights)")
     p.add_argument("--res", type=float, default=0.4, help="evaluation grid resolution (m)")
@@ -389,11 +383,7 @@ def _cmd_cpm_sweep(args: argparse.Namespace) -> int:
     return 0
 
 
-def add_cpm_sweep(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser(
-        "cpm-sweep",
-        help="CPM bytes and fused IoU against the ego's uncertainty threshold (paper figure)",
-    )
+def add_cpm_sweep(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data", type=Path, required=True)
     p.add_argument("--ckpt", type=Path, default=None, help="checkpoint (default: shipped weights)")
     p.add_argument("--json", type=Path, required=True)
@@ -403,3 +393,20 @@ def add_cpm_sweep(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--u-coop", type=float, default=1.0)
     p.add_argument("--threads", type=int, default=1)
     p.set_defaults(handler=_cmd_cpm_sweep)
+
+
+#: name -> (one-line help, the function adding its arguments): gevbev_ros.cli's table
+COMMANDS: dict[str, tuple[str, Callable[[argparse.ArgumentParser], None]]] = {
+    "train": (
+        "train a GevBEV model (stage one, stage two or map heads); torchrun: data-parallel",
+        add_train,
+    ),
+    "eval": (
+        "evaluate a checkpoint: IoU_all/IoU_obs, calibration, AP (ego-only and fused)",
+        add_eval,
+    ),
+    "cpm-sweep": (
+        "CPM bytes and fused IoU against the ego's uncertainty threshold (paper figure)",
+        add_cpm_sweep,
+    ),
+}
