@@ -59,6 +59,8 @@ def ego_remaps(ego_id: str, cavs: Sequence[str], modes: Sequence[str]) -> dict[s
         out[f"~/output/{name}"] = f"{EGO}/{name}"
     for mode in modes:
         out[f"~/output/by_mode/{mode}/fused_map"] = f"{EGO}/by_mode/{mode}/fused_map"
+    for name in ("road_confidence", "road_uncertainty", "boxes"):
+        out[f"~/output/viewer/{name}"] = f"{EGO}/viewer/{name}"
     return out
 
 

@@ -79,3 +79,13 @@ def confidence_grids(
         data[cells] = np.round(100 * np.asarray(values, np.float64))
         out.append(to_occupancy_grid(data.reshape(shape), grid, frame_id, stamp_ns))
     return out[0], out[1]
+
+
+def fused_layer_grids(
+    layer: Any, *, grid: GridSpec, frame_id: str, stamp_ns: int
+) -> tuple[OccupancyGrid, OccupancyGrid]:
+    """confidence_grids of a fused layer (cpm.fusion.FusedLayer: p, u, observed over grid)."""
+    cells = np.flatnonzero(layer.observed)
+    return confidence_grids(
+        cells, layer.p[cells, 0], layer.u[cells], grid=grid, frame_id=frame_id, stamp_ns=stamp_ns
+    )

@@ -9,7 +9,10 @@ runs on a worker thread. Topics are private (the demo remaps them, docs/dataflow
   in   ~/input/evidential_map (the ego's own cav_node), ~/input/proposals, ~/input/keypoints,
        ~/input/hd_map nav_msgs/OccupancyGrid (latched), ~/input/cpm_response/cav_<id> per CAV
   out  ~/output/cpm_request, ~/output/fused_map, ~/output/fused_boxes, ~/output/stats,
-       ~/output/by_mode/<mode>/fused_map (only when subscribed), /diagnostics
+       ~/output/by_mode/<mode>/fused_map (only when subscribed), /diagnostics; for viewers,
+       when subscribed: ~/output/viewer/road_confidence, ~/output/viewer/road_uncertainty
+       (OccupancyGrid of the fused road layer, percent, -1 unobserved), ~/output/viewer/boxes
+       (MarkerArray of the fused boxes)
 """
 
 from __future__ import annotations
@@ -42,6 +45,7 @@ class EgoNode:
         from gevbev_msgs.msg import BoxArray, CpmRequest, CpmResponse, EvidentialMap, FusionStats
         from nav_msgs.msg import OccupancyGrid
         from sensor_msgs.msg import PointCloud2
+        from visualization_msgs.msg import MarkerArray
 
         from gevbev_core.cooperative import PendingTable, RequestMode, RequestPlanner
         from gevbev_core.data.types import GridSpec
@@ -88,6 +92,11 @@ class EgoNode:
         }
         self.pub_boxes = pub(BoxArray, "~/output/fused_boxes", rel)
         self.pub_stats = pub(FusionStats, "~/output/stats", rel)
+        self.pub_viewer = [
+            pub(OccupancyGrid, f"~/output/viewer/{name}", 1)
+            for name in ("road_confidence", "road_uncertainty")
+        ]
+        self.pub_markers = pub(MarkerArray, "~/output/viewer/boxes", 1)
         self.pub_diag = pub(DiagnosticArray, "/diagnostics", 10)
         sub = node.create_subscription
         sub(EvidentialMap, "~/input/evidential_map", self.on_map, rel)
@@ -241,6 +250,7 @@ class EgoNode:
     def fuse(self, pending: Any, closed_ns: int) -> None:
         from gevbev_core.cooperative import fuse_pending
         from gevbev_ros.bridge.evidential import fused_map_to_msg
+        from gevbev_ros.bridge.grid import fused_layer_grids
         from gevbev_ros.bridge.stats import fusion_stats_to_msg
         from gevbev_ros.bridge.wire import wire_bytes
 
@@ -262,6 +272,12 @@ class EgoNode:
                 by_mode.get_subscription_count() > 0
             ):
                 pub.publish(data)
+        if primary and any(p.get_subscription_count() for p in self.pub_viewer):
+            grids = fused_layer_grids(
+                out.result.road, grid=self.grid, frame_id=self.frame_id, stamp_ns=request.stamp_ns
+            )
+            for pub, grid in zip(self.pub_viewer, grids, strict=True):
+                pub.publish(grid)
         latency_ms = (self.now_ns() - pending.opened_ns) / 1e6
         # the fused map is out: boxes, logs and stats do not delay it
         boxes = self.publish_boxes(out) if primary else None
@@ -289,7 +305,7 @@ class EgoNode:
         from gevbev_core.cooperative import fuse_boxes
         from gevbev_core.cpm.select import StageTwoShare
         from gevbev_core.data.types import Boxes3D
-        from gevbev_ros.bridge.boxes import to_box_array
+        from gevbev_ros.bridge.boxes import box_markers, to_box_array
         from gevbev_ros.bridge.wire import wire_bytes
 
         stamp, head = out.pending.request.stamp_ns, self.roi_head
@@ -317,8 +333,10 @@ class EgoNode:
         for line in fused.problems:
             self.counters.add("bad_keypoints")
             self.log.error(line)
-        msg = to_box_array(Boxes3D(fused.boxes, self.frame_id), stamp, fused.scores)
-        self.pub_boxes.publish(wire_bytes(msg))
+        boxes = Boxes3D(fused.boxes, self.frame_id)
+        self.pub_boxes.publish(wire_bytes(to_box_array(boxes, stamp, fused.scores)))
+        if self.pub_markers.get_subscription_count():
+            self.pub_markers.publish(box_markers(boxes, stamp, "fused", (0.1, 0.9, 0.2, 0.6)))
         return fused
 
     # ------------------------------------------------------------------ diagnostics

@@ -1,7 +1,8 @@
 """Child process of test_ego_outputs: plays the ego's own cav_node and two cooperative CAVs
 (A, B) for an ego_node, every vehicle at a pose that is not the identity, and records as exact
 CDR bytes (hex, in a JSON report) what went in (the ego's map and proposals, each request, each
-response) and what the ego put out on /ego/fused_map, /ego/fused_boxes and /ego/stats.
+response) and what the ego put out on /ego/fused_map, /ego/fused_boxes, /ego/stats and the
+viewer topics /ego/viewer/{road_confidence, road_uncertainty, boxes}.
 
 Cars are placed in "map" (CARS_IN_EGO: where they lie in the ego frame) and each vehicle sees
 them in its own frame: the ego car 0, A cars 0 and 1, B cars 0 and 2.
@@ -27,7 +28,9 @@ import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from gevbev_msgs.msg import BoxArray, CpmRequest, CpmResponse, EvidentialMap, FusionStats
+from nav_msgs.msg import OccupancyGrid
 from rclpy.serialization import deserialize_message, serialize_message
+from visualization_msgs.msg import MarkerArray
 
 from gevbev_core.cooperative import EgoView, RequestMode, RequestPlanner
 from gevbev_core.cpm.select import CpmRequestData, StageTwoShare, make_response
@@ -110,7 +113,10 @@ def main() -> None:
         k: node.create_publisher(CpmResponse, f"/cav_{c}/cpm/response", rel)
         for k, c in ids.items()
     }
-    got: dict[str, list] = {"request": [], "fused_map": [], "fused_boxes": [], "stats": []}
+    got: dict[str, list] = {
+        "request": [], "fused_map": [], "fused_boxes": [], "stats": [], "confidence": [],
+        "uncertainty": [], "markers": [],
+    }  # fmt: skip
     arrived: dict[str, list[float]] = {"request": [], "fused_map": []}
 
     def record(kind: str) -> object:
@@ -126,6 +132,9 @@ def main() -> None:
         ("fused_map", EvidentialMap, "/ego/fused_map"),
         ("fused_boxes", BoxArray, "/ego/fused_boxes"),
         ("stats", FusionStats, "/ego/stats"),
+        ("confidence", OccupancyGrid, "/ego/viewer/road_confidence"),
+        ("uncertainty", OccupancyGrid, "/ego/viewer/road_uncertainty"),
+        ("markers", MarkerArray, "/ego/viewer/boxes"),
     ):
         node.create_subscription(cls, topic, record(kind), rel)
     diagnostics: list[tuple[int, str, int, int]] = []  # level, message, stamp, received (ns)
@@ -165,7 +174,8 @@ def main() -> None:
         "the ego_node's subscriptions",
     )
     # the ego's publishers, matched to our subscriptions, before the first frame
-    for topic in ("/cpm/request", "/ego/fused_map", "/ego/fused_boxes", "/ego/stats"):
+    for topic in ("/cpm/request", "/ego/fused_map", "/ego/fused_boxes", "/ego/stats",
+                  "/ego/viewer/road_confidence", "/ego/viewer/boxes"):  # fmt: skip
         spin_until(lambda t=topic: node.count_publishers(t) > 0, f"a publisher of {topic}")
     sent: dict[str, list[bytes]] = {"ego_map": [], "ego_proposals": [], "A": [], "B": []}
     waited_ms: list[float] = []  # request received -> fused map received

@@ -16,7 +16,9 @@ from typing import Any
 import numpy as np
 import pytest
 from gevbev_msgs.msg import BoxArray, CpmRequest, CpmResponse, EvidentialMap, FusionStats
+from nav_msgs.msg import OccupancyGrid
 from rclpy.serialization import deserialize_message
+from visualization_msgs.msg import Marker, MarkerArray
 
 from gevbev_core.cooperative import fuse_boxes
 from gevbev_core.cpm.fusion import FusionResult, GridEvidence, fuse
@@ -24,6 +26,7 @@ from gevbev_core.cpm.select import StageTwoShare
 from gevbev_ros.bridge.boxes import from_box_array
 from gevbev_ros.bridge.cpm import request_from_msg, response_from_msg
 from gevbev_ros.bridge.evidential import map_from_msg
+from gevbev_ros.bridge.geometry import ns_from_time
 from gevbev_ros.node_params import EgoNodeParams
 from gevbev_ros.topics import ego_remaps, node_arguments, vehicle_namespace
 
@@ -55,7 +58,8 @@ def _run(spawn: Any, tmp_path: Path, scenario: str, frames: int, **params: objec
     types = {
         "sent_ego_map": EvidentialMap, "sent_ego_proposals": BoxArray, "sent_A": CpmResponse,
         "sent_B": CpmResponse, "got_request": CpmRequest, "got_fused_map": EvidentialMap,
-        "got_fused_boxes": BoxArray, "got_stats": FusionStats,
+        "got_fused_boxes": BoxArray, "got_stats": FusionStats, "got_confidence": OccupancyGrid,
+        "got_uncertainty": OccupancyGrid, "got_markers": MarkerArray,
     }  # fmt: skip
     got = {
         k: [deserialize_message(bytes.fromhex(h), cls) for h in raw[k]] for k, cls in types.items()
@@ -120,6 +124,20 @@ def test_fused_map_and_boxes_equal_the_core_fusion(spawn, tmp_path) -> None:
             d = np.hypot(out_boxes.data[:, 0] - x, out_boxes.data[:, 1] - y)
             i = int(np.argmin(d))
             assert d[i] < 1e-3 and abs(np.sin(out_boxes.data[i, 6] - yaw)) < 1e-3
+        # the viewer twins: the fused road layer in percent (-1 unobserved), one cube per box
+        road = fused.road
+        for grid, values in zip(
+            (got["got_confidence"][k], got["got_uncertainty"][k]), (road.p[:, 0], road.u),
+            strict=True,
+        ):  # fmt: skip
+            assert ns_from_time(grid.header.stamp) == stamp
+            assert (grid.info.width, grid.info.height) == (GRID.width, GRID.height)
+            want = np.where(road.observed, np.round(100 * values.astype(np.float64)), -1)
+            np.testing.assert_allclose(np.asarray(grid.data, np.float64), want, atol=1)
+        cubes = [m for m in got["got_markers"][k].markers if m.type == Marker.CUBE]
+        assert sorted(
+            (round(m.pose.position.x, 3), round(m.pose.position.y, 3)) for m in cubes
+        ) == sorted((round(b[0], 3), round(b[1], 3)) for b in out_boxes.data)
         stats = got["got_stats"][k]
         assert sorted(stats.senders) == [A, B] and list(stats.missing) == []
         assert stats.responses_late == 0 and stats.responses_invalid == 0
