@@ -57,27 +57,40 @@ def random_domain_id(rng: random.Random | None = None) -> int:
     return (rng or random.Random()).randint(lo, hi)
 
 
-def ros_environment(
-    base: Mapping[str, str] | None = None, *, domain_id: int | None = None
-) -> dict[str, str]:
-    """Environment for a ROS process: the shipped shared-memory profile, loopback discovery.
+def node_environment(base: Mapping[str, str] | None = None) -> dict[str, str]:
+    """Environment defaults a node sets for itself: the shipped shared-memory profile (from
+    the install space's share/gevbev_ros/config, the source tree when not installed), Fast DDS,
+    AMENT_PREFIX_PATH. Discovery is left as the user has it: loopback-only is a default of our
+    launcher, demo and tests (ros_environment), not of the nodes.
 
-    Values already set in `base` win, except `domain_id` when given. AMENT_PREFIX_PATH must name
-    the prefix holding the ROS wheels for ament_index to find packages (the wheels don't set it).
+    Values already set in `base` win. AMENT_PREFIX_PATH must name the prefix holding the ROS
+    wheels for ament_index to find packages (the wheels don't set it).
     """
     env = dict(os.environ if base is None else base)
     env.setdefault("AMENT_PREFIX_PATH", sys.prefix)
     env.setdefault("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp")
-    env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-    env.setdefault("FASTRTPS_DEFAULT_PROFILES_FILE", str(REPO_ROOT / "config" / PROFILE_NAME))
+    if "FASTRTPS_DEFAULT_PROFILES_FILE" not in env:
+        env["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(config_path(PROFILE_NAME))
     # Busy-waiting OpenMP threads make 2-thread torch many times slower on shared cores.
     env.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    return env
+
+
+def ros_environment(
+    base: Mapping[str, str] | None = None, *, domain_id: int | None = None
+) -> dict[str, str]:
+    """Environment for the processes our launcher, demo and tests start: node_environment
+    plus loopback-only discovery (ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST unless `base` says
+    otherwise) and, when given, the DDS domain."""
+    env = node_environment(base)
+    env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     if domain_id is not None:
         env["ROS_DOMAIN_ID"] = str(domain_id)
     return env
 
 
 def apply_ros_environment() -> None:
-    """Fill this process's environment (before rclpy.init) with ros_environment()'s defaults."""
-    for key, value in ros_environment().items():
+    """Fill this process's environment (before rclpy.init) with node_environment()'s
+    defaults."""
+    for key, value in node_environment().items():
         os.environ.setdefault(key, value)

@@ -1,13 +1,20 @@
 """ROS 2 launch file: the suite `gevbev demo` runs, for a ROS 2 Jazzy install with ros2launch.
 
 ros2 launch gevbev_ros gevbev.launch.py bag:=/path/to/bag cavs:=641,650,659 rate:=1.0
+  [localhost_only:=false]  (default true: DDS discovery on this host only)
 Starts one cav_node per CAV in /cav_<id> (the first id is the ego), the ego's ego_node, the
 gt_monitor, the cpm_meter and `ros2 bag play`; the nodes' private topics are remapped to the
 shared names exactly as the demo does (gevbev_ros.topics). Without the ros2 CLI (the pip
 wheels), `gevbev demo` does the same.
 """
 
-from launch.actions import DeclareLaunchArgument, ExecuteProcess, OpaqueFunction
+from launch.actions import (
+    DeclareLaunchArgument,
+    ExecuteProcess,
+    OpaqueFunction,
+    SetEnvironmentVariable,
+)
+from launch.conditions import IfCondition
 from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
 from launch_ros.substitutions import FindPackageShare
@@ -97,6 +104,17 @@ def generate_launch_description():
             DeclareLaunchArgument("checkpoint", default_value=""),
             DeclareLaunchArgument(
                 "deadline_ms", default_value="50.0", description="CPM response deadline"
+            ),
+            DeclareLaunchArgument(
+                "localhost_only",
+                default_value="true",
+                description="discover DDS peers on this host only "
+                "(ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST); false: keep the environment's",
+            ),
+            SetEnvironmentVariable(
+                "ROS_AUTOMATIC_DISCOVERY_RANGE",
+                "LOCALHOST",
+                condition=IfCondition(LaunchConfiguration("localhost_only")),
             ),
             OpaqueFunction(function=_nodes),
         ]

@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 from gevbev_ros.launcher import ExecutableNotFoundError, resolve_executable
-from gevbev_ros.rosenv import config_path, ros_environment
+from gevbev_ros.rosenv import node_environment, ros_environment
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -54,13 +54,16 @@ def test_cli_help_lists_the_subcommands() -> None:
         assert f"    {command} " in done.stdout
 
 
-def test_default_environment_uses_the_shipped_shared_memory_profile() -> None:
+def test_loopback_discovery_is_our_launchers_default_not_the_nodes() -> None:
+    # (that the installed nodes find the profile in the install space: test_colcon.py)
+    node = node_environment({})
+    assert "ROS_AUTOMATIC_DISCOVERY_RANGE" not in node  # the user's setting, or ROS's default
+    profile = Path(node["FASTRTPS_DEFAULT_PROFILES_FILE"])
+    assert "<segment_size>33554432</segment_size>" in profile.read_text()
     env = ros_environment({}, domain_id=17)
-    profile = Path(env["FASTRTPS_DEFAULT_PROFILES_FILE"])
-    assert profile.is_file() and "<segment_size>33554432</segment_size>" in profile.read_text()
-    assert env["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "LOCALHOST"
-    assert env["ROS_DOMAIN_ID"] == "17"
-    assert config_path("fastdds_shm.xml").read_text() == profile.read_text()
+    assert env["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "LOCALHOST" and env["ROS_DOMAIN_ID"] == "17"
+    subnet = ros_environment({"ROS_AUTOMATIC_DISCOVERY_RANGE": "SUBNET"})
+    assert subnet["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "SUBNET"  # opting out
 
 
 def test_a_regular_wheel_installs_the_ament_layout(tmp_path: Path) -> None:
