@@ -15,7 +15,7 @@ REPO = Path(__file__).resolve().parents[2]
 ROSDEP = {
     "numpy": "python3-numpy", "yaml": "python3-yaml", "scipy": "python3-scipy",
     "matplotlib": "python3-matplotlib", "PIL": "python3-pil", "shapely": "python3-shapely",
-    "tqdm": "python3-tqdm",
+    "tqdm": "python3-tqdm", "cryptography": "python3-cryptography",
 }  # fmt: skip
 ROS = {"rclpy", "rcl_interfaces", "builtin_interfaces", "ament_index_python", "launch",
        "launch_ros"}  # fmt: skip
