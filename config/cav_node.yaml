@@ -17,6 +17,8 @@
     max_points: 2000000        # clouds with more points are refused (memory bound)
     max_keypoints: 0           # stage-two keypoints shared per frame at most; 0: the model's cap
     publish_cells: true        # observed-cell raster in the EvidentialMap
+    cpm_reliability: "reliable"  # CPM QoS: reliable | best_effort
+    cpm_lifespan_ms: 0.0       # responses' lifespan (the ego's deadline); 0: unlimited
     publish_viewer_layers: true
     summary_period: 5.0        # s
     input_timeout: 10.0        # s: /diagnostics ERROR when no cloud came for this long

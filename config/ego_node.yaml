@@ -13,6 +13,8 @@
     input_timeout: 10.0        # s: /diagnostics ERROR when no own map came for this long
     checkpoint: ""             # whose stage-two RoI head refines the fused boxes; "": shipped
     stage_two: true            # ask the primary mode for keypoints and refine the fused boxes
+    cpm_reliability: "reliable"  # CPM QoS: reliable | best_effort (lifespan = deadline_ms)
+    adaptive_budget: false     # ask each CAV for at most what the link delivered by the deadline
     ego_length: 4.41           # m, the ego's own car (dropped from the fused boxes)
     ego_width: 1.98            # m
     ego_offset_x: 0.0          # m, its centre ahead of the LiDAR

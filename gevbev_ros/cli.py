@@ -197,6 +197,8 @@ def _demo_on_link(args: argparse.Namespace, config: Any) -> int:
         spec,
         packet_bytes=args.packet_bytes,
         modes=tuple(args.modes),
+        reliability=args.cpm_reliability,
+        adaptive=args.adaptive_budget,
     )
     print(
         f"gevbev demo: replaying {config.bag}, every vehicle its own network namespace on a "
@@ -267,7 +269,69 @@ def _add_demo(p: argparse.ArgumentParser) -> None:
         "(a V2X radio's payload: a lost packet costs a packet); 65500: the DDS default, whose "
         "64 KB datagrams IP cuts into ~44 packets, any one lost losing the datagram",
     )
+    p.add_argument(
+        "--cpm-reliability",
+        choices=("reliable", "best_effort"),
+        default="reliable",
+        help="with --link: QoS of CPM requests and responses (lifespan = the deadline)",
+    )
+    p.add_argument(
+        "--adaptive-budget",
+        action="store_true",
+        help="with --link: rate-adaptive answers (the ego's byte budget per response)",
+    )
     p.set_defaults(handler=_cmd_demo)
+
+
+def _cmd_link_study(args: argparse.Namespace) -> int:
+    from gevbev_ros.demo import DemoConfig, DemoError
+    from gevbev_ros.link.netns import LinkError, preflight
+    from gevbev_ros.link.study import run_study, study_cells
+
+    try:
+        preflight()
+    except LinkError as exc:
+        print(f"gevbev link-study: {exc}", file=sys.stderr)
+        return 2
+    try:
+        cells = study_cells(args.rates, [p / 100 for p in args.losses], args.modes, args.variants)
+    except ValueError as exc:
+        print(f"gevbev link-study: {exc}", file=sys.stderr)
+        return 2
+    config = DemoConfig(bag=args.bag, deadline_ms=args.deadline_ms, echo=args.verbose)
+    print(f"gevbev link-study: {len(cells)} passes of the link demo on {config.bag} ...")
+    try:
+        run_study(config, cells, args.json, args.plot)
+    except (DemoError, LinkError) as exc:
+        print(f"gevbev link-study: {exc}", file=sys.stderr)
+        return 1
+    print(f"gevbev link-study: wrote {args.json}" + (f" and {args.plot}" if args.plot else ""))
+    return 0
+
+
+def _add_link_study(p: argparse.ArgumentParser) -> None:
+    from gevbev_ros.demo import MODES, SAMPLE_BAG
+
+    p.description = (
+        "One pass of `gevbev demo --link` per rate x loss x mode (deadline 100 ms) "
+        "and CPM_all variants (rate-adaptive answers, best-effort QoS, 64 KB DDS datagrams); "
+        "JSON rows and a PNG of latency and deadline met."
+    )
+    p.add_argument("--json", type=Path, required=True, help="rows, rewritten after each pass")
+    p.add_argument("--plot", type=Path, default=None, help="PNG: latency, deadline met vs loss")
+    p.add_argument("--bag", type=Path, default=SAMPLE_BAG, help="rosbag2 directory")
+    p.add_argument("--rates", type=float, nargs="+", default=[27.0, 12.0, 6.0], help="Mbit/s")
+    p.add_argument("--losses", type=float, nargs="+", default=[0, 5, 10, 20], help="percent")
+    p.add_argument("--modes", nargs="+", default=list(MODES), choices=MODES)
+    p.add_argument(
+        "--variants",
+        nargs="*",
+        default=["adaptive", "best_effort", "dds_64k"],
+        help="CPM_all variants beside the grid (none: the grid only)",
+    )
+    p.add_argument("--deadline-ms", type=float, default=100.0)
+    p.add_argument("--verbose", action="store_true", help="echo the processes' output")
+    p.set_defaults(handler=_cmd_link_study)
 
 
 def _bench(argv: list[str]) -> int:
@@ -301,6 +365,10 @@ COMMANDS: dict[str, tuple[str, Callable[[argparse.ArgumentParser], None]]] = {
         _add_bench,
     ),
     "demo": ("run the main job on a bag over DDS and print the byte table", _add_demo),
+    "link-study": (
+        "the demo through the radio link over rates x losses x modes (root)",
+        _add_link_study,
+    ),
     "keys": ("demo CA and vehicle key pairs for signed CPMs (docs/security.md)", add_keys),
 }
 

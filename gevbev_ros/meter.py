@@ -91,7 +91,12 @@ def measure(
     if msgtype == CPM_RESPONSE:
         record.sender = msg.sender_id
         record.mode = modes.get((msg.ego_id, int(msg.request_seq)), "")
-        record.extra = {"request_seq": int(msg.request_seq), "ego_id": msg.ego_id}
+        record.extra = {
+            "request_seq": int(msg.request_seq),
+            "ego_id": msg.ego_id,
+            "cells_omitted": int(msg.road_omitted) + int(msg.object_omitted),
+            "keypoints_omitted": bool(msg.keypoints_omitted),
+        }
         for layer in LAYERS:
             part = getattr(msg, layer)
             record.layer_bytes[layer] = len(serialize_message(part)) - 4
@@ -105,6 +110,7 @@ def measure(
         record.layer_bytes = {"road": len(msg.road_mask), "object": len(msg.object_mask)}
         record.layer_bytes[SECURITY] = len(serialize_message(msg.security)) - 4
         record.layer_cells = {"road": int(msg.road_count), "object": int(msg.object_count)}
+        record.extra = {"byte_budget": int(msg.byte_budget)}
     elif msgtype == MAP_EVALUATION:
         record.sender = msg.ego_id
         record.mode = msg.mode
@@ -130,6 +136,8 @@ def measure(
             "rejected": int(msg.responses_rejected),
             "keypoints_used": int(msg.keypoints_used),
             "boxes_refined": int(msg.boxes_refined),
+            "byte_budget": int(msg.byte_budget),
+            "cells_omitted": [int(v) for v in msg.cells_omitted],
         }
     return record
 

@@ -62,6 +62,10 @@ class CavNodeParams(SecurityParams):
         0, "stage-two keypoints shared per frame at most; 0: the model's own cap", lo=0, hi=65536
     )
     publish_cells: bool = param(True, "add the observed-cell raster to the map message")
+    cpm_reliability: str = param("reliable", "CPM request / response QoS: reliable | best_effort")
+    cpm_lifespan_ms: float = param(
+        0.0, "lifespan of the responses (ms; the ego's deadline); 0: unlimited", lo=0.0, hi=1e5
+    )
     publish_viewer_layers: bool = param(True, "publish OccupancyGrid / MarkerArray layers")
     summary_period: float = param(
         5.0, "seconds between summary log lines and /diagnostics", lo=0.5, hi=3600.0
@@ -116,6 +120,10 @@ class EgoNodeParams(EgoCarParams, SecurityParams):
     )
     stage_two: bool = param(
         True, "ask the primary mode's responses for keypoints and refine the fused boxes"
+    )
+    cpm_reliability: str = param("reliable", "CPM request / response QoS: reliable | best_effort")
+    adaptive_budget: bool = param(
+        False, "ask each CAV for at most the bytes the link delivered before the deadline"
     )
 
 

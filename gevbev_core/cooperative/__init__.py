@@ -1,5 +1,6 @@
 """The nodes' cooperative logic: request planning, pending table, fusion outcome, responder."""
 
+from gevbev_core.cooperative.budget import BudgetEstimator, fit_to_budget
 from gevbev_core.cooperative.outcome import (
     FusedBoxes,
     FusionOutcome,
@@ -16,6 +17,7 @@ __all__ = [
     "Answer",
     "AnswerKind",
     "Arrival",
+    "BudgetEstimator",
     "EgoView",
     "FrameEvidence",
     "FusedBoxes",
@@ -27,6 +29,7 @@ __all__ = [
     "RequestPlanner",
     "Responder",
     "WireSize",
+    "fit_to_budget",
     "fuse_boxes",
     "fuse_pending",
 ]

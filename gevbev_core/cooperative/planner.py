@@ -95,10 +95,12 @@ class RequestPlanner:
         *,
         now_ns: int = 0,
         u_ego: float | None = None,
+        byte_budget: int = 0,
     ) -> CpmRequestData | None:
         """The request of `mode` for this frame (None: CPM_road without the HD map's road
         cells). now_ns: the time the request goes out (its deadline counts from there, in
-        the clock the answers' arrival times will use); u_ego overrides the planner's."""
+        the clock the answers' arrival times will use); u_ego overrides the planner's;
+        byte_budget: the most bytes per response (0: unlimited; a BudgetEstimator's)."""
         u_thr = self.u_ego if u_ego is None else float(u_ego)
         if mode is RequestMode.SHARE_ALL:
             full = np.ones(view.grid.num_cells, np.bool_)
@@ -127,4 +129,5 @@ class RequestPlanner:
             deadline_ns=deadline,
             stage_two=mode is self.stage_two_mode,
             recipients=self.recipients,
+            byte_budget=byte_budget,
         )

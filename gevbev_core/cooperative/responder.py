@@ -6,9 +6,10 @@ import threading
 import time
 from collections import OrderedDict
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from enum import Enum
 
+from gevbev_core.cooperative.budget import fit_to_budget
 from gevbev_core.cpm.select import (
     CpmRequestData,
     CpmResponseData,
@@ -67,7 +68,9 @@ class Responder:
     come from the inference thread, requests from the executor.
 
     u_coop: answer requested cells where the CAV's uncertainty is below it (paper: 1.0, any
-    evidence); may change between requests (live parameter).
+    evidence); may change between requests (live parameter). size_of(request, response): the
+    exact wire bytes of a response (the sender's encoder); with it, a request's byte budget is
+    honoured (fit_to_budget: most certain cells first), without it the budget is ignored.
     """
 
     def __init__(
@@ -78,6 +81,7 @@ class Responder:
         keep_frames: int = 10,
         max_waiting: int = 64,
         clock: Callable[[], float] = time.monotonic,
+        size_of: Callable[[CpmRequestData, CpmResponseData], int] | None = None,
     ) -> None:
         if not sender_id:
             raise ConfigError("Responder: sender_id is required")
@@ -88,6 +92,7 @@ class Responder:
         self.keep_frames = keep_frames
         self.max_waiting = max_waiting
         self.clock = clock
+        self.size_of = size_of
         self.validate()
         self._frames: OrderedDict[int, FrameEvidence] = OrderedDict()
         self._waiting: list[tuple[CpmRequestData, float]] = []
@@ -105,7 +110,7 @@ class Responder:
         share = frame.share
         if share is not None and not request.stage_two and share.keypoints is not None:
             share = StageTwoShare(share.boxes, share.scores, None, share.problems)
-        return make_response(
+        response = make_response(
             request,
             frame.road,
             frame.object,
@@ -115,6 +120,13 @@ class Responder:
             stamp_ns=frame.stamp_ns,
             share=share,
         )
+        size_of = self.size_of
+        if request.byte_budget <= 0 or size_of is None:
+            return response
+        fitted, omitted = fit_to_budget(
+            response, request.byte_budget, lambda r: size_of(request, r)
+        )
+        return replace(fitted, omitted=omitted)
 
     def submit(self, request: CpmRequestData) -> list[Answer]:
         """A request arrived: its answer now, or [] while its frame is still coming (and the

@@ -21,6 +21,7 @@ __all__ = [
     "CpmResponseData",
     "EvidenceSource",
     "LayerEvidence",
+    "Omitted",
     "StageTwoShare",
     "Strategy",
     "answer_layer",
@@ -142,7 +143,9 @@ class CpmRequestData:
     t_map_from_ego: float64[4, 4], ego sensor frame -> "map". road_mask / object_mask:
     bool[H*W] row-major over grid. deadline_ns: responses arriving later are not fused
     (None: no deadline). Times in ns. stage_two: the answers should carry the sender's
-    stage-two share (proposals and keypoints); recipients: the CAV ids asked (empty: any).
+    stage-two share (proposals and keypoints); recipients: the CAV ids asked (empty: any);
+    byte_budget: the most wire bytes a response should have (0: unlimited; the ego's estimate
+    of what the link delivers before the deadline, gevbev_core.cooperative.budget).
     """
 
     ego_id: str
@@ -157,9 +160,14 @@ class CpmRequestData:
     deadline_ns: int | None = None
     stage_two: bool = False
     recipients: tuple[str, ...] = ()
+    byte_budget: int = 0
 
     def __post_init__(self) -> None:
         _check(is_rigid(self.t_map_from_ego), "CpmRequestData.t_map_from_ego must be rigid 4x4")
+        _check(
+            0 <= self.byte_budget < 2**32,
+            f"CpmRequestData.byte_budget {self.byte_budget} must fit uint32",
+        )
         _check(0 <= self.seq < 2**32, f"CpmRequestData.seq {self.seq} must fit uint32")
         for name in ("road_mask", "object_mask"):
             m = getattr(self, name)
@@ -225,13 +233,28 @@ class StageTwoShare:
 
 
 @dataclass(frozen=True)
+class Omitted:
+    """What a response left out to fit the request's byte budget: cells with evidence per
+    layer, and whether the stage-two keypoints were."""
+
+    road: int = 0
+    object: int = 0
+    keypoints: bool = False
+
+    @property
+    def any(self) -> bool:
+        return bool(self.road or self.object or self.keypoints)
+
+
+@dataclass(frozen=True)
 class CpmResponseData:
     """A cooperative CAV's answer to the request `request_seq` of `ego_id`: per layer the
     answered cells of the request's grid (ego frame) and the coop's evidence there.
 
     t_map_from_sender: float64[4, 4], the sender's sensor frame -> "map"; stamp_ns: the
     sender's LiDAR time; u_coop: the threshold it answered with (see answer_layer); share:
-    its proposals (and keypoints when the request asked for stage two), or None."""
+    its proposals (and keypoints when the request asked for stage two), or None; omitted:
+    what it left out to fit the request's byte budget."""
 
     sender_id: str
     ego_id: str
@@ -242,6 +265,7 @@ class CpmResponseData:
     road: LayerEvidence
     object: LayerEvidence
     share: StageTwoShare | None = None
+    omitted: Omitted = field(default_factory=Omitted)
 
     def __post_init__(self) -> None:
         _check(is_rigid(self.t_map_from_sender), "CpmResponseData.t_map_from_sender: rigid 4x4")

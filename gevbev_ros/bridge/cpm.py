@@ -26,6 +26,7 @@ from gevbev_core.cpm.select import (
     CpmRequestData,
     CpmResponseData,
     LayerEvidence,
+    Omitted,
     StageTwoShare,
     Strategy,
     is_rigid,
@@ -70,6 +71,7 @@ def request_to_msg(request: CpmRequestData, frame_id: str) -> CpmRequest:
         mask_encoding=CpmRequest.MASK_ZLIB,
         recipients=list(request.recipients),
         stage_two=bool(request.stage_two),
+        byte_budget=int(request.byte_budget),
     )
     if request.deadline_ns is not None:
         msg.deadline = time_from_ns(request.deadline_ns)
@@ -113,6 +115,7 @@ def request_from_msg(msg: Any) -> CpmRequestData:
         deadline_ns=deadline if deadline > 0 else None,
         stage_two=bool(msg.stage_two),
         recipients=tuple(str(r) for r in msg.recipients),
+        byte_budget=int(msg.byte_budget),
     )
 
 
@@ -193,6 +196,9 @@ def response_to_msg(
         u_coop=float(response.u_coop),
         road=cells_to_msg(response.road, request.road_mask, encoding),
         object=cells_to_msg(response.object, request.object_mask, encoding),
+        road_omitted=int(response.omitted.road),
+        object_omitted=int(response.omitted.object),
+        keypoints_omitted=bool(response.omitted.keypoints),
     )
     share = response.share
     if share is None:
@@ -241,6 +247,9 @@ def response_from_msg(
         road=cells_from_msg(msg.road, request.road_mask, "CpmResponse.road"),
         object=cells_from_msg(msg.object, request.object_mask, "CpmResponse.object"),
         share=share_from_msg(msg, keypoint_channels),
+        omitted=Omitted(
+            int(msg.road_omitted), int(msg.object_omitted), bool(msg.keypoints_omitted)
+        ),
     )
 
 

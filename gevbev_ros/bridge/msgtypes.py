@@ -40,6 +40,33 @@ def default_qos(type_name: str, topic: str) -> QoSProfile:
     return QoSProfile(depth=depth, reliability=ReliabilityPolicy.RELIABLE)
 
 
+def cpm_qos(reliability: str = "reliable", lifespan_ms: float = 0.0, depth: int = 4) -> QoSProfile:
+    """CPM requests and responses: a small KEEP_LAST depth, reliable or best_effort, and a
+    lifespan (ms; 0: unlimited) equal to the deadline, so DDS neither keeps nor repairs a sample
+    after it could still be fused."""
+    from rclpy.duration import Duration
+
+    if reliability not in ("reliable", "best_effort"):
+        raise ValueError(f"CPM reliability {reliability!r}: use reliable or best_effort")
+    qos = QoSProfile(
+        depth=depth,
+        history=HistoryPolicy.KEEP_LAST,
+        reliability=ReliabilityPolicy.RELIABLE
+        if reliability == "reliable"
+        else ReliabilityPolicy.BEST_EFFORT,
+    )
+    if lifespan_ms > 0:
+        qos.lifespan = Duration(nanoseconds=int(lifespan_ms * 1e6))
+    return qos
+
+
+def received_ns(info: dict[str, int] | None, fallback_ns: int) -> int:
+    """When DDS received a sample (message info's received_timestamp, ns on the system clock),
+    not when a callback got to run; fallback_ns where the middleware gives none."""
+    value = int((info or {}).get("received_timestamp", 0))
+    return value if value > 0 else fallback_ns
+
+
 def qos_from_name(name: str) -> QoSProfile:
     """'sensor' | 'reliable' | 'latched' -> profile (for --qos TOPIC=NAME overrides)."""
     profiles = {

@@ -17,8 +17,10 @@ from gevbev_ros.bridge.wire import pad_cdr, wire_bytes
 
 __all__ = [
     "MAX_BYTES",
+    "REQUEST_DEPTH",
+    "RESPONSE_DEPTH",
     "SignedHead",
-    "cpm_qos",
+    "block_bound",
     "read_signed",
     "receive",
     "security_to_msg",
@@ -88,6 +90,16 @@ def sign_to_wire(msg: Any, gate: Gate) -> bytes:
     return pad_cdr(bytes(out.out))
 
 
+def block_bound(gate: Gate) -> int:
+    """At most the bytes sign_to_wire adds for `gate`'s security block (0 when it does not
+    sign): the full-certificate form, alignment padding included."""
+    if gate.signer is None:
+        return 0
+    certificate = len(gate.signer.identity.certificate.encode())
+    # signer u8, then uint8[] certificate / digest (u32 length each), u64 time, signature
+    return 1 + 3 + 4 + certificate + 3 + 4 + 8 + 7 + 8 + 4 + 64 + 7
+
+
 def tail_generation_ns(data: bytes) -> int | None:
     """The generation time of a CPM whose last field, the signature, holds 64 bytes, read
     from its end without parsing the rest (the u64 generation time, then the signature's
@@ -136,29 +148,21 @@ def read_signed(data: bytes, msg_class: Any) -> SignedHead:
     )
 
 
-def cpm_qos(depth: int = REQUEST_DEPTH) -> Any:
-    """Reliable keep-last `depth`: what the CPM subscriptions use."""
-    from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
-
-    return QoSProfile(
-        depth=depth, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE
-    )
-
-
 Skip = Callable[[str, tuple[object, ...]], bool]
 
 
 def subscribe_draining(
-    node: Any, msg_class: Any, topic: str, callback: Callable[[bytes], None], qos: Any
+    node: Any, msg_class: Any, topic: str, callback: Callable[[bytes, Any], None], qos: Any
 ) -> Any:
     """A raw subscription whose callback, once woken, also takes every message already
     queued (up to the queue's depth): one wake-up of the executor, and one turn of the GIL
     (a node's inference thread holds it in 5 ms slices), serve a whole backlog, so a flood
-    is refused as fast as it arrives instead of overwriting real messages in the queue."""
+    is refused as fast as it arrives instead of overwriting real messages in the queue.
+    callback(raw, info): info is the message info (received_timestamp: when DDS got it)."""
     from rclpy.exceptions import InvalidHandle
 
-    def drain(raw: bytes) -> None:
-        callback(raw)
+    def drain(raw: bytes, info: Any) -> None:
+        callback(raw, info)
         for _ in range(qos.depth):
             try:
                 with sub.handle:
@@ -167,7 +171,7 @@ def subscribe_draining(
                 return
             if taken is None:
                 return
-            callback(taken[0])
+            callback(taken[0], taken[1])
 
     sub = node.create_subscription(msg_class, topic, drain, qos, raw=True)
     return sub

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 from gevbev_msgs.msg import FusionStats
 
-from gevbev_core.cooperative import FusedBoxes, FusionOutcome
+from gevbev_core.cooperative import Arrival, FusedBoxes, FusionOutcome
 from gevbev_ros.bridge.arrays import to_seq
 from gevbev_ros.bridge.geometry import header
 
@@ -50,4 +50,11 @@ def fusion_stats_to_msg(
         latency_ms=float(latency_ms),
         security_bytes=per_sender([a.wire.security for a in used]),
         responses_rejected=int(rejected),
+        byte_budget=int(request.byte_budget),
+        cells_omitted=per_sender([_omitted(a) for a in used]),
     )
+
+
+def _omitted(arrival: Arrival) -> int:
+    r = arrival.response
+    return 0 if r is None else r.omitted.road + r.omitted.object

@@ -22,6 +22,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from gevbev_ros.demo import (
     LAYERS,
     MODES,
@@ -29,6 +31,7 @@ from gevbev_ros.demo import (
     DemoError,
     Where,
     demo_inputs,
+    node_final,
     start_cav_node,
     start_ego_node,
     start_gt_monitor,
@@ -45,13 +48,20 @@ __all__ = ["LinkDemoConfig", "pass_summary", "run_link_demo"]
 
 @dataclass(frozen=True)
 class LinkDemoConfig:
-    """The radio link of a demo: its spec, the DDS datagram size and the request modes run
-    (one pass each)."""
+    """The radio link of a demo: its spec, the DDS datagram size, the request modes run (one
+    pass each), the CPM QoS reliability (reliable | best_effort) and whether the ego asks for
+    rate-adaptive answers (a byte budget per response). Faults (tests): cut = (CAV, k, m):
+    its radio goes down before frame k and up again before frame m; restart = (CAV, k): its
+    cav_node is killed before frame k and started again (frame k waits until it is up)."""
 
     spec: LinkSpec
     packet_bytes: int = PACKET_RADIO
     modes: tuple[str, ...] = MODES
+    reliability: str = "reliable"
+    adaptive: bool = False
     frame_timeout_s: float = 60.0
+    cut: tuple[str, int, int] | None = None
+    restart: tuple[str, int] | None = None
 
 
 def run_link_demo(config: DemoConfig, link: LinkDemoConfig) -> dict[str, Any]:
@@ -78,6 +88,8 @@ def run_link_demo(config: DemoConfig, link: LinkDemoConfig) -> dict[str, Any]:
             "loss": link.spec.loss,
             "queue_ms": link.spec.queue_ms,
             "packet_bytes": link.packet_bytes,
+            "reliability": link.reliability,
+            "adaptive": link.adaptive,
         },
         "by_mode": by_mode,
         "seconds": round(time.monotonic() - started, 1),
@@ -113,15 +125,31 @@ def run_pass(
             env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "SUBNET"
             env["PYTHONUNBUFFERED"] = "1"
             where[cav] = {"prefix": net.exec_prefix(cav), "env": env}
+        best_effort = link.reliability == "best_effort"
         meters = {
-            cav: _start_meter(group, cav, Path(tmp) / f"meter_{cav}.json", where[cav], cav == ego)
+            cav: _start_meter(
+                group,
+                cav,
+                Path(tmp) / f"meter_{cav}.json",
+                where[cav],
+                is_ego=cav == ego,
+                best_effort=best_effort,
+            )
             for cav in cavs
         }
         try:
-            nodes = [start_cav_node(group, c, ckpt, where[c]) for c in cavs]
+
+            def cav_node(c: str) -> Child:
+                return start_cav_node(
+                    group, c, ckpt, where[c], cpm_reliability=link.reliability,
+                    cpm_lifespan_ms=config.deadline_ms,
+                )  # fmt: skip
+
+            nodes = [cav_node(c) for c in cavs]
             ego_node = start_ego_node(
                 group, ego, coops, where[ego], deadline_ms=config.deadline_ms,
                 u_ego=config.u_ego, checkpoint=ckpt, modes=[mode],
+                cpm_reliability=link.reliability, adaptive_budget=link.adaptive,
             )  # fmt: skip
             monitor = start_gt_monitor(group, ego, [mode], where[ego])
             wait_ready([*meters.values(), *nodes, ego_node, monitor])
@@ -135,7 +163,17 @@ def run_pass(
                     raise DemoError(f"{player.name} did not start:\n" + "\n".join(player.lines))
             before = net.tx_bytes()
             t0 = time.monotonic()
+            killed = None
             for k in range(1, frames + 1):
+                if link.cut is not None and k in link.cut[1:]:
+                    net.cut(link.cut[0], down=k == link.cut[1])
+                if link.restart is not None and k == link.restart[1]:
+                    killed = next(n for n in nodes if n.name == f"cav_{link.restart[0]}")
+                    killed.proc.kill()
+                    killed.proc.wait(10)
+                    killed.name += "_killed"  # its exit code apart from the new one's
+                    nodes.append(cav_node(link.restart[0]))
+                    wait_ready(nodes[-1:])
                 for c in coops:
                     players[c].send("next")
                 for c in coops:
@@ -152,9 +190,9 @@ def run_pass(
             time.sleep(0.5)  # the meters' last records
         finally:
             codes = group.stop_all()
-        bad = {n: c for n, c in codes.items() if c != 0}
+        bad = {n: c for n, c in codes.items() if c != 0 and not (killed and n == killed.name)}
         if bad:
-            by_name = {c.name: c for c in group.children}
+            by_name = {c.name: c for c in group.children if c is not killed}
             tails = "\n".join(
                 f"--- {n} (exit {c}):\n" + "\n".join(list(by_name[n].lines)[-20:])
                 for n, c in bad.items()
@@ -165,6 +203,13 @@ def run_pass(
             records += json.loads((Path(tmp) / f"meter_{cav}.json").read_text())["messages"]
     tx = {v: after[v] - before[v] for v in cavs}
     out = pass_summary(records, mode, frames=frames, expected=len(coops), tx_bytes=tx)
+    answer = [
+        t for n in nodes if n is not killed for t in node_final(n.lines).get("answer_ms", [])
+    ]
+    out["answer_ms"] = {  # a CAV's request received -> response published (CPU, not link)
+        "p50": float(np.percentile(answer, 50)) if answer else None,
+        "p90": float(np.percentile(answer, 90)) if answer else None,
+    }
     out["replay_s"] = round(replay_s, 2)
     out["domain_id"] = domain
     out["dropped_packets"] = net.dropped()
@@ -186,8 +231,6 @@ def pass_summary(
     expected CAV's answer fused: none missing, late or invalid) before the deadline (a request
     without stats counts as not met); bytes_on_link: what every radio sent during the replay;
     cpm_bytes: the meters' CPM bytes (requests as sent once, responses as published)."""
-    import numpy as np
-
     stats = [r for r in records if r["msgtype"].endswith("/FusionStats")]
     evaluations = [r for r in records if r["msgtype"].endswith("/MapEvaluation")]
     requests = [r for r in records if r["msgtype"].endswith("/CpmRequest")]
@@ -226,18 +269,37 @@ def pass_summary(
             layer: sum(r["layer_bytes"].get(layer, 0) for r in responses) / max(frames, 1)
             for layer in LAYERS
         },
+        "byte_budget": [int(r["extra"].get("byte_budget", 0)) for r in requests],
+        "cells_omitted_per_response": (
+            sum(r["extra"].get("cells_omitted", 0) for r in responses) / max(len(responses), 1)
+        ),
+        "cells_per_response": sum(sum(r["layer_cells"].values()) for r in responses)
+        / max(len(responses), 1),
         "iou_all": {layer: mean(f"iou_{layer}") for layer in LAYERS},
         "iou_ego_only": {layer: mean(f"iou_{layer}_ego_only") for layer in LAYERS},
         "evaluated": len(evaluations),
+        "per_frame": [
+            {
+                "stamp_ns": s["stamp_ns"],
+                "senders": s["extra"]["senders"],
+                "missing": s["extra"]["missing"],
+                "latency_ms": s["extra"]["latency_ms"],
+            }
+            for s in sorted(stats, key=lambda s: s["stamp_ns"])
+        ],
     }
 
 
-def _start_meter(group: ProcessGroup, cav: str, out: Path, where: Where, is_ego: bool) -> Child:
+def _start_meter(
+    group: ProcessGroup, cav: str, out: Path, where: Where, *, is_ego: bool, best_effort: bool
+) -> Child:
     """The cpm_meter of one vehicle: the CPMs it publishes (the ego: its requests, stats and
     evaluations; a CAV: its responses), all on its own loopback, none across the link."""
     ns = vehicle_namespace(cav)
     topics = [CPM_REQUEST, "/ego/stats", "/ego/evaluation"] if is_ego else [f"{ns}/cpm/response"]
     args = ["-m", "gevbev_ros.nodes.cpm_meter", "--json", str(out), "--topics", *topics]
+    if best_effort:  # a reliable reader does not match a best-effort writer
+        args.append("--best-effort")
     return group.start(f"cpm_meter_{cav}", args, **where)
 
 

@@ -52,8 +52,8 @@ class CavNode:
         from gevbev_core.data.types import GridSpec
         from gevbev_core.trust import Gate
         from gevbev_ros.bridge.cpm import KeypointPacker
-        from gevbev_ros.bridge.msgtypes import default_qos
-        from gevbev_ros.bridge.security import cpm_qos, subscribe_draining
+        from gevbev_ros.bridge.msgtypes import cpm_qos, default_qos
+        from gevbev_ros.bridge.security import REQUEST_DEPTH, block_bound, subscribe_draining
         from gevbev_ros.weights import load_perception
 
         if not params.cav_id:
@@ -67,13 +67,15 @@ class CavNode:
         if head is not None and params.max_keypoints > 0:
             head.config = dataclasses.replace(head.config, max_keypoints=params.max_keypoints)
         self.grid = GridSpec.centered(params.grid_extent, params.grid_resolution)
-        self.responder = Responder(
-            params.cav_id, u_coop=params.u_coop, keep_frames=params.keep_frames
-        )
         self.packer = KeypointPacker()
         self.encoding = params.cpm_encoding  # live, as are u_coop and keypoint_encoding
         self.keypoint_encoding = params.keypoint_encoding
         self.request_class = CpmRequest
+        self.security_bound = block_bound(self.gate)  # byte budgets count the signature too
+        self.responder = Responder(
+            params.cav_id, u_coop=params.u_coop, keep_frames=params.keep_frames,
+            size_of=self.response_size,
+        )  # fmt: skip
         self.counters = Counters()
         self.health = Health(["points"], WARN_ON, stale_s=params.input_timeout)
         self.lock, self.wake, self.stopping = threading.Lock(), threading.Event(), False
@@ -88,7 +90,8 @@ class CavNode:
         pub = node.create_publisher
         self.pub_map = pub(EvidentialMap, "~/output/evidential_map", rel)
         self.pub_props = pub(BoxArray, "~/output/proposals", rel)
-        self.pub_resp = pub(CpmResponse, "~/output/cpm_response", rel)
+        cpm = cpm_qos(params.cpm_reliability, params.cpm_lifespan_ms)
+        self.pub_resp = pub(CpmResponse, "~/output/cpm_response", cpm)
         self.pub_kpts = pub(PointCloud2, "~/output/keypoints", rel)
         self.pub_conf = pub(OccupancyGrid, "~/output/viewer/road_confidence", 1)
         self.pub_unc = pub(OccupancyGrid, "~/output/viewer/road_uncertainty", 1)
@@ -97,7 +100,10 @@ class CavNode:
         cloud_qos = default_qos("sensor_msgs/msg/PointCloud2", "")
         node.create_subscription(PointCloud2, "~/input/points", self.on_cloud, cloud_qos)
         node.create_subscription(PoseStamped, "~/input/pose", self.on_pose, rel)
-        subscribe_draining(node, CpmRequest, "~/input/cpm_request", self.on_request, cpm_qos())
+        # the reader keeps a deep queue (a flood must not push real requests out before the
+        # drain refuses it); lifespan and KEEP_LAST 4 are the writers' (cpm_qos)
+        deep = cpm_qos(params.cpm_reliability, depth=REQUEST_DEPTH)
+        subscribe_draining(node, CpmRequest, "~/input/cpm_request", self.on_request, deep)
         node.create_timer(params.summary_period, self.summary)
         watch_live(node, CavNodeParams, self.set_live)
         self.worker = threading.Thread(target=self.run, name="inference", daemon=True)
@@ -144,7 +150,7 @@ class CavNode:
             return
         self.counters.add("poses")
 
-    def on_request(self, raw: bytes) -> None:
+    def on_request(self, raw: bytes, _info: Any) -> None:
         from gevbev_core.errors import CpmDecodeError
         from gevbev_ros.bridge.cpm import request_from_msg
         from gevbev_ros.bridge.security import receive
@@ -286,6 +292,20 @@ class CavNode:
             self.pub_boxes.publish(box_markers(boxes, stamp_ns, "detections", (1, 0.2, 0.2, 0.6)))
 
     # ------------------------------------------------------------------ CPM responses
+    def response_size(self, request: Any, response: Any) -> int:
+        """Wire bytes of a response as publish_answers would send it (byte budgets): exact,
+        plus at most the security block's (its full-certificate size) when signing."""
+        from gevbev_ros.bridge.cpm import response_to_msg
+        from gevbev_ros.bridge.wire import wire_bytes
+
+        msg = response_to_msg(
+            response, request, self.frame_id,
+            encoding=self.encoding,  # type: ignore[arg-type]
+            keypoint_encoding=self.keypoint_encoding,  # type: ignore[arg-type]
+            packer=self.packer,
+        )  # fmt: skip
+        return len(wire_bytes(msg)) + self.security_bound
+
     def publish_answers(self, answers: list[Any]) -> None:
         """Publish the responses among `answers`; count the rest by what became of them."""
         from gevbev_core.cooperative import AnswerKind
@@ -298,6 +318,8 @@ class CavNode:
                 continue
             if a.kind is AnswerKind.OLDER_FRAME:
                 self.counters.add(a.kind.value)
+            if a.response is not None and a.response.omitted.any:
+                self.counters.add("responses_cut_to_budget")
             t = time.monotonic()
             try:
                 msg = response_to_msg(

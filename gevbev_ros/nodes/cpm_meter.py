@@ -40,15 +40,22 @@ def parse_args(argv: Sequence[str]) -> argparse.Namespace:
         "--idle-exit", type=float, default=0.0, help="stop S seconds after the last message"
     )
     p.add_argument("--summary-period", type=float, default=5.0, help="live line period (s)")
+    p.add_argument(
+        "--best-effort",
+        action="store_true",
+        help="subscribe best-effort (matches best-effort CPM writers, which reliable readers do "
+        "not); default: each type's QoS",
+    )
     return p.parse_known_args(argv)[0]
 
 
 class Meter:
     """Raw subscriptions on matching topics; records every message."""
 
-    def __init__(self, node: Any, patterns: list[str]) -> None:
+    def __init__(self, node: Any, patterns: list[str], best_effort: bool = False) -> None:
         self.node = node
         self.patterns = patterns
+        self.best_effort = best_effort
         self.records: list[MeterRecord] = []
         self.subscriptions: dict[str, Any] = {}
         self.classes: dict[str, Any] = {}
@@ -59,6 +66,8 @@ class Meter:
         self.discover()
 
     def discover(self) -> None:
+        from rclpy.qos import ReliabilityPolicy
+
         from gevbev_ros.bridge.msgtypes import default_qos, message_class
 
         for topic, types in self.node.get_topic_names_and_types():
@@ -72,8 +81,11 @@ class Meter:
                 self.subscriptions[topic] = None
                 continue
             self.classes[topic] = cls
+            qos = default_qos(msgtype, topic)
+            if self.best_effort:
+                qos.reliability = ReliabilityPolicy.BEST_EFFORT
             self.subscriptions[topic] = self.node.create_subscription(
-                cls, topic, self._callback(topic, msgtype), default_qos(msgtype, topic), raw=True
+                cls, topic, self._callback(topic, msgtype), qos, raw=True
             )
 
     def _callback(self, topic: str, msgtype: str) -> Any:
@@ -106,7 +118,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     rclpy.init(args=sys.argv if argv is None else None)
     node = rclpy.create_node("cpm_meter")
-    meter = Meter(node, args.topics)
+    meter = Meter(node, args.topics, args.best_effort)
     signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
     print("cpm_meter: ready", flush=True)
     started = last_line = time.monotonic()

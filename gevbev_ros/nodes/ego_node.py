@@ -47,11 +47,16 @@ class EgoNode:
         from sensor_msgs.msg import PointCloud2
         from visualization_msgs.msg import MarkerArray
 
-        from gevbev_core.cooperative import PendingTable, RequestMode, RequestPlanner
+        from gevbev_core.cooperative import (
+            BudgetEstimator,
+            PendingTable,
+            RequestMode,
+            RequestPlanner,
+        )
         from gevbev_core.data.types import GridSpec
         from gevbev_core.trust import Gate
-        from gevbev_ros.bridge.msgtypes import default_qos
-        from gevbev_ros.bridge.security import RESPONSE_DEPTH, cpm_qos, subscribe_draining
+        from gevbev_ros.bridge.msgtypes import cpm_qos, default_qos
+        from gevbev_ros.bridge.security import RESPONSE_DEPTH, subscribe_draining
         from gevbev_ros.weights import load_roi_head
 
         if not params.ego_id:
@@ -75,6 +80,10 @@ class EgoNode:
             stage_two_mode=self.modes[0] if self.roi_head is not None else None,
         )
         self.table = PendingTable(self.expected)
+        # rate-adaptive answers: per mode the byte budget learned from earlier arrivals
+        self.budgets = (
+            {m.value: BudgetEstimator() for m in self.modes} if params.adaptive_budget else {}
+        )
         self.counters = Counters()
         self.health = Health(["evidential_map"], WARN_ON, stale_s=params.input_timeout)
         self.hd_map: Any = None
@@ -84,7 +93,8 @@ class EgoNode:
         self.response_class = CpmResponse
         rel = default_qos("gevbev_msgs/msg/CpmRequest", "")
         pub = node.create_publisher
-        self.pub_request = pub(CpmRequest, "~/output/cpm_request", rel)
+        cpm = cpm_qos(params.cpm_reliability, params.deadline_ms)
+        self.pub_request = pub(CpmRequest, "~/output/cpm_request", cpm)
         self.pub_fused = pub(EvidentialMap, "~/output/fused_map", rel)
         self.pub_by_mode = {
             m.value: pub(EvidentialMap, f"~/output/by_mode/{m.value}/fused_map", rel)
@@ -105,10 +115,11 @@ class EgoNode:
         sub(BoxArray, "~/input/proposals", self.on_own("proposals"), rel)
         if self.roi_head is not None:
             sub(PointCloud2, "~/input/keypoints", self.on_own("keypoints"), rel)
-        qos = cpm_qos(RESPONSE_DEPTH)
+        # deep reader queues against floods (docs/security.md); lifespan, KEEP_LAST 4: writers'
+        deep = cpm_qos(params.cpm_reliability, depth=RESPONSE_DEPTH)
         for cav in self.expected:
             topic = f"~/input/cpm_response/cav_{cav}"
-            subscribe_draining(node, CpmResponse, topic, self.on_response, qos)
+            subscribe_draining(node, CpmResponse, topic, self.on_response, deep)
         node.create_timer(0.005, self.check_deadlines)
         node.create_timer(params.summary_period, self.summary)
         watch_live(node, EgoNodeParams, self.set_live)
@@ -185,7 +196,8 @@ class EgoNode:
         self.counters.add("maps")
         for mode in self.modes:
             now = self.now_ns()
-            request = self.planner.plan(view, mode, now_ns=now)
+            budget = self.budgets[mode.value].budget() if self.budgets else 0
+            request = self.planner.plan(view, mode, now_ns=now, byte_budget=budget)
             if request is None:
                 self.counters.add(f"no_hd_map_for_{mode.value}")
                 continue
@@ -199,13 +211,15 @@ class EgoNode:
         """A response to another ego: neither checked nor decoded."""
         return key[0] != self.params.ego_id
 
-    def on_response(self, raw: bytes) -> None:
+    def on_response(self, raw: bytes, info: Any) -> None:
         from gevbev_core.cooperative import Admission, Arrival
         from gevbev_core.errors import CpmDecodeError
         from gevbev_ros.bridge.cpm import response_from_msg, wire_size
+        from gevbev_ros.bridge.msgtypes import received_ns
         from gevbev_ros.bridge.security import receive
 
-        arrival_ns = self.now_ns()
+        # when DDS received it, not when this callback ran: a late answer is late by its stamp
+        arrival_ns = received_ns(info, self.now_ns())
         msg = receive(
             raw, self.response_class, self.gate, self.counters, skip=self.not_ours, log=self.log
         )
@@ -255,6 +269,8 @@ class EgoNode:
         from gevbev_ros.bridge.wire import wire_bytes
 
         out = fuse_pending(pending, closed_ns, expected=self.expected)
+        if self.budgets:
+            self.budgets[pending.mode].observe_outcome(out)
         request, primary = pending.request, pending.mode == self.modes[0].value
         by_mode = self.pub_by_mode[pending.mode]
         if primary or by_mode.get_subscription_count():

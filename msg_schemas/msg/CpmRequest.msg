@@ -24,6 +24,9 @@ builtin_interfaces/Time deadline    # responses arriving later are not fused
 string[] recipients                 # CAV ids asked to answer; empty = every CAV in range
 bool stage_two                      # also answer with proposals and keypoints (stage two);
                                     # the ego asks for them once per frame (primary mode)
+uint32 byte_budget                  # wire bytes a response should have at most (0: unlimited):
+                                    # the ego's estimate of what the link delivers before the
+                                    # deadline; the CAV sends its most certain cells first
 
 # Trust (docs/security.md): keep it the LAST field; new fields go above it.
 SecurityBlock security              # signature over the CDR bytes of every field above

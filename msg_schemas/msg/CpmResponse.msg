@@ -30,5 +30,11 @@ float32[] keypoint_xyz              # [Q * 3] m, sender frame
 float32[] keypoint_features         # [Q * C] learned features
 uint8[] keypoint_packed             # COMPACT payload
 
+# Left out to fit the request's byte_budget (most certain cells first; keypoints only when
+# every cell fits): the keypoints, and requested cells with evidence not sent, per layer.
+bool keypoints_omitted
+uint32 road_omitted
+uint32 object_omitted
+
 # Trust (docs/security.md): keep it the LAST field; new fields go above it.
 SecurityBlock security              # signature over the CDR bytes of every field above

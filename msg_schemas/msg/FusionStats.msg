@@ -22,6 +22,8 @@ uint32 responses_late            # arrived after the deadline (not fused)
 uint32 responses_invalid         # undecodable / not matching the request (not fused)
 string[] missing                 # expected CAVs that did not answer
 float32 latency_ms               # request published -> fused map published (the node clock)
+uint32 byte_budget               # bytes per response the request asked for at most (0: unlimited)
+uint32[] cells_omitted           # [len(senders)] cells with evidence left out for the budget
 uint32[] security_bytes          # [len(senders)] bytes of its SecurityBlock (signature overhead)
 uint32 responses_rejected        # refused by the trust checks so far (cumulative): signature,
                                  # replay, rate, plausibility (docs/security.md)

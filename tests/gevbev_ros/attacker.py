@@ -31,20 +31,21 @@ class Attacker:
         from gevbev_msgs.msg import CpmRequest, CpmResponse
 
         from gevbev_core.trust import Gate
-        from gevbev_ros.bridge.security import cpm_qos
+        from gevbev_ros.bridge.msgtypes import cpm_qos
+        from gevbev_ros.bridge.security import REQUEST_DEPTH
 
         self.node, self.mode, self.victim, self.report = node, mode, victim, report
         self.sent: list[list[int]] = []
         keys = os.environ.get("GEVBEV_KEYS_DIR", "")
         has_key = keys and (Path(keys) / "vehicles" / "666.cert").is_file()
         self.gate = Gate.open("enforce" if has_key else "off", keys, "666")
-        topic = f"/cav_{victim}/cpm/response"
-        self.pub = node.create_publisher(CpmResponse, topic, cpm_qos())
+        topic, qos = f"/cav_{victim}/cpm/response", cpm_qos(depth=REQUEST_DEPTH)
+        self.pub = node.create_publisher(CpmResponse, topic, qos)
         self.seen: set[bytes] = set()
         if mode == "spoof":
-            node.create_subscription(CpmRequest, "/cpm/request", self.on_request, cpm_qos())
+            node.create_subscription(CpmRequest, "/cpm/request", self.on_request, qos)
         else:
-            node.create_subscription(CpmResponse, topic, self.on_response, cpm_qos(), raw=True)
+            node.create_subscription(CpmResponse, topic, self.on_response, qos, raw=True)
         self.write()
 
     def write(self) -> None:

@@ -91,12 +91,12 @@ def main() -> int:
     apply_ros_environment()
     import rclpy
 
-    from gevbev_ros.bridge.security import cpm_qos
+    from gevbev_ros.bridge.msgtypes import cpm_qos
 
     topic, cls, messages = pool(kind, ego, victim)
     rclpy.init(args=[])
     node = rclpy.create_node(f"flooder_{kind}")
-    pub = node.create_publisher(cls, topic, cpm_qos(10))
+    pub = node.create_publisher(cls, topic, cpm_qos(depth=10))
     print(
         f"flooder {kind}: ready, {len(messages)} messages of {len(messages[0])} bytes", flush=True
     )

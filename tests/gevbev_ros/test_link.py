@@ -183,3 +183,32 @@ def test_demo_through_a_lossy_27_mbit_link(
         assert p["bytes_on_link"] >= p["cpm_bytes"] > 0, (mode, p)
     assert "radio link 27 Mbit/s, loss 5 %" in done.stdout
     print(f"link demo: {time.monotonic() - started:.0f} s")
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+@needs_netns
+@pytest.mark.skipif(not DEFAULT_WEIGHTS.is_file(), reason="no shipped weights")
+def test_faults_through_the_link_cut_and_restored_killed_and_restarted(
+    ros_env: dict[str, str], no_leftovers: None
+) -> None:
+    from gevbev_ros.demo import DemoConfig
+    from gevbev_ros.link.stack import LinkDemoConfig, run_link_demo
+
+    config = DemoConfig(
+        cavs=("351", "547"), deadline_ms=1000.0, domain_id=int(ros_env["ROS_DOMAIN_ID"])
+    )
+    link = LinkDemoConfig(
+        LinkSpec(27.0, 0.05), modes=("cpm_all",), cut=("547", 2, 4), restart=("547", 6)
+    )
+    r = run_link_demo(config, link)["by_mode"]["cpm_all"]
+    frames = [("547" in f["senders"], f["missing"]) for f in r["per_frame"]]
+    assert len(frames) == 8, r["per_frame"]  # every frame fused, with or without the CAV
+    fused = [f for f, _ in frames]
+    assert fused[0], frames
+    # radio cut before frame 2, restored before frame 4: ego only meanwhile, then fused again
+    assert not fused[1] and not fused[2] and frames[1][1] == ["547"], frames
+    assert fused[3] or fused[4], frames
+    # cav_node killed and started again before frame 6: fused again within two frames
+    assert fused[5] or fused[6], frames
+    assert fused[7], frames

@@ -1,0 +1,157 @@
+"""Rate-adaptive CPM answers: the ego's byte budget per response, learned from how earlier
+responses arrived, and the responder's rule for fitting an answer into it.
+
+The ego (BudgetEstimator) asks each CAV for at most `byte_budget` bytes per response: what
+its link delivered before the deadline. After each closed request it compares when the answers
+arrived with a target share of the deadline window and scales the budget by that ratio (a
+multiplicative controller, bounded per step); an incomplete request (an answer missing or
+late) halves it. Before the first observation the budget is 0: unlimited.
+
+The CAV (fit_to_budget) answers the most useful requested cells first. Every requested cell
+has ego uncertainty >= the request's threshold (a bitmask says no more), so the CAV ranks
+them by what it can add: its own certainty 1 - u = S / (2 + S), S = e_fg + e_bg (both layers
+together, ties by layer then cell index). Proposals always go (P x 32 bytes); keypoints go only
+when every requested cell with evidence fits beside them. What is left out is reported
+(Omitted: cells per layer, whether the keypoints were).
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Callable
+from dataclasses import replace
+
+import numpy as np
+
+from gevbev_core.cooperative.outcome import FusionOutcome
+from gevbev_core.cpm.select import CpmResponseData, LayerEvidence, Omitted, StageTwoShare
+from gevbev_core.data.types import F64
+from gevbev_core.errors import ConfigError
+
+__all__ = ["BudgetEstimator", "Omitted", "certainty", "fit_to_budget"]
+
+#: Exact wire bytes of a candidate response (the sender's encoder: gevbev_ros.bridge).
+SizeOf = Callable[[CpmResponseData], int]
+
+
+def certainty(layer: LayerEvidence) -> F64:
+    """Float64[K]: the sender's certainty 1 - u = S / (2 + S) of each answered cell."""
+    s = layer.evidence.astype(np.float64).sum(axis=1)
+    out: F64 = s / (2.0 + s)
+    return out
+
+
+def _top_cells(response: CpmResponseData, k: int) -> CpmResponseData:
+    """The response with its k most certain cells of both layers (cell order kept)."""
+    layers = (response.road, response.object)
+    score = np.concatenate([certainty(layer) for layer in layers])
+    which = np.concatenate([np.full(len(layer), i) for i, layer in enumerate(layers)])
+    index = np.concatenate([np.arange(len(layer)) for layer in layers])
+    # most certain first; ties by layer, then cell index (lexsort: last key is primary)
+    order = np.lexsort((index, which, -score))[:k]
+    kept = []
+    for i, layer in enumerate(layers):
+        rows = np.sort(index[order][which[order] == i])
+        kept.append(LayerEvidence(layer.cells[rows], np.ascontiguousarray(layer.evidence[rows])))
+    return replace(response, road=kept[0], object=kept[1])
+
+
+def fit_to_budget(
+    response: CpmResponseData, budget: int, size_of: SizeOf, *, max_tries: int = 8
+) -> tuple[CpmResponseData, Omitted]:
+    """The response cut to at most `budget` wire bytes (0: unlimited) by the module's rule,
+    and what it left out. If even no cells exceed the budget, the response goes without any
+    (it still carries the proposals: the ego learns the CAV is there)."""
+    if budget <= 0 or size_of(response) <= budget:
+        return response, Omitted()
+    share = response.share
+    no_kp = response
+    dropped_kp = share is not None and share.keypoints is not None
+    if dropped_kp and share is not None:
+        no_kp = replace(response, share=StageTwoShare(share.boxes, share.scores, None))
+        if size_of(no_kp) <= budget:
+            return no_kp, Omitted(keypoints=True)
+    n = len(no_kp.road) + len(no_kp.object)
+    empty = _top_cells(no_kp, 0)
+    fixed = size_of(empty)
+    full = size_of(no_kp)
+    k = int(n * max(budget - fixed, 0) / max(full - fixed, 1))
+    best = empty
+    for _ in range(max_tries):
+        if k <= 0:
+            break
+        candidate = _top_cells(no_kp, k)
+        size = size_of(candidate)
+        if size <= budget:
+            best = candidate
+            break
+        # shrink by the overshoot (positions cost more per cell in sparser subsets)
+        k = min(k - 1, int(k * max(budget - fixed, 0) / max(size - fixed, 1) * 0.98))
+    omitted = Omitted(
+        len(no_kp.road) - len(best.road), len(no_kp.object) - len(best.object), dropped_kp
+    )
+    return best, omitted
+
+
+class BudgetEstimator:
+    """The ego's byte budget per response for one request mode; thread-safe.
+
+    target: the share of the deadline window by which the last answer should arrive; step:
+    the largest factor one observation may change the budget by (up or down; an incomplete
+    request halves it); floor_bytes: the smallest budget; start_bytes: the budget after a first
+    incomplete request with nothing to go by."""
+
+    def __init__(
+        self,
+        *,
+        target: float = 0.6,
+        step: float = 1.5,
+        floor_bytes: int = 1024,
+        start_bytes: int = 65536,
+    ) -> None:
+        if not 0.0 < target <= 1.0 or step <= 1.0 or floor_bytes < 1 or start_bytes < 1:
+            raise ConfigError(
+                "BudgetEstimator: needs 0 < target <= 1, step > 1, floor and start bytes >= 1"
+            )
+        self.target, self.step = target, step
+        self.floor_bytes, self.start_bytes = floor_bytes, start_bytes
+        self._budget = 0
+        self._lock = threading.Lock()
+
+    def budget(self) -> int:
+        """Bytes per response for the next request (0: unlimited, nothing learned yet)."""
+        with self._lock:
+            return self._budget
+
+    def observe(
+        self, *, opened_ns: int, deadline_ns: int, arrivals: list[tuple[int, int]], complete: bool
+    ) -> int:
+        """Learn from one closed request: arrivals (arrival ns, wire bytes) of its fused
+        answers, complete: every expected CAV's answer was fused. The new budget."""
+        with self._lock:
+            sent = max((b for _, b in arrivals), default=0)
+            base = self._budget or sent or self.start_bytes
+            if not complete or not arrivals:
+                new = base / 2.0
+            else:
+                elapsed = max(max(t for t, _ in arrivals) - opened_ns, 1)
+                wanted = sent * self.target * (deadline_ns - opened_ns) / elapsed
+                new = float(np.clip(wanted, base / self.step, base * self.step))
+                if sent < base:  # the CAVs had less to say: grow slowly past what they sent
+                    new = min(new, max(base, self.step * sent))
+            self._budget = max(int(new), self.floor_bytes)
+            return self._budget
+
+    def observe_outcome(self, out: FusionOutcome) -> int | None:
+        """observe() a fused request (None, unchanged, when it had no deadline)."""
+        p = out.pending
+        if p.request.deadline_ns is None:
+            return None
+        stats = out.result.stats
+        complete = not stats.missing and stats.late == 0 and out.invalid == 0
+        return self.observe(
+            opened_ns=p.opened_ns,
+            deadline_ns=p.request.deadline_ns,
+            arrivals=[(a.arrival_ns, a.wire.total) for a in out.used],
+            complete=complete,
+        )

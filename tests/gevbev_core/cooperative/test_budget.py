@@ -1,0 +1,188 @@
+"""Rate-adaptive answers: fitting a response to a byte budget, and the ego's estimator."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from gevbev_core.cooperative import BudgetEstimator, Responder, fit_to_budget
+from gevbev_core.cooperative.budget import certainty
+from gevbev_core.cpm.encoding import encode_compact
+from gevbev_core.cpm.keypoint_encoding import encode_keypoints
+from gevbev_core.cpm.select import (
+    CpmRequestData,
+    CpmResponseData,
+    LayerEvidence,
+    Omitted,
+    StageTwoShare,
+    Strategy,
+)
+from gevbev_core.data.types import GridSpec
+from gevbev_core.errors import ConfigError
+from gevbev_core.model.keypoints import Keypoints
+from tests.gevbev_core.cooperative.test_cooperative import _frame
+from tests.gevbev_core.cpm.fields import rigid
+
+GRID = GridSpec(0.4, 24, 20, -4.8, -4.0)  # small: the greedy reference encodes per cell
+N = GRID.num_cells
+
+
+def _request(budget: int = 0, stage_two: bool = True) -> CpmRequestData:
+    rng = np.random.default_rng(5)
+    return CpmRequestData(
+        "ego", 7, 100, rigid(30.0, 1.0, 0.4), GRID, 0.5, Strategy.ALL,
+        rng.random(N) < 0.6, rng.random(N) < 0.4, stage_two=stage_two, byte_budget=budget,
+    )  # fmt: skip
+
+
+def _layer(mask: np.ndarray, rng: np.random.Generator) -> LayerEvidence:
+    cells = np.flatnonzero(mask & (rng.random(N) < 0.7)).astype(np.uint32)
+    ev = rng.gamma(1.0, 3.0, (len(cells), 2)).astype(np.float32)
+    return LayerEvidence(cells, ev)
+
+
+def _response(request: CpmRequestData) -> CpmResponseData:
+    rng = np.random.default_rng(6)
+    kp = Keypoints(
+        rng.normal(size=(100, 3)).astype(np.float32),
+        rng.normal(size=(100, 16)).astype(np.float32),
+        "coop",
+    )
+    share = StageTwoShare(np.ones((3, 7)), np.full(3, 0.5), kp)
+    return CpmResponseData(
+        "coop", "ego", 7, 100, rigid(31.0, 0.5, 0.6), 1.0,
+        _layer(request.road_mask, rng), _layer(request.object_mask, rng), share,
+    )  # fmt: skip
+
+
+def size_of(request: CpmRequestData, r: CpmResponseData) -> int:
+    """Wire bytes like the bridge's COMPACT message: fixed fields, both layers, the share."""
+    n = 200 + sum(
+        len(encode_compact(request.mask(layer), r.layer(layer).cells, r.layer(layer).evidence))
+        for layer in ("road", "object")
+    )
+    if r.share is not None:
+        n += 32 * len(r.share.boxes)
+        if r.share.keypoints is not None:
+            n += len(encode_keypoints(r.share.keypoints))
+    return n
+
+
+def _greedy_cells(request: CpmRequestData, response: CpmResponseData, budget: int) -> int:
+    """The reference: add cells one by one, most certain first, while the response fits."""
+    full = [(float(c), i, j) for i, layer in enumerate((response.road, response.object))
+            for j, c in enumerate(certainty(layer))]  # fmt: skip
+    full.sort(key=lambda t: (-t[0], t[1], t[2]))
+    keep: list[list[int]] = [[], []]
+    best = 0
+    for k, (_, i, j) in enumerate(full, 1):
+        keep[i].append(j)
+        layers = [
+            LayerEvidence(layer.cells[sorted(rows)], layer.evidence[sorted(rows)])
+            for layer, rows in zip((response.road, response.object), keep, strict=True)
+        ]
+        trial = CpmResponseData(
+            response.sender_id, response.ego_id, response.request_seq, response.stamp_ns,
+            response.t_map_from_sender, response.u_coop, layers[0], layers[1],
+            StageTwoShare(response.share.boxes, response.share.scores, None)
+            if response.share else None,
+        )  # fmt: skip
+        if size_of(request, trial) <= budget:
+            best = k
+    return best
+
+
+def test_fit_to_budget_keeps_the_most_certain_cells_and_says_what_it_left_out() -> None:
+    request = _request()
+    response = _response(request)
+    full = size_of(request, response)
+    same, none = fit_to_budget(response, 0, lambda r: size_of(request, r))
+    assert same is response and none == Omitted() and not none.any
+    same, none = fit_to_budget(response, full, lambda r: size_of(request, r))
+    assert same is response and not none.any
+    no_kp = size_of(request, fit_to_budget(response, full - 1, lambda r: size_of(request, r))[0])
+    assert no_kp < full  # the keypoints go first
+    n = len(response.road) + len(response.object)
+    for budget in (no_kp, no_kp - 1, no_kp // 2, no_kp // 5, 300, 100):
+        fitted, omitted = fit_to_budget(response, budget, lambda r: size_of(request, r))
+        size = size_of(request, fitted)
+        kept = len(fitted.road) + len(fitted.object)
+        assert omitted.keypoints and fitted.share is not None and fitted.share.keypoints is None
+        assert len(fitted.share.boxes) == 3  # proposals always go
+        assert omitted.road == len(response.road) - len(fitted.road)
+        assert omitted.object == len(response.object) - len(fitted.object)
+        if budget >= no_kp:
+            assert kept == n and not (omitted.road or omitted.object)
+            continue
+        if kept:
+            assert size <= budget
+        # the most certain cells: nothing left out is more certain than what was kept
+        for layer, got in (("road", fitted.road), ("object", fitted.object)):
+            src = response.layer(layer)
+            assert np.isin(got.cells, src.cells).all()
+            np.testing.assert_array_equal(
+                got.evidence, src.evidence[np.isin(src.cells, got.cells)]
+            )
+        kept_c = np.concatenate([certainty(fitted.road), certainty(fitted.object)])
+        all_c = np.concatenate([certainty(response.road), certainty(response.object)])
+        if kept:
+            assert np.sort(all_c)[::-1][kept - 1] == pytest.approx(kept_c.min())
+        # close to the greedy reference (the cut shrinks by its overshoot, not cell by cell)
+        if budget in (no_kp // 2, 300):
+            want = _greedy_cells(request, response, budget)
+            assert 0.9 * want <= kept <= want, (budget, kept, want)
+
+
+def test_responder_honours_the_budget_with_a_size_function() -> None:
+    request = _request()
+    frame = _frame(100)
+    full = Responder("coop").answer(request, frame)
+    assert full is not None
+    sized = Responder("coop", size_of=size_of)
+    empty = replace(full, road=LayerEvidence(), object=LayerEvidence())
+    budget = (size_of(request, full) + size_of(request, empty)) // 2
+
+    small = sized.answer(replace(request, byte_budget=budget), frame)
+    assert small is not None and size_of(request, small) <= budget
+    assert small.omitted.road + small.omitted.object > 0
+    assert len(small.road) + len(small.object) + small.omitted.road + small.omitted.object == (
+        len(full.road) + len(full.object)
+    )
+    unlimited = sized.answer(request, frame)
+    assert unlimited is not None and not unlimited.omitted.any
+
+
+def _simulate(rate_bps: float, have: int, frames: int, loss_every: int = 0) -> list[bool]:
+    """A link of rate_bps shared by two CAVs that each have `have` bytes to say: arrival =
+    opened + 5 ms + 2 x bytes / rate. Returns per frame whether the deadline (100 ms) held."""
+    est = BudgetEstimator()
+    met = []
+    for f in range(frames):
+        budget = est.budget()
+        sent = have if budget == 0 else min(have, budget)
+        arrival = int(5e6 + 2 * sent * 8 / rate_bps * 1e9)
+        lost = bool(loss_every) and f % loss_every == loss_every - 1
+        ok = arrival <= 100_000_000 and not lost
+        met.append(ok)
+        arrivals = [(arrival, sent)] * (1 if lost else 2) if arrival <= 100_000_000 else []
+        est.observe(opened_ns=0, deadline_ns=100_000_000, arrivals=arrivals, complete=ok)
+    return met
+
+
+def test_budget_estimator_learns_what_the_link_delivers_by_the_deadline() -> None:
+    # 6 Mbit/s, 300 KB to say each: unlimited, a frame takes 0.8 s; the budget learns ~20 KB
+    met = _simulate(6e6, 300_000, 40)
+    assert not met[0] and all(met[15:])
+    # a fast link with little to say: never limiting
+    assert all(_simulate(1e9, 20_000, 20))
+    # every 10th request incomplete (an answer lost): the budget halves, then recovers
+    met = _simulate(6e6, 300_000, 60, loss_every=10)
+    assert sum(met[20:]) >= 36
+    est = BudgetEstimator()
+    assert est.budget() == 0
+    assert est.observe(opened_ns=0, deadline_ns=100, arrivals=[], complete=False) == 32768
+    assert est.observe(opened_ns=0, deadline_ns=100, arrivals=[], complete=False) == 16384
+    with pytest.raises(ConfigError, match="target"):
+        BudgetEstimator(target=0.0)
