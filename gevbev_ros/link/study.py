@@ -10,6 +10,7 @@ after every pass (an interrupted study keeps what it measured); progress with ET
 
 from __future__ import annotations
 
+import contextlib
 import json
 import time
 from collections.abc import Sequence
@@ -71,7 +72,17 @@ def study_cells(
             cells += [StudyCell(fast, p, "cpm_all", variant) for p in some]
         else:
             raise ValueError(f"unknown study variant {variant!r} (one of {VARIANTS[1:]})")
-    return cells
+    return sorted(cells, key=lambda c: _priority(c, rates, losses))
+
+
+def _priority(cell: StudyCell, rates: Sequence[float], losses: Sequence[float]) -> tuple[int, ...]:
+    """Run order (an interrupted study keeps the most telling passes): the second loss (5 %)
+    first, then no loss, the largest, the rest; the slowest rate first, then the fastest."""
+    by_loss = sorted(losses)
+    order = [by_loss[min(1, len(by_loss) - 1)], by_loss[0], by_loss[-1], *by_loss]
+    by_rate = sorted(rates)
+    rate_order = [by_rate[0], by_rate[-1], *by_rate]
+    return (order.index(cell.loss), rate_order.index(cell.rate_mbit), VARIANTS.index(cell.variant))
 
 
 def run_study(
@@ -91,29 +102,32 @@ def run_study(
     }
     started = time.monotonic()
     done = 0
-    for rate in dict.fromkeys(c.rate_mbit for c in cells):
-        with Link(LinkSpec(rate), cavs) as net:
-            for cell in (c for c in cells if c.rate_mbit == rate):
-                net.set_loss(cell.loss)
-                t0 = time.monotonic()
-                result = run_pass(
-                    config, link=cell.link_config(), net=net, mode=cell.mode, ckpt=ckpt,
-                    cavs=cavs, frames=frames,
-                )  # fmt: skip
-                rows.append({**asdict(cell), **result, "pass_s": round(time.monotonic() - t0, 1)})
-                json_out.write_text(json.dumps(out, indent=1))
-                done += 1
-                elapsed = time.monotonic() - started
-                eta = elapsed / done * (len(cells) - done)
-                lat = result["latency_ms"]["p50"]
-                print(
-                    f"link-study {done}/{len(cells)}: {cell.rate_mbit:g} Mbit/s, loss "
-                    f"{100 * cell.loss:g} %, {cell.mode} {cell.variant}: deadline met "
-                    f"{100 * result['deadline_met']:.0f} %, p50 "
-                    f"{'n/a' if lat is None else f'{lat:.0f}'} ms; "
-                    f"{elapsed / 60:.0f} min, ETA {eta / 60:.0f} min",
-                    flush=True,
-                )
+    with contextlib.ExitStack() as stack:
+        net: Link | None = None
+        for cell in cells:
+            if net is None or net.spec.rate_mbit != cell.rate_mbit:
+                stack.close()  # one namespace set at a time, per rate
+                net = stack.enter_context(Link(LinkSpec(cell.rate_mbit), cavs))
+            net.set_loss(cell.loss)
+            t0 = time.monotonic()
+            result = run_pass(
+                config, link=cell.link_config(), net=net, mode=cell.mode, ckpt=ckpt,
+                cavs=cavs, frames=frames,
+            )  # fmt: skip
+            rows.append({**asdict(cell), **result, "pass_s": round(time.monotonic() - t0, 1)})
+            json_out.write_text(json.dumps(out, indent=1))
+            done += 1
+            elapsed = time.monotonic() - started
+            eta = elapsed / done * (len(cells) - done)
+            lat = result["latency_ms"]["p50"]
+            print(
+                f"link-study {done}/{len(cells)}: {cell.rate_mbit:g} Mbit/s, loss "
+                f"{100 * cell.loss:g} %, {cell.mode} {cell.variant}: deadline met "
+                f"{100 * result['deadline_met']:.0f} %, p50 "
+                f"{'n/a' if lat is None else f'{lat:.0f}'} ms; "
+                f"{elapsed / 60:.0f} min, ETA {eta / 60:.0f} min",
+                flush=True,
+            )
     out["seconds"] = round(time.monotonic() - started, 1)
     json_out.write_text(json.dumps(out, indent=1))
     if plot_out is not None:

@@ -48,7 +48,11 @@ def test_plot_study_writes_a_png(tmp_path: Path) -> None:
     study = {"rows": rows, "deadline_ms": 100.0, "frames": 8, "cavs": ["1", "2"]}
     plot_study(study, out)
     table = study_table(study)
-    assert "| 27 | 0 % | 100 % · 10 / 20 ms · 1 kB |" in table
+    first = next(r for r in rows if (r["rate_mbit"], r["loss"], r["mode"], r["variant"])
+                 == (27.0, 0.0, "share_all", "fixed"))  # fmt: skip
+    p50, p90 = first["latency_ms"]["p50"], first["latency_ms"]["p90"]
+    kb = first["bytes_on_link"] / 8 / 1e3
+    assert f"| 27 | 0 % | 100 % · {p50:.0f} / {p90:.0f} ms · {kb:,.0f} kB |" in table, table
     assert "IoU 40.0 / n/a" in table and "| cpm_all | 1,000 | 0.3 / 0.7 / 1.3 ms |" in table
     with Image.open(out) as im:
         assert im.format == "PNG" and im.size[0] > 600
