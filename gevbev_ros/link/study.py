@@ -151,7 +151,7 @@ def plot_study(study: dict[str, Any], path: Path) -> None:
     deadline = study["deadline_ms"]
     for col, rate in enumerate(rates):
         lat_ax, met_ax = axes[0][col], axes[1][col]
-        for mode, variant in series:
+        for i, (mode, variant) in enumerate(series):
             pts = sorted(
                 (r["loss"], r) for r in rows
                 if r["rate_mbit"] == rate and r["mode"] == mode and r["variant"] == variant
@@ -159,7 +159,7 @@ def plot_study(study: dict[str, Any], path: Path) -> None:
             if not pts:
                 continue
             label = mode if variant == "fixed" else f"{mode} {variant}"
-            x = [100 * p for p, _ in pts]
+            x = [100 * p + 0.4 * (i - len(series) / 2) for p, _ in pts]  # side by side
             p50 = [r["latency_ms"]["p50"] or float("nan") for _, r in pts]
             p90 = [r["latency_ms"]["p90"] or float("nan") for _, r in pts]
             line = lat_ax.plot(x, p50, marker="o", label=label)[0]
@@ -172,7 +172,8 @@ def plot_study(study: dict[str, Any], path: Path) -> None:
         met_ax.set_ylabel(f"deadline ({deadline:g} ms) met, %")
         met_ax.set_ylim(-5, 105)
         for ax in (lat_ax, met_ax):
-            ax.set_xlabel("packet loss per receiver, %")
+            ax.set_xlim(-2, 22)
+            ax.set_xlabel("packet loss per receiver, % (series side by side)")
             ax.grid(alpha=0.3)
     axes[1][0].legend(fontsize=7)
     fig.suptitle(
