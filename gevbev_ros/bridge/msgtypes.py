@@ -41,9 +41,10 @@ def default_qos(type_name: str, topic: str) -> QoSProfile:
 
 
 def cpm_qos(reliability: str = "reliable", lifespan_ms: float = 0.0, depth: int = 4) -> QoSProfile:
-    """CPM requests and responses: a small KEEP_LAST depth, reliable or best_effort, and a
-    lifespan (ms; 0: unlimited) equal to the deadline, so DDS neither keeps nor repairs a sample
-    after it could still be fused."""
+    """CPM requests and responses: a small KEEP_LAST depth, reliable or best_effort, and for
+    the writers a lifespan (ms; 0: unlimited) equal to the deadline, so DDS neither keeps nor
+    repairs a sample after it could still be fused (readers take none: a reader-side lifespan
+    would drop a late answer before the ego could count it)."""
     from rclpy.duration import Duration
 
     if reliability not in ("reliable", "best_effort"):

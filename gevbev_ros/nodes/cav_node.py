@@ -101,7 +101,7 @@ class CavNode:
         node.create_subscription(PointCloud2, "~/input/points", self.on_cloud, cloud_qos)
         node.create_subscription(PoseStamped, "~/input/pose", self.on_pose, rel)
         # the reader keeps a deep queue (a flood must not push real requests out before the
-        # drain refuses it); lifespan and KEEP_LAST 4 are the writers' (cpm_qos)
+        # drain refuses it), no lifespan; the lifespan and KEEP_LAST 4 are the writers'
         deep = cpm_qos(params.cpm_reliability, depth=REQUEST_DEPTH)
         subscribe_draining(node, CpmRequest, "~/input/cpm_request", self.on_request, deep)
         node.create_timer(params.summary_period, self.summary)

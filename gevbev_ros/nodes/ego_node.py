@@ -115,7 +115,8 @@ class EgoNode:
         sub(BoxArray, "~/input/proposals", self.on_own("proposals"), rel)
         if self.roi_head is not None:
             sub(PointCloud2, "~/input/keypoints", self.on_own("keypoints"), rel)
-        # deep reader queues against floods (docs/security.md); lifespan, KEEP_LAST 4: writers'
+        # deep reader queues against floods (docs/security.md), no lifespan (a late answer is
+        # still counted late); the lifespan and KEEP_LAST 4 are the writers'
         deep = cpm_qos(params.cpm_reliability, depth=RESPONSE_DEPTH)
         for cav in self.expected:
             topic = f"~/input/cpm_response/cav_{cav}"
