@@ -144,12 +144,12 @@ def traces(nodes: Nodes) -> int:
     return n + sum(len(p.arrivals) for p in nodes.ego.table._open.values())
 
 
-def feed(nodes: Nodes, raw: bytes, cls: Any, callback: Callable[[Any], None], *,
+def feed(nodes: Nodes, raw: bytes, cls: Any, callback: Callable[..., None], *,
          raw_sub: bool = False, ours: Callable[[Any], bool] = lambda m: True) -> None:  # fmt: skip
     """Deliver `raw` as a subscription of its kind would; check the trace it leaves."""
     before = traces(nodes)
     if raw_sub:
-        callback(raw)  # raises on a crash: the test fails
+        callback(raw, None)  # (bytes, message info); raises on a crash: the test fails
     else:
         try:
             msg = deserialize_message(raw, cls)
