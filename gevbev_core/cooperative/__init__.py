@@ -8,6 +8,7 @@ from gevbev_core.cooperative.outcome import (
     fuse_boxes,
     fuse_pending,
 )
+from gevbev_core.cooperative.own import OwnShares
 from gevbev_core.cooperative.pending import Admission, Arrival, Pending, PendingTable, WireSize
 from gevbev_core.cooperative.planner import EgoView, RequestMode, RequestPlanner
 from gevbev_core.cooperative.responder import Answer, AnswerKind, FrameEvidence, Responder
@@ -22,6 +23,7 @@ __all__ = [
     "FrameEvidence",
     "FusedBoxes",
     "FusionOutcome",
+    "OwnShares",
     "Pending",
     "PendingTable",
     "Refiner",

@@ -126,6 +126,18 @@ class FusionOutcome:
             lines += [f"share of {a.sender_id!r}: {p}" for p in (share.problems if share else ())]
         return tuple(lines)
 
+    def counts(self) -> dict[str, int]:
+        """What the ego counts of this fusion: responses late, invalid, fused and missing, and
+        per unreadable share part bad_<part> (bad_share_parts)."""
+        stats = self.result.stats
+        return {
+            "responses_late": stats.late,
+            "responses_invalid": self.invalid,
+            "responses_fused": stats.used,
+            "responses_missing": len(stats.missing),
+            **{f"bad_{part}": n for part, n in self.bad_share_parts().items()},
+        }
+
     def bad_share_parts(self) -> dict[str, int]:
         """{part: count} of the fused responses' share parts that could not be read
         ("proposals", "keypoints": StageTwoShare.problems say "<part>: <why>")."""

@@ -8,6 +8,7 @@ from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 from enum import Enum
+from typing import TYPE_CHECKING
 
 from gevbev_core.cooperative.budget import fit_to_budget
 from gevbev_core.cpm.select import (
@@ -19,6 +20,11 @@ from gevbev_core.cpm.select import (
 )
 from gevbev_core.data.types import F64
 from gevbev_core.errors import ConfigError
+from gevbev_core.evidential.field import EvidenceField
+
+if TYPE_CHECKING:
+    from gevbev_core.model.gevbev import Prediction
+    from gevbev_core.model.keypoints import Keypoints
 
 __all__ = ["Answer", "AnswerKind", "FrameEvidence", "Responder"]
 
@@ -34,6 +40,28 @@ class FrameEvidence:
     road: EvidenceSource | None
     object: EvidenceSource | None
     share: StageTwoShare | None = None
+
+    @staticmethod
+    def of_prediction(
+        stamp_ns: int,
+        t_map_from_sensor: F64,
+        prediction: Prediction,
+        keypoints: Keypoints | None,
+    ) -> FrameEvidence:
+        """A frame's evidence from the model's Prediction: its evidence fields prepared for
+        queries now (their search structures, before a request needs them; a softmax field,
+        the bev ablation's, cannot answer: None), its proposals and `keypoints` as the
+        stage-two share (None: not shared)."""
+        road, obj = prediction.road, prediction.object
+        fields = [f if isinstance(f, EvidenceField) else None for f in (road, obj)]
+        for f in fields:
+            if f is not None:
+                f.prepare()
+        d = prediction.detections
+        return FrameEvidence(
+            stamp_ns, t_map_from_sensor, fields[0], fields[1],
+            StageTwoShare(d.boxes, d.scores, keypoints),
+        )  # fmt: skip
 
 
 class AnswerKind(Enum):

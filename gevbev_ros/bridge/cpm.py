@@ -253,6 +253,19 @@ def response_from_msg(
     )
 
 
+def decode_response(
+    msg: Any, request: CpmRequestData | None, *, keypoint_channels: int | None = None
+) -> tuple[CpmResponseData | None, str]:
+    """(response, "") of a response to `request`, or (None, why) when it cannot be decoded
+    or does not fit; (None, "") without the request (unknown or already closed)."""
+    if request is None:
+        return None, ""
+    try:
+        return response_from_msg(msg, request, keypoint_channels=keypoint_channels), ""
+    except (CpmDecodeError, ValueError) as exc:
+        return None, str(exc)
+
+
 def share_from_msg(msg: Any, keypoint_channels: int | None = None) -> StageTwoShare:
     """The stage-two share of a CpmResponse (sender frame); unreadable parts left out and
     named in problems."""

@@ -10,8 +10,10 @@ import numpy as np
 from gevbev_msgs.msg import EvidenceLayer, EvidentialMap
 from gevbev_msgs.msg import GridSpec as GridSpecMsg
 
+from gevbev_core.cooperative.planner import EgoView
 from gevbev_core.cpm.fusion import FusionResult, GridEvidence
-from gevbev_core.data.types import GridSpec
+from gevbev_core.cpm.select import road_cells_in_frame
+from gevbev_core.data.types import BevRaster, GridSpec
 from gevbev_core.errors import CpmDecodeError
 from gevbev_core.evidential.field import EvidenceField, rasterize_shared
 from gevbev_ros.bridge.arrays import from_seq, to_seq
@@ -209,3 +211,17 @@ def fused_map_to_msg(
         part.cell_index = to_seq(cells, np.uint32)
         part.cell_evidence = to_seq(layer.evidence[cells].ravel(), np.float32)
     return msg
+
+
+def ego_view_from_msg(msg: Any, grid: GridSpec, hd_map: BevRaster | None) -> tuple[EgoView, str]:
+    """(EgoView, sensor frame id) of the ego's own EvidentialMap for request planning: both
+    layers on `grid` and, with an HD map, its road cells in the ego's frame (cpm_road);
+    CpmDecodeError when the message is inconsistent."""
+    data = map_from_msg(msg)
+    road, obj = data.on_grid(grid)
+    cells = None if hd_map is None else road_cells_in_frame(hd_map, grid, data.t_map_from_sensor)
+    view = EgoView(
+        data.stamp_ns, data.t_map_from_sensor, grid, road, obj, cells,
+        nu=(data.road.nu, data.object.nu),
+    )  # fmt: skip
+    return view, data.frame_id

@@ -89,3 +89,19 @@ def fused_layer_grids(
     return confidence_grids(
         cells, layer.p[cells, 0], layer.u[cells], grid=grid, frame_id=frame_id, stamp_ns=stamp_ns
     )
+
+
+def road_viewer_grids(
+    road: Any, rasters: Any, *, grid: GridSpec, frame_id: str, stamp_ns: int
+) -> tuple[OccupancyGrid, OccupancyGrid]:
+    """confidence_grids of a CAV's own road layer: from `rasters` (rasterize_shared of its
+    evidence fields: the road's observed cells and evidence) when given, else from the
+    field's own rasterize (the bev ablation's softmax field: probabilities, uncertainty)."""
+    from gevbev_core.evidential.dirichlet import probs_uncertainty
+
+    if rasters is not None:
+        cells, evidence = rasters[0]
+        prob, u = probs_uncertainty(evidence)
+    else:
+        cells, prob, u = road.rasterize(grid)
+    return confidence_grids(cells, prob[:, 0], u, grid=grid, frame_id=frame_id, stamp_ns=stamp_ns)

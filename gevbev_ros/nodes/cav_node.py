@@ -24,10 +24,28 @@ from typing import Any
 
 import numpy as np
 
+from gevbev_core.cooperative import AnswerKind, FrameEvidence, Responder
+from gevbev_core.cooperative.poses import PoseBook
+from gevbev_core.data.types import Boxes3D, GridSpec
+from gevbev_core.errors import CpmDecodeError
+from gevbev_core.evidential.field import EvidenceField, rasterize_shared
+from gevbev_core.trust import Gate
+from gevbev_ros.bridge.answers import ResponseEncoder
+from gevbev_ros.bridge.boxes import box_markers, to_box_array
+from gevbev_ros.bridge.cpm import request_from_msg
+from gevbev_ros.bridge.evidential import map_to_msg
+from gevbev_ros.bridge.geometry import matrix_from_pose, ns_from_time
+from gevbev_ros.bridge.grid import road_viewer_grids
+from gevbev_ros.bridge.keypoints import keypoints_to_pointcloud2
+from gevbev_ros.bridge.msgtypes import cpm_qos, default_qos
+from gevbev_ros.bridge.pointcloud import CloudFormatError, from_pointcloud2
+from gevbev_ros.bridge.security import REQUEST_DEPTH, receive, subscribe_draining
+from gevbev_ros.bridge.wire import wire_bytes
 from gevbev_ros.diagnostics import LEVEL_NAMES, Health, health_to_msg
 from gevbev_ros.node_params import CavNodeParams
-from gevbev_ros.params import Counters, watch_live
+from gevbev_ros.params import Counters, declare, watch_live
 from gevbev_ros.spin import run_node
+from gevbev_ros.weights import load_perception
 
 #: counters whose growth makes /diagnostics WARN
 WARN_ON = (
@@ -47,15 +65,6 @@ class CavNode:
         from sensor_msgs.msg import PointCloud2
         from visualization_msgs.msg import MarkerArray
 
-        from gevbev_core.cooperative import Responder
-        from gevbev_core.cooperative.poses import PoseBook
-        from gevbev_core.data.types import GridSpec
-        from gevbev_core.trust import Gate
-        from gevbev_ros.bridge.cpm import KeypointPacker
-        from gevbev_ros.bridge.msgtypes import cpm_qos, default_qos
-        from gevbev_ros.bridge.security import REQUEST_DEPTH, block_bound, subscribe_draining
-        from gevbev_ros.weights import load_perception
-
         if not params.cav_id:
             raise ValueError("cav_node: parameter cav_id is required (e.g. -p cav_id:=641)")
         self.node, self.params, self.log = node, params, node.get_logger()
@@ -67,14 +76,15 @@ class CavNode:
         if head is not None and params.max_keypoints > 0:
             head.config = dataclasses.replace(head.config, max_keypoints=params.max_keypoints)
         self.grid = GridSpec.centered(params.grid_extent, params.grid_resolution)
-        self.packer = KeypointPacker()
-        self.encoding = params.cpm_encoding  # live, as are u_coop and keypoint_encoding
-        self.keypoint_encoding = params.keypoint_encoding
+        self.frame_id = f"cav_{params.cav_id}/lidar"
         self.request_class = CpmRequest
-        self.security_bound = block_bound(self.gate)  # byte budgets count the signature too
+        # cpm_encoding and keypoint_encoding are live, as is u_coop
+        self.encoder = ResponseEncoder(
+            self.frame_id, self.gate, params.cpm_encoding, params.keypoint_encoding
+        )
         self.responder = Responder(
             params.cav_id, u_coop=params.u_coop, keep_frames=params.keep_frames,
-            size_of=self.response_size,
+            size_of=self.encoder.size,
         )  # fmt: skip
         self.counters = Counters()
         self.health = Health(["points"], WARN_ON, stale_s=params.input_timeout)
@@ -85,7 +95,6 @@ class CavNode:
         self.published: list[tuple[str, int, int]] = []  # (ego id, request seq, bytes)
         self.answer_ms: list[float] = []  # request received -> response published
         self.answer_stages: dict[str, list[float]] = {}  # per answer, ms by stage
-        self.frame_id = f"cav_{params.cav_id}/lidar"
         rel = default_qos("gevbev_msgs/msg/EvidentialMap", "")
         pub = node.create_publisher
         self.pub_map = pub(EvidentialMap, "~/output/evidential_map", rel)
@@ -115,15 +124,13 @@ class CavNode:
         if name == "u_coop":
             self.responder.u_coop = value
         elif name == "cpm_encoding":
-            self.encoding = value
+            self.encoder.encoding = value
         elif name == "keypoint_encoding":
-            self.keypoint_encoding = value
+            self.encoder.keypoint_encoding = value
         self.log.info(f"parameter {name} := {value}")
 
     # ------------------------------------------------------------------ callbacks (executor)
     def on_cloud(self, msg: Any) -> None:
-        from gevbev_ros.bridge.geometry import ns_from_time
-
         self.counters.add("clouds")
         self.health.heard("points")
         points = int(msg.width) * int(msg.height)
@@ -140,8 +147,6 @@ class CavNode:
         self.wake.set()
 
     def on_pose(self, msg: Any) -> None:
-        from gevbev_ros.bridge.geometry import matrix_from_pose, ns_from_time
-
         try:
             self.poses.add(ns_from_time(msg.header.stamp), matrix_from_pose(msg.pose))
         except ValueError as exc:
@@ -151,10 +156,6 @@ class CavNode:
         self.counters.add("poses")
 
     def on_request(self, raw: bytes, _info: Any) -> None:
-        from gevbev_core.errors import CpmDecodeError
-        from gevbev_ros.bridge.cpm import request_from_msg
-        from gevbev_ros.bridge.security import receive
-
         msg = receive(
             raw, self.request_class, self.gate, self.counters, skip=self.own_request, log=self.log
         )
@@ -190,11 +191,6 @@ class CavNode:
                 self.log.error(f"frame {job[0]}: {type(exc).__name__}: {exc}")
 
     def process(self, stamp_ns: int, msg: Any) -> None:
-        from gevbev_core.cooperative import FrameEvidence
-        from gevbev_core.cpm.select import StageTwoShare
-        from gevbev_core.evidential.field import EvidenceField
-        from gevbev_ros.bridge.pointcloud import CloudFormatError, from_pointcloud2
-
         started = time.monotonic()
         try:
             cloud = from_pointcloud2(msg, self.params.intensity_scale)
@@ -217,40 +213,21 @@ class CavNode:
         pose, exact = found
         if not exact:
             self.counters.add("pose_not_exact")
-        road, obj, kp = pred.road, pred.object, pred.keypoints
-        if isinstance(road, EvidenceField) and isinstance(obj, EvidenceField):
-            road.prepare()  # the search structures, before any request needs them
-            obj.prepare()
-        if kp is not None and self.keypoint_encoding == "compact":
+        kp = pred.keypoints
+        if kp is not None:
             try:
-                self.packer.pack(kp)  # encoded once, off the answer path
+                self.encoder.prepare(kp)
             except ValueError as exc:  # the frame still answers, without stage two
                 self.counters.add("keypoints_not_encodable")
                 self.log.error(f"keypoints not shared: {exc}")
                 kp = None
-        share = StageTwoShare(pred.detections.boxes, pred.detections.scores, kp)
-        frame = FrameEvidence(
-            stamp_ns,
-            pose,
-            road if isinstance(road, EvidenceField) else None,
-            obj if isinstance(obj, EvidenceField) else None,
-            share,
-        )
+        frame = FrameEvidence.of_prediction(stamp_ns, pose, pred, kp)
         elapsed = time.monotonic() - started
         self.processing_ms.append(1000 * elapsed)
         self.publish_outputs(stamp_ns, pose, pred, elapsed)
         self.publish_answers(self.responder.add_frame(frame))
 
     def publish_outputs(self, stamp_ns: int, pose: np.ndarray, pred: Any, elapsed: float) -> None:
-        from gevbev_core.data.types import Boxes3D
-        from gevbev_core.evidential.dirichlet import probs_uncertainty
-        from gevbev_core.evidential.field import EvidenceField, rasterize_shared
-        from gevbev_ros.bridge.boxes import box_markers, to_box_array
-        from gevbev_ros.bridge.evidential import map_to_msg
-        from gevbev_ros.bridge.grid import confidence_grids
-        from gevbev_ros.bridge.keypoints import keypoints_to_pointcloud2
-        from gevbev_ros.bridge.wire import wire_bytes
-
         p = self.params
         if pred.keypoints is not None and self.pub_kpts.get_subscription_count():
             # before the map: the ego's ego_node refines with them once the map has arrived
@@ -275,43 +252,17 @@ class CavNode:
         boxes = Boxes3D(pred.detections.boxes, self.frame_id)
         self.pub_props.publish(wire_bytes(to_box_array(boxes, stamp_ns, pred.detections.scores)))
         if viewer:
-            if rasters is not None:  # observed cells only
-                cells, ev = rasters[0]
-                prob, u = probs_uncertainty(ev)
-            else:  # the bev ablation's softmax field gives probabilities and uncertainty
-                cells, prob, u = pred.road.rasterize(self.grid)
-            for pub, grid in zip(
-                (self.pub_conf, self.pub_unc),
-                confidence_grids(
-                    cells, prob[:, 0], u, grid=self.grid, frame_id=self.frame_id, stamp_ns=stamp_ns
-                ),
-                strict=True,
-            ):
-                pub.publish(grid)
+            grids = road_viewer_grids(
+                pred.road, rasters, grid=self.grid, frame_id=self.frame_id, stamp_ns=stamp_ns
+            )
+            self.pub_conf.publish(grids[0])
+            self.pub_unc.publish(grids[1])
         if p.publish_viewer_layers and self.pub_boxes.get_subscription_count():
             self.pub_boxes.publish(box_markers(boxes, stamp_ns, "detections", (1, 0.2, 0.2, 0.6)))
 
     # ------------------------------------------------------------------ CPM responses
-    def response_size(self, request: Any, response: Any) -> int:
-        """Wire bytes of a response as publish_answers would send it (byte budgets): exact,
-        plus at most the security block's (its full-certificate size) when signing."""
-        from gevbev_ros.bridge.cpm import response_to_msg
-        from gevbev_ros.bridge.wire import wire_bytes
-
-        msg = response_to_msg(
-            response, request, self.frame_id,
-            encoding=self.encoding,  # type: ignore[arg-type]
-            keypoint_encoding=self.keypoint_encoding,  # type: ignore[arg-type]
-            packer=self.packer,
-        )  # fmt: skip
-        return len(wire_bytes(msg)) + self.security_bound
-
     def publish_answers(self, answers: list[Any]) -> None:
         """Publish the responses among `answers`; count the rest by what became of them."""
-        from gevbev_core.cooperative import AnswerKind
-        from gevbev_ros.bridge.cpm import response_to_msg
-        from gevbev_ros.bridge.security import sign_to_wire
-
         for a in answers:
             if a.kind not in (AnswerKind.ANSWERED, AnswerKind.OLDER_FRAME):
                 self.counters.add(a.kind.value)
@@ -322,13 +273,7 @@ class CavNode:
                 self.counters.add("responses_cut_to_budget")
             t = time.monotonic()
             try:
-                msg = response_to_msg(
-                    a.response, a.request, self.frame_id,
-                    encoding=self.encoding,  # type: ignore[arg-type]
-                    keypoint_encoding=self.keypoint_encoding,  # type: ignore[arg-type]
-                    packer=self.packer,
-                )  # fmt: skip
-                data = sign_to_wire(msg, self.gate)
+                data = self.encoder.wire(a.request, a.response)
                 t_msg = time.monotonic()
                 self.pub_resp.publish(data)
             except Exception as exc:
@@ -380,8 +325,6 @@ class CavNode:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from gevbev_ros.params import declare
-
     def done(cav: CavNode) -> None:
         cav.close()
         cav.summary(publish=False)  # the context may already be shut down (Ctrl-C)

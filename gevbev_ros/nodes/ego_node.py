@@ -19,17 +19,41 @@ from __future__ import annotations
 
 import json
 import sys
-from collections import OrderedDict
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 import numpy as np
 
+from gevbev_core.cooperative import (
+    Admission,
+    Arrival,
+    BudgetEstimator,
+    OwnShares,
+    Pending,
+    PendingTable,
+    RequestMode,
+    RequestPlanner,
+    fuse_boxes,
+    fuse_pending,
+)
+from gevbev_core.data.types import Boxes3D, GridSpec
+from gevbev_core.trust import Gate
+from gevbev_ros.bridge.boxes import box_markers, from_box_array, to_box_array
+from gevbev_ros.bridge.cpm import decode_response, request_to_msg, wire_size
+from gevbev_ros.bridge.evidential import ego_view_from_msg, fused_map_to_msg
+from gevbev_ros.bridge.geometry import ns_from_time
+from gevbev_ros.bridge.grid import fused_layer_grids, occupancy_grid_to_raster
+from gevbev_ros.bridge.keypoints import keypoints_from_pointcloud2
+from gevbev_ros.bridge.msgtypes import cpm_qos, default_qos, received_ns
+from gevbev_ros.bridge.security import RESPONSE_DEPTH, receive, sign_to_wire, subscribe_draining
+from gevbev_ros.bridge.stats import fusion_stats_to_msg
+from gevbev_ros.bridge.wire import wire_bytes
 from gevbev_ros.diagnostics import LEVEL_NAMES, Health, health_to_msg
 from gevbev_ros.node_params import MODES, EgoNodeParams
-from gevbev_ros.params import Counters, watch_live
+from gevbev_ros.params import Counters, declare, watch_live
 from gevbev_ros.spin import run_node
+from gevbev_ros.weights import load_roi_head
 
 #: counters whose growth makes /diagnostics WARN
 WARN_ON = (
@@ -46,18 +70,6 @@ class EgoNode:
         from nav_msgs.msg import OccupancyGrid
         from sensor_msgs.msg import PointCloud2
         from visualization_msgs.msg import MarkerArray
-
-        from gevbev_core.cooperative import (
-            BudgetEstimator,
-            PendingTable,
-            RequestMode,
-            RequestPlanner,
-        )
-        from gevbev_core.data.types import GridSpec
-        from gevbev_core.trust import Gate
-        from gevbev_ros.bridge.msgtypes import cpm_qos, default_qos
-        from gevbev_ros.bridge.security import RESPONSE_DEPTH, subscribe_draining
-        from gevbev_ros.weights import load_roi_head
 
         if not params.ego_id:
             raise ValueError("ego_node: parameter ego_id is required (e.g. -p ego_id:=641)")
@@ -87,7 +99,7 @@ class EgoNode:
         self.counters = Counters()
         self.health = Health(["evidential_map"], WARN_ON, stale_s=params.input_timeout)
         self.hd_map: Any = None
-        self.own: OrderedDict[tuple[str, int], Any] = OrderedDict()  # (kind, stamp) -> value
+        self.own = OwnShares()  # the ego's own proposals and keypoints, by frame
         self.latencies: list[float] = []
         self.worker = ThreadPoolExecutor(1, thread_name_prefix="fusion")
         self.response_class = CpmResponse
@@ -112,9 +124,9 @@ class EgoNode:
         sub(EvidentialMap, "~/input/evidential_map", self.on_map, rel)
         latched = default_qos("nav_msgs/msg/OccupancyGrid", "/gt/road")
         sub(OccupancyGrid, "~/input/hd_map", self.on_hd_map, latched)
-        sub(BoxArray, "~/input/proposals", self.on_own("proposals"), rel)
+        sub(BoxArray, "~/input/proposals", self.on_proposals, rel)
         if self.roi_head is not None:
-            sub(PointCloud2, "~/input/keypoints", self.on_own("keypoints"), rel)
+            sub(PointCloud2, "~/input/keypoints", self.on_keypoints, rel)
         # deep reader queues against floods (docs/security.md), no lifespan (a late answer is
         # still counted late); the lifespan and KEEP_LAST 4 are the writers'
         deep = cpm_qos(params.cpm_reliability, depth=RESPONSE_DEPTH)
@@ -138,8 +150,6 @@ class EgoNode:
 
     # ------------------------------------------------------------------ inputs
     def on_hd_map(self, msg: Any) -> None:
-        from gevbev_ros.bridge.grid import occupancy_grid_to_raster
-
         try:
             self.hd_map = occupancy_grid_to_raster(msg)
         except ValueError as exc:
@@ -148,48 +158,31 @@ class EgoNode:
             return
         self.counters.add("hd_maps")
 
-    def on_own(self, kind: str) -> Any:
-        """Callback keeping the ego's own proposals / keypoints of the last frames by stamp."""
-        from gevbev_ros.bridge.boxes import from_box_array
-        from gevbev_ros.bridge.geometry import ns_from_time
-        from gevbev_ros.bridge.keypoints import keypoints_from_pointcloud2
+    def on_proposals(self, msg: Any) -> None:
+        try:
+            boxes, scores = from_box_array(msg)
+        except ValueError as exc:
+            self.counters.add("bad_proposals")
+            self.log.error(f"own proposals: {exc}")
+            return
+        self.counters.add("own_proposals")
+        self.own.add_proposals(ns_from_time(msg.header.stamp), boxes.data, scores)
 
-        decode = from_box_array if kind == "proposals" else keypoints_from_pointcloud2
-
-        def callback(msg: Any) -> None:
-            try:
-                value = decode(msg)
-            except ValueError as exc:  # CloudFormatError is one
-                self.counters.add(f"bad_{kind}")
-                self.log.error(f"own {kind}: {exc}")
-                return
-            self.counters.add(f"own_{kind}")
-            self.own[(kind, ns_from_time(msg.header.stamp))] = value
-            while len(self.own) > 20:
-                self.own.popitem(last=False)
-
-        return callback
+    def on_keypoints(self, msg: Any) -> None:
+        try:
+            keypoints = keypoints_from_pointcloud2(msg)
+        except ValueError as exc:  # CloudFormatError is one
+            self.counters.add("bad_keypoints")
+            self.log.error(f"own keypoints: {exc}")
+            return
+        self.counters.add("own_keypoints")
+        self.own.add_keypoints(ns_from_time(msg.header.stamp), keypoints)
 
     def on_map(self, msg: Any) -> None:
         """The ego's own map: one request per mode."""
         self.health.heard("evidential_map")
-        from gevbev_core.cooperative import EgoView, Pending
-        from gevbev_core.cpm.select import road_cells_in_frame
-        from gevbev_ros.bridge.cpm import request_to_msg
-        from gevbev_ros.bridge.evidential import map_from_msg
-        from gevbev_ros.bridge.security import sign_to_wire
-
         try:
-            data = map_from_msg(msg)
-            road, obj = data.on_grid(self.grid)
-            hd_map = self.hd_map
-            cells = None if hd_map is None else road_cells_in_frame(
-                hd_map, self.grid, data.t_map_from_sensor
-            )  # fmt: skip
-            view = EgoView(
-                data.stamp_ns, data.t_map_from_sensor, self.grid, road, obj, cells,
-                nu=(data.road.nu, data.object.nu),
-            )  # fmt: skip
+            view, frame_id = ego_view_from_msg(msg, self.grid, self.hd_map)
         except Exception as exc:
             self.counters.add("failed_maps")
             self.log.error(f"ego map {msg.header.stamp.sec}.{msg.header.stamp.nanosec}: {exc}")
@@ -203,9 +196,7 @@ class EgoNode:
                 self.counters.add(f"no_hd_map_for_{mode.value}")
                 continue
             self.table.open(Pending(mode.value, request, view, now))
-            self.pub_request.publish(
-                sign_to_wire(request_to_msg(request, data.frame_id), self.gate)
-            )
+            self.pub_request.publish(sign_to_wire(request_to_msg(request, frame_id), self.gate))
             self.counters.add(f"requests_{mode.value}")
 
     def not_ours(self, sender_id: str, key: tuple[object, ...]) -> bool:
@@ -213,12 +204,6 @@ class EgoNode:
         return key[0] != self.params.ego_id
 
     def on_response(self, raw: bytes, info: Any) -> None:
-        from gevbev_core.cooperative import Admission, Arrival
-        from gevbev_core.errors import CpmDecodeError
-        from gevbev_ros.bridge.cpm import response_from_msg, wire_size
-        from gevbev_ros.bridge.msgtypes import received_ns
-        from gevbev_ros.bridge.security import receive
-
         # when DDS received it, not when this callback ran: a late answer is late by its stamp
         arrival_ns = received_ns(info, self.now_ns())
         msg = receive(
@@ -229,16 +214,13 @@ class EgoNode:
         seq = int(msg.request_seq)
         request = self.table.request(seq)
         channels = self.roi_head.config.keypoint_channels if self.roi_head else None
-        response, problem = None, ""
-        if request is not None:  # decoded now, while the other answers are on their way
-            try:
-                response = response_from_msg(msg, request, keypoint_channels=channels)
-            except (CpmDecodeError, ValueError) as exc:
-                problem = str(exc)
-            if response is not None and (reason := self.gate.plausible(response, request)):
-                self.counters.add(f"rejected_{reason.value}")
-                self.log.warning(f"response from {msg.sender_id!r} to seq {seq}: {reason.value}")
-                return
+        # decoded now, while the other answers are on their way
+        response, problem = decode_response(msg, request, keypoint_channels=channels)
+        reason = self.gate.plausible(response, request) if response and request else None
+        if reason is not None:
+            self.counters.add(f"rejected_{reason.value}")
+            self.log.warning(f"response from {msg.sender_id!r} to seq {seq}: {reason.value}")
+            return
         arrival = Arrival(msg.sender_id, arrival_ns, response, wire_size(msg, len(raw)), problem)
         admission, done = self.table.add(seq, arrival)
         if admission in (Admission.LATE, Admission.UNKNOWN):
@@ -263,31 +245,20 @@ class EgoNode:
             self.log.error(f"fusion of request {pending.request.seq}: {exc}")
 
     def fuse(self, pending: Any, closed_ns: int) -> None:
-        from gevbev_core.cooperative import fuse_pending
-        from gevbev_ros.bridge.evidential import fused_map_to_msg
-        from gevbev_ros.bridge.grid import fused_layer_grids
-        from gevbev_ros.bridge.stats import fusion_stats_to_msg
-        from gevbev_ros.bridge.wire import wire_bytes
-
         out = fuse_pending(pending, closed_ns, expected=self.expected)
         if self.budgets:
             self.budgets[pending.mode].observe_outcome(out)
         request, primary = pending.request, pending.mode == self.modes[0].value
         by_mode = self.pub_by_mode[pending.mode]
-        if primary or by_mode.get_subscription_count():
+        targets = [self.pub_fused] * primary + [by_mode] * (by_mode.get_subscription_count() > 0)
+        if targets:
             data = wire_bytes(
                 fused_map_to_msg(
-                    out.result,
-                    stamp_ns=request.stamp_ns,
-                    frame_id=self.frame_id,
-                    t_map_from_ego=request.t_map_from_ego,
-                    grid=self.grid,
-                    nu=pending.ego.nu,
+                    out.result, stamp_ns=request.stamp_ns, frame_id=self.frame_id,
+                    t_map_from_ego=request.t_map_from_ego, grid=self.grid, nu=pending.ego.nu,
                 )
-            )
-            for pub in (self.pub_fused,) * primary + (by_mode,) * (
-                by_mode.get_subscription_count() > 0
-            ):
+            )  # fmt: skip
+            for pub in targets:
                 pub.publish(data)
         if primary and any(p.get_subscription_count() for p in self.pub_viewer):
             grids = fused_layer_grids(
@@ -300,13 +271,8 @@ class EgoNode:
         boxes = self.publish_boxes(out) if primary else None
         for line in out.problems:
             self.log.warning(line)
-        for part, n in out.bad_share_parts().items():
-            self.counters.add(f"bad_{part}", n)
-        stats = out.result.stats
-        self.counters.add("responses_late", stats.late)
-        self.counters.add("responses_invalid", out.invalid)
-        self.counters.add("responses_fused", stats.used)
-        self.counters.add("responses_missing", len(stats.missing))
+        for name, n in out.counts().items():
+            self.counters.add(name, n)
         self.latencies.append(latency_ms)
         self.pub_stats.publish(
             wire_bytes(
@@ -319,22 +285,10 @@ class EgoNode:
     def publish_boxes(self, out: Any) -> Any:
         """Late-fused boxes of the ego's own share and the fused answers' shares, refined by
         stage two; the FusedBoxes, or None (nothing to fuse, or it failed: counted)."""
-        from gevbev_core.cooperative import fuse_boxes
-        from gevbev_core.cpm.select import StageTwoShare
-        from gevbev_core.data.types import Boxes3D
-        from gevbev_ros.bridge.boxes import box_markers, to_box_array
-        from gevbev_ros.bridge.wire import wire_bytes
-
         stamp, head = out.pending.request.stamp_ns, self.roi_head
-        props, kp = (self.own.get((kind, stamp)) for kind in ("proposals", "keypoints"))
-        if head is not None and kp is None:
+        if head is not None and not self.own.has_keypoints(stamp):
             self.counters.add("ego_keypoints_missing")
-        own = None
-        if props is not None or kp is not None:
-            own = (
-                StageTwoShare.empty() if props is None else StageTwoShare(props[0].data, props[1])
-            )
-            own = StageTwoShare(own.boxes, own.scores.astype(np.float64), kp)
+        own = self.own.share(stamp)
         shares = out.box_shares(own)
         if not shares:
             return None
@@ -384,8 +338,6 @@ class EgoNode:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from gevbev_ros.params import declare
-
     def done(ego: EgoNode) -> None:
         ego.close()
         ego.summary(publish=False)  # the context may already be shut down (Ctrl-C)

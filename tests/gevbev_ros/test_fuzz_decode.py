@@ -223,8 +223,8 @@ def test_mutated_typed_messages(nodes: Nodes, kind: str) -> None:
         "PoseStamped": (pose, PoseStamped, cav.on_pose),
         "EvidentialMap": (sample("EvidentialMap"), EvidentialMap, ego.on_map),
         "OccupancyGrid": (hd, OccupancyGrid, ego.on_hd_map),
-        "BoxArray": (sample("BoxArray"), BoxArray, ego.on_own("proposals")),
-        "PointCloud2": (keypoints_to_pointcloud2(kp, 5), PointCloud2, ego.on_own("keypoints")),
+        "BoxArray": (sample("BoxArray"), BoxArray, ego.on_proposals),
+        "PointCloud2": (keypoints_to_pointcloud2(kp, 5), PointCloud2, ego.on_keypoints),
     }
     msg, cls, callback = cases[kind]
     base = serialize_message(msg)
