@@ -125,6 +125,13 @@ def _cmd_convert(args: argparse.Namespace) -> int:
     )
     for index, reason in report.skipped:
         print(f"  skipped frame {index:06d}: {reason}")
+    for cav, (metres, degrees) in sorted(report.base_link_offset.items()):
+        if max(metres, degrees) > 1e-6:
+            print(
+                f"  CAV {cav}: /tf base_link up to {metres:.3f} m, {degrees:.2f} deg from the "
+                "recorded vehicle pose (its LiDAR mount is not rigid in the data; map -> lidar "
+                "is the recorded LiDAR pose)"
+            )
     return 0
 
 

@@ -4,14 +4,26 @@ Topic table (README "Bag topics"):
   /cav_<id>/lidar/points  sensor_msgs/PointCloud2   x, y, z, intensity float32, cav_<id>/lidar
   /cav_<id>/pose          geometry_msgs/PoseStamped  LiDAR pose in "map"
   /cav_<id>/gt/objects    gevbev_msgs/BoxArray       vehicles this CAV's LiDAR hits, "map"
-  /tf                     tf2_msgs/TFMessage         map -> cav_<id>/lidar, cav_<id>/base_link
+  /tf_static              tf2_msgs/TFMessage         cav_<id>/base_link -> cav_<id>/lidar (mount)
+  /tf                     tf2_msgs/TFMessage         map -> cav_<id>/base_link
   /gt/objects             gevbev_msgs/BoxArray       all vehicles seen by any CAV, "map"
   /gt/objects/markers     visualization_msgs/MarkerArray  the same as RViz cubes
   /gt/road                nav_msgs/OccupancyGrid     HD-map road raster of the town, "map" (once)
   /clock                  rosgraph_msgs/Clock        the frame stamps
 Every message is serialized once by rclpy and stored padded to 4 bytes, exactly the bytes that
 cross DDS (gevbev_ros.bridge.wire). Stamps: 10 Hz from the frame ids, starting at the scenario
-folder's date (OPV2V names like 2021_08_18_19_48_05) or at 2021-01-01 otherwise.
+folder's date (OPV2V names like 2021_08_18_19_48_05) or at 2021-01-01 otherwise. Each topic
+records the QoS profile our publishers offer on it (gevbev_ros.bridge.bag_qos): sensor data
+for the clouds, transient local depth 1 for /gt/road and /tf_static, reliable otherwise.
+
+TF tree (REP 105 names per vehicle): map -> cav_<id>/base_link -> cav_<id>/lidar. The datasets
+record two poses per frame, the LiDAR's (lidar_pose) and the vehicle's (true_ego_pos); the
+mount base_link -> lidar is taken from a CAV's first frame, inv(true_ego_pose) @ lidar_pose,
+and written once on /tf_static (again, with every mount, when a CAV joins later: a
+transient-local late joiner gets only the last message). map -> base_link on /tf is then
+lidar_pose @ inv(mount), so map -> lidar composes to the recorded LiDAR pose exactly (the
+frame of the clouds and of /cav_<id>/pose); ConvertReport.base_link_offset says how far that
+base_link is from the recorded vehicle pose (0 for a rigid mount, as in the synthetic world).
 """
 
 from __future__ import annotations
@@ -29,8 +41,9 @@ from typing import Any, Literal
 
 import numpy as np
 
+from gevbev_core.data.carla import relative_transform
 from gevbev_core.data.opv2v import Opv2vScenario
-from gevbev_core.data.types import Boxes3D, PointCloud, ScenarioFrame
+from gevbev_core.data.types import F64, Boxes3D, PointCloud, ScenarioFrame, base_link_frame_id
 from gevbev_core.data.v2v4real import V2v4RealScenario
 from gevbev_core.errors import DataFormatError
 
@@ -50,6 +63,9 @@ class ConvertReport:
     seconds: float = 0.0  # whole conversion
     frame_seconds: float = 0.0  # the frame loop only (no imports, no bag set-up)
     points: dict[str, int] = field(default_factory=dict)
+    # per CAV: the largest (metres, degrees) between map -> base_link as written and the
+    # recorded vehicle pose (true_ego_pos) over the frames; (0, 0) for a rigid LiDAR mount
+    base_link_offset: dict[str, tuple[float, float]] = field(default_factory=dict)
 
 
 def open_scenario(path: Path, fmt: Format) -> Opv2vScenario:
@@ -113,12 +129,18 @@ class _BagSink:
         self.bytes = 0
 
     def write(self, topic: str, msg: Any, stamp_ns: int) -> None:
+        from gevbev_ros.bridge.bag_qos import offered_qos
         from gevbev_ros.bridge.wire import wire_bytes
 
         conn = self.connections.get(topic)
         if conn is None:
             msgtype = type(msg).__module__.split(".")[0] + "/msg/" + type(msg).__name__
-            conn = self.writer.add_connection(topic, msgtype, typestore=self.store)
+            conn = self.writer.add_connection(
+                topic,
+                msgtype,
+                typestore=self.store,
+                offered_qos_profiles=offered_qos(msgtype, topic),
+            )
             self.connections[topic] = conn
         data = wire_bytes(msg)
         self.writer.write(conn, stamp_ns, data)
@@ -189,28 +211,72 @@ def crop_points(cloud: PointCloud, half_size: float) -> PointCloud:
     return PointCloud(cloud.xyz[keep], cloud.intensity[keep], cloud.frame_id)
 
 
-def _frame_messages(frame: ScenarioFrame, stamp_ns: int) -> Iterator[tuple[str, Any]]:
+class TfTree:
+    """The bag's TF messages: each CAV's mount on /tf_static, its base_link on /tf."""
+
+    def __init__(self) -> None:
+        self.mounts: dict[str, tuple[F64, int, str]] = {}  # cav -> (T_base_from_lidar, ns, lidar)
+        self.offsets: dict[str, tuple[float, float]] = {}
+
+    def messages(self, frame: ScenarioFrame, stamp_ns: int) -> Iterator[tuple[str, Any]]:
+        """/tf_static (when a CAV is new: every mount so far) and /tf of one frame."""
+        from tf2_msgs.msg import TFMessage
+
+        from gevbev_ros.bridge.geometry import transform_stamped
+
+        new = [cav for cav in frame.cavs if cav.cav_id not in self.mounts]
+        for cav in new:
+            mount = relative_transform(cav.lidar_pose, cav.true_ego_pose)
+            self.mounts[cav.cav_id] = (mount, stamp_ns, cav.points.frame_id)
+        if new:
+            yield (
+                "/tf_static",
+                TFMessage(
+                    transforms=[
+                        transform_stamped(mount, stamp, base_link_frame_id(cav_id), lidar)
+                        for cav_id, (mount, stamp, lidar) in sorted(self.mounts.items())
+                    ]
+                ),
+            )
+        transforms = []
+        for cav in frame.cavs:
+            mount, _, lidar = self.mounts[cav.cav_id]
+            if cav.points.frame_id != lidar:
+                raise DataFormatError(
+                    f"CAV {cav.cav_id} frame {cav.frame_index}: points in "
+                    f"{cav.points.frame_id!r}, its first frame had {lidar!r}"
+                )
+            t_map_from_base = cav.lidar_pose @ np.linalg.inv(mount)
+            self._offset(cav.cav_id, t_map_from_base, cav.true_ego_pose)
+            transforms.append(
+                transform_stamped(t_map_from_base, stamp_ns, "map", base_link_frame_id(cav.cav_id))
+            )
+        yield "/tf", TFMessage(transforms=transforms)
+
+    def _offset(self, cav_id: str, written: F64, recorded: F64) -> None:
+        delta = relative_transform(written, recorded)
+        metres = float(np.linalg.norm(delta[:3, 3]))
+        cos = np.clip((np.trace(delta[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)
+        degrees = float(np.degrees(np.arccos(cos)))
+        old = self.offsets.get(cav_id, (0.0, 0.0))
+        self.offsets[cav_id] = (max(old[0], metres), max(old[1], degrees))
+
+
+def _frame_messages(frame: ScenarioFrame, stamp_ns: int, tf: TfTree) -> Iterator[tuple[str, Any]]:
     from geometry_msgs.msg import PoseStamped
-    from tf2_msgs.msg import TFMessage
 
     from gevbev_ros.bridge.boxes import box_markers, to_box_array
-    from gevbev_ros.bridge.geometry import header, pose_from_matrix, transform_stamped
+    from gevbev_ros.bridge.geometry import header, pose_from_matrix
     from gevbev_ros.bridge.pointcloud import to_pointcloud2
 
-    transforms = []
+    yield from tf.messages(frame, stamp_ns)
     for cav in frame.cavs:
-        lidar_frame = cav.points.frame_id
         yield cav_topic(cav.cav_id, "lidar/points"), to_pointcloud2(cav.points, stamp_ns)
         yield (
             cav_topic(cav.cav_id, "pose"),
             PoseStamped(header=header(stamp_ns, "map"), pose=pose_from_matrix(cav.lidar_pose)),
         )
         yield cav_topic(cav.cav_id, "gt/objects"), to_box_array(cav.objects, stamp_ns)
-        transforms.append(transform_stamped(cav.lidar_pose, stamp_ns, "map", lidar_frame))
-        transforms.append(
-            transform_stamped(cav.true_ego_pose, stamp_ns, "map", f"cav_{cav.cav_id}/base_link")
-        )
-    yield "/tf", TFMessage(transforms=transforms)
     objects = _union_objects(frame)
     yield "/gt/objects", to_box_array(objects, stamp_ns)
     yield "/gt/objects/markers", box_markers(objects, stamp_ns, "gt", (0.1, 0.9, 0.2, 0.5))
@@ -256,6 +322,7 @@ def convert(
     sink = _BagSink(tmp, compress)
     try:
         hd_map = scenario.hd_map()
+        tf = TfTree()
         loop_started = time.monotonic()
         frames = read_ahead(scenario_dir, fmt, indices, crop)
         for index, frame in _progress(frames, len(indices), f"convert {scenario.name}", progress):
@@ -268,7 +335,7 @@ def convert(
             sink.write("/clock", Clock(clock=time_from_ns(stamp)), stamp)
             if hd_map is not None and report.frames == 0:
                 sink.write("/gt/road", raster_to_occupancy_grid(hd_map, stamp), stamp)
-            for topic, msg in _frame_messages(frame, stamp):
+            for topic, msg in _frame_messages(frame, stamp, tf):
                 sink.write(topic, msg, stamp)
             for cav in frame.cavs:
                 report.points[cav.cav_id] = report.points.get(cav.cav_id, 0) + len(cav.points)
@@ -285,6 +352,7 @@ def convert(
     tmp.rename(out)
     staging.rmdir()
     report.messages, report.bytes = sink.messages, sink.bytes
+    report.base_link_offset = tf.offsets
     report.seconds = time.monotonic() - started
     return report
 

@@ -212,6 +212,11 @@ def lidar_frame_id(cav_id: str) -> str:
     return f"cav_{cav_id}/lidar"
 
 
+def base_link_frame_id(cav_id: str) -> str:
+    """Frame id of a CAV's vehicle frame (REP 105 base_link), e.g. "cav_641/base_link"."""
+    return f"cav_{cav_id}/base_link"
+
+
 def stamp_from_frame_index(
     frame_index: int, first_index: int = 0, tick_ns: int = FRAME_TICK_NS
 ) -> int:

@@ -2,6 +2,9 @@
 
 Recorded CDR is published as is, padded to the 4-byte multiple that DDS carries between
 processes anyway (gevbev_ros.bridge.wire), so subscribers receive exactly the published bytes.
+Each topic is offered with the QoS profile recorded in the bag (offered_qos_profiles, as
+`ros2 bag play` does: transient local /tf_static and /gt/road reach late-joining viewers), a
+--qos override, or, for bags without one, gevbev_ros.bridge.msgtypes.default_qos.
 With --lockstep the nodes pace the replay: the messages of one frame (one header stamp) go out,
 then bag_play waits until each named output topic carried its messages stamped with that frame
 before it publishes the next frame, so a slow machine drops no cloud and gets the same figures.
@@ -38,7 +41,8 @@ def parse_args(argv: Sequence[str]) -> argparse.Namespace:
         action="append",
         default=[],
         metavar="TOPIC=sensor|reliable|latched",
-        help="override the QoS of a topic (default: sensor data for clouds, reliable otherwise)",
+        help="override the QoS of a topic (default: the profile recorded in the bag; without "
+        "one, sensor data for clouds, latched for /tf_static and maps, reliable otherwise)",
     )
     p.add_argument(
         "--wait-subscribers",
@@ -107,7 +111,7 @@ class BagPlayer:
     def __init__(self, node: Any, args: argparse.Namespace) -> None:
         from rosbags.rosbag2 import Reader
 
-        from gevbev_ros.bridge.msgtypes import default_qos, message_class, qos_from_name
+        from gevbev_ros.bridge.msgtypes import message_class
 
         self.node = node
         self.args = args
@@ -129,11 +133,7 @@ class BagPlayer:
             except (ImportError, AttributeError):
                 self.skipped[conn.topic] = conn.msgtype
                 continue
-            qos = (
-                qos_from_name(overrides[conn.topic])
-                if conn.topic in overrides
-                else default_qos(conn.msgtype, conn.topic)
-            )
+            qos = self._qos(conn, overrides.get(conn.topic))
             self.publishers[conn.topic] = node.create_publisher(cls, conn.topic, qos)
             if starts_with_header(cls):
                 self.stamped.add(conn.topic)
@@ -147,6 +147,33 @@ class BagPlayer:
             self.clock_pub = node.create_publisher(Clock, "/clock", 10)
         self.counts: Counter[str] = Counter()
         self.pace = Pace(node, args.lockstep, args.lockstep_timeout) if args.lockstep else None
+
+    def _qos(self, conn: Any, override: str | None) -> Any:
+        """The profile to offer one connection of the bag with: the override, the recorded
+        one, or the default (said in the log when a recorded one cannot be used)."""
+        from gevbev_ros.bridge.bag_qos import replay_qos
+        from gevbev_ros.bridge.msgtypes import default_qos, qos_from_name
+
+        if override is not None:
+            return qos_from_name(override)
+        fallback = default_qos(conn.msgtype, conn.topic)
+        recorded = getattr(conn.ext, "offered_qos_profiles", [])
+        try:
+            qos = replay_qos(recorded, fallback)
+        except ValueError as exc:
+            self.node.get_logger().warning(
+                f"{self.args.bag}: topic {conn.topic}: {exc}; offering the default profile "
+                f"(or pass --qos {conn.topic}=sensor|reliable|latched)"
+            )
+            return fallback
+        if qos is None:
+            if recorded:
+                self.node.get_logger().warning(
+                    f"{self.args.bag}: topic {conn.topic}: the recorded publishers offered "
+                    "different QoS profiles; offering the default profile"
+                )
+            return fallback
+        return qos
 
     def wait_for_subscribers(self) -> bool:
         import rclpy

@@ -2,7 +2,9 @@
 
 Usage: bag_listener.py REPORT_JSON TIMEOUT_S TOPIC=TYPE=COUNT [...]
 Exits once every topic received COUNT messages (or at the timeout) and writes
-{"received": [[topic, sha256 hex], ...]} in arrival order.
+{"received": [[topic, sha256 hex], ...]} in arrival order and "offered": {topic: [[reliability,
+durability], ...]}, the QoS its publishers offer (from the graph, at the first message).
+Subscribes with gevbev_ros.bridge.msgtypes.default_qos (transient local for /tf_static, maps).
 """
 
 from __future__ import annotations
@@ -27,11 +29,17 @@ def main() -> None:
     node = rclpy.create_node("bag_listener")
     received: list[tuple[str, str]] = []
     counts = {topic: 0 for topic, _, _ in wanted}
+    offered: dict[str, list[list[str]]] = {}
 
     def make_cb(topic: str):  # type: ignore[no-untyped-def]
         def cb(raw: bytes) -> None:
             received.append((topic, hashlib.sha256(raw).hexdigest()))
             counts[topic] += 1
+            if topic not in offered:
+                offered[topic] = [
+                    [info.qos_profile.reliability.name, info.qos_profile.durability.name]
+                    for info in node.get_publishers_info_by_topic(topic)
+                ]
 
         return cb
 
@@ -46,7 +54,7 @@ def main() -> None:
                 break
             rclpy.spin_once(node, timeout_sec=0.05)
     finally:
-        report.write_text(json.dumps({"received": received}))
+        report.write_text(json.dumps({"received": received, "offered": offered}))
         node.destroy_node()
         rclpy.try_shutdown()
 

@@ -156,3 +156,65 @@ def test_lockstep_waits_for_a_slow_node_and_counts_a_stall(spawn, tmp_path: Path
     )  # fmt: skip
     out, _ = stuck.communicate(timeout=90)
     assert stuck.returncode == 0 and "5 lockstep stalls" in out, out
+
+
+@pytest.mark.ros
+def test_bag_play_offers_the_recorded_qos_and_latches_tf_static(spawn, tmp_path: Path) -> None:
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+
+    from gevbev_ros.bridge.bag_qos import offered_qos, to_bag_qos
+
+    store, bag, tf = typestore(), tmp_path / "bag", "tf2_msgs/msg/TFMessage"
+    types = store.types
+    stamp = types["builtin_interfaces/msg/Time"](sec=1, nanosec=0)
+    mount = types["geometry_msgs/msg/TransformStamped"](
+        header=types["std_msgs/msg/Header"](stamp=stamp, frame_id="cav_1/base_link"),
+        child_frame_id="cav_1/lidar",
+        transform=types["geometry_msgs/msg/Transform"](
+            translation=types["geometry_msgs/msg/Vector3"](x=0.0, y=0.0, z=1.9),
+            rotation=types["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0),
+        ),
+    )
+    boxes = types[BOXES](
+        header=types["std_msgs/msg/Header"](stamp=stamp, frame_id="map"),
+        centers=np.zeros(3, np.float32), sizes=np.ones(3, np.float32),
+        yaws=np.zeros(1, np.float32), scores=np.ones(1, np.float32),
+        ids=np.zeros(1, np.int32), labels=np.zeros(1, np.uint8),
+    )  # fmt: skip
+    # /gt/objects recorded as offered transient local, depth 3: not what default_qos gives it
+    latched3 = QoSProfile(
+        depth=3,
+        reliability=ReliabilityPolicy.RELIABLE,
+        durability=DurabilityPolicy.TRANSIENT_LOCAL,
+    )
+    with Writer(bag, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
+        c_tf = writer.add_connection(
+            "/tf_static", tf, typestore=store, offered_qos_profiles=offered_qos(tf, "/tf_static")
+        )
+        c_boxes = writer.add_connection(
+            "/gt/objects", BOXES, typestore=store, offered_qos_profiles=[to_bag_qos(latched3)]
+        )
+        writer.write(c_tf, 10**9, store.serialize_cdr(types[tf](transforms=[mount]), tf))
+        writer.write(c_boxes, 10**9 + 1, store.serialize_cdr(boxes, BOXES))
+        writer.write(c_boxes, 31 * 10**9, store.serialize_cdr(boxes, BOXES))  # keeps it alive
+    early = spawn(LISTENER, str(tmp_path / "early.json"), "60", f"/gt/objects={BOXES}=1")
+    assert early.stdout.readline().strip() == "listening"
+    player = spawn(
+        "-m", "gevbev_ros.nodes.bag_play", str(bag), "--wait-subscribers", "20",
+        "--wait-topics", "/gt/objects", "--quiet",
+    )  # fmt: skip
+    early.communicate(timeout=60)  # /gt/objects came, so /tf_static went out before it
+    got = json.loads((tmp_path / "early.json").read_text())
+    assert len(got["received"]) == 1
+    assert got["offered"]["/gt/objects"] == [["RELIABLE", "TRANSIENT_LOCAL"]]
+    late = spawn(LISTENER, str(tmp_path / "late.json"), "20", f"/tf_static={tf}=1")
+    late.communicate(timeout=60)
+    assert player.poll() is None, "bag_play ended before the late subscriber joined"
+    got = json.loads((tmp_path / "late.json").read_text())
+    with Reader(bag) as reader:
+        (recorded,) = [raw for c, _, raw in reader.messages() if c.topic == "/tf_static"]
+    assert [digest for _, digest in got["received"]] == [
+        hashlib.sha256(pad_cdr(recorded)).hexdigest()
+    ]
+    assert got["offered"]["/tf_static"] == [["RELIABLE", "TRANSIENT_LOCAL"]]
+    player.kill()

@@ -13,13 +13,15 @@ from rclpy.serialization import deserialize_message
 from rosbags.rosbag2 import Reader
 
 from gevbev_core.data.opv2v import Opv2vScenario
+from gevbev_core.data.types import Boxes3D, CavFrame, PointCloud, ScenarioFrame
 from gevbev_core.errors import DataFormatError
+from gevbev_ros.bridge.bag_qos import from_bag_qos
 from gevbev_ros.bridge.boxes import from_box_array
-from gevbev_ros.bridge.geometry import matrix_from_pose, ns_from_time
+from gevbev_ros.bridge.geometry import matrix_from_pose, matrix_from_quaternion, ns_from_time
 from gevbev_ros.bridge.grid import occupancy_grid_to_raster
-from gevbev_ros.bridge.msgtypes import message_class
+from gevbev_ros.bridge.msgtypes import default_qos, message_class
 from gevbev_ros.bridge.pointcloud import from_pointcloud2
-from gevbev_ros.convert import convert, scenario_epoch_ns
+from gevbev_ros.convert import TfTree, convert, scenario_epoch_ns
 from tests.gevbev_ros.scenario_fixture import write_scenario
 
 CAVS = ("641", "650")
@@ -62,9 +64,10 @@ def test_independent_mcap_reader_decodes_topics_counts_and_points(
             if channel.topic.endswith("/lidar/points"):
                 widths.setdefault(channel.topic, []).append(msg.width * msg.height)
     per_frame = ["/clock", "/tf", "/gt/objects", "/gt/objects/markers"]
+    once = {"/gt/road": 1, "/tf_static": 1}
     for cav in CAVS:
         per_frame += [f"/cav_{cav}/lidar/points", f"/cav_{cav}/pose", f"/cav_{cav}/gt/objects"]
-    assert counts == Counter({**{t: FRAMES for t in per_frame}, "/gt/road": 1})
+    assert counts == Counter({**{t: FRAMES for t in per_frame}, **once})
     for cav in CAVS:
         pcds = sorted((scenario / cav).glob("*.pcd"))
         assert widths[f"/cav_{cav}/lidar/points"] == [_pcd_point_count(p) for p in pcds]
@@ -130,3 +133,159 @@ def test_cli_convert_reports_and_refuses_to_overwrite(scenario: Path, tmp_path: 
     again = subprocess.run([*cmd, "--out", str(out)], capture_output=True, text=True, check=False)
     assert again.returncode == 1
     assert "already exists" in again.stderr
+
+
+def _matrix(tf: object) -> np.ndarray:
+    """4x4 of a geometry_msgs/TransformStamped (mcap_ros2 or rclpy instance)."""
+    t, q = tf.transform.translation, tf.transform.rotation  # type: ignore[attr-defined]
+    m = np.eye(4)
+    m[:3, :3] = matrix_from_quaternion(q.x, q.y, q.z, q.w)
+    m[:3, 3] = [t.x, t.y, t.z]
+    return m
+
+
+def test_tf_tree_static_mount_and_dynamic_base_link_compose_to_the_lidar_pose(
+    scenario: Path, bag: Path
+) -> None:
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    (mcap_file,) = bag.glob("*.mcap")
+    static: list[tuple[int, object]] = []
+    dynamic: list[object] = []
+    poses: dict[str, list[np.ndarray]] = {}
+    with mcap_file.open("rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        for _, channel, message, msg in reader.iter_decoded_messages():
+            if channel.topic == "/tf_static":
+                static.append((message.log_time, msg))
+            elif channel.topic == "/tf":
+                dynamic.append(msg)
+            elif channel.topic.endswith("/pose"):
+                poses.setdefault(channel.topic.split("/")[1], []).append(
+                    matrix_from_pose(msg.pose)
+                )
+    # written once, at the bag's start, every CAV's mount: base_link -> lidar
+    assert len(static) == 1 and static[0][0] == scenario_epoch_ns(scenario.name)
+    mounts = {t.child_frame_id: t for t in static[0][1].transforms}  # type: ignore[attr-defined]
+    assert set(mounts) == {f"cav_{c}/lidar" for c in CAVS}
+    for cav in CAVS:
+        assert mounts[f"cav_{cav}/lidar"].header.frame_id == f"cav_{cav}/base_link"
+        # the fixture's vehicle pose is the LiDAR pose lowered by 1.9 m
+        np.testing.assert_allclose(_matrix(mounts[f"cav_{cav}/lidar"]), _pose_z(1.9), atol=1e-9)
+    reader_scn = Opv2vScenario(scenario)
+    assert len(dynamic) == FRAMES
+    for k, (index, msg) in enumerate(zip(reader_scn.frame_indices, dynamic, strict=True)):
+        expected = {c.cav_id: c for c in reader_scn.read_frame(index).cavs}
+        by_child = {t.child_frame_id: t for t in msg.transforms}  # type: ignore[attr-defined]
+        assert set(by_child) == {f"cav_{c}/base_link" for c in CAVS}  # no lidar on /tf
+        for cav in CAVS:
+            base = by_child[f"cav_{cav}/base_link"]
+            assert base.header.frame_id == "map"
+            t_map_lidar = _matrix(base) @ _matrix(mounts[f"cav_{cav}/lidar"])
+            np.testing.assert_allclose(t_map_lidar, expected[cav].lidar_pose, atol=1e-6)
+            np.testing.assert_allclose(t_map_lidar, poses[f"cav_{cav}"][k], atol=1e-6)
+            np.testing.assert_allclose(_matrix(base), expected[cav].true_ego_pose, atol=1e-6)
+
+
+def _pose_z(z: float) -> np.ndarray:
+    t = np.eye(4)
+    t[2, 3] = z
+    return t
+
+
+def _expected_qos(topic: str) -> dict[str, object]:
+    """The profile our publishers offer (bridge/msgtypes.py), as rosbag2 v9 writes it."""
+    if topic.endswith("/lidar/points"):
+        policy = ("keep_last", 5, "best_effort", "volatile")
+    elif topic in ("/tf_static", "/gt/road"):
+        policy = ("keep_last", 1, "reliable", "transient_local")
+    else:
+        policy = ("keep_last", 100 if topic == "/tf" else 10, "reliable", "volatile")
+    zero = {"sec": 0, "nsec": 0}
+    return dict(
+        zip(("history", "depth", "reliability", "durability"), policy, strict=True),
+        deadline=zero,
+        lifespan=zero,
+        liveliness="system_default",
+        liveliness_lease_duration=zero,
+        avoid_ros_namespace_conventions=False,
+    )
+
+
+def test_offered_qos_profiles_in_metadata_and_mcap_channels(bag: Path) -> None:
+    import yaml
+    from mcap.reader import make_reader
+
+    meta = yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    assert meta["version"] == 9
+    in_yaml = {
+        t["topic_metadata"]["name"]: t["topic_metadata"]["offered_qos_profiles"]
+        for t in meta["topics_with_message_count"]
+    }
+    assert "/tf_static" in in_yaml and "/gt/road" in in_yaml
+    for topic, profiles in in_yaml.items():
+        assert profiles == [_expected_qos(topic)], topic
+    (mcap_file,) = bag.glob("*.mcap")
+    with mcap_file.open("rb") as f:
+        channels = make_reader(f).get_summary().channels.values()  # type: ignore[union-attr]
+        in_mcap = {c.topic: yaml.safe_load(c.metadata["offered_qos_profiles"]) for c in channels}
+    assert in_mcap == in_yaml
+    with Reader(bag) as r:  # rosbags reads them back as the profiles bag_play offers
+        for conn in r.connections:
+            (qos,) = conn.ext.offered_qos_profiles  # type: ignore[attr-defined]
+            assert from_bag_qos(qos) == default_qos(conn.msgtype, conn.topic), conn.topic
+
+
+def _cav(cav_id: str, lidar_pose: np.ndarray, vehicle_pose: np.ndarray) -> CavFrame:
+    return CavFrame(
+        cav_id=cav_id,
+        frame_index=0,
+        stamp_ns=0,
+        lidar_pose=lidar_pose,
+        points=PointCloud(
+            np.zeros((1, 3), np.float32), np.zeros(1, np.float32), f"cav_{cav_id}/lidar"
+        ),
+        objects=Boxes3D.empty("map"),
+        true_ego_pose=vehicle_pose,
+        noisy_ego_pose=vehicle_pose,
+        ego_speed=0.0,
+    )
+
+
+def test_tf_tree_late_cav_rotated_mount_and_a_mount_that_moves() -> None:
+    from scipy.spatial.transform import Rotation
+
+    mount = np.eye(4)  # LiDAR 0.5 m behind, 1.9 m up, pitched 2 deg, yawed 1 deg
+    mount[:3, :3] = Rotation.from_euler("zyx", [1.0, 2.0, 0.0], degrees=True).as_matrix()
+    mount[:3, 3] = [-0.5, 0.0, 1.9]
+    vehicle = [np.eye(4) for _ in range(3)]
+    for k, v in enumerate(vehicle):
+        v[:3, :3] = Rotation.from_euler("z", 0.3 * k).as_matrix()
+        v[:3, 3] = [10.0 * k, -3.0, 0.2]
+    lidar_b = [v @ mount for v in vehicle]
+    lidar_b[2] = lidar_b[2].copy()
+    lidar_b[2][0, 3] += 0.05  # the recorded LiDAR pose 5 cm off the rigid mount in frame 2
+    tree = TfTree()
+    out = []
+    for k in range(3):
+        cavs = [_cav("7", vehicle[k] @ _pose_z(1.7), vehicle[k])]
+        if k >= 1:  # CAV 9 joins at frame 1
+            cavs.append(_cav("9", lidar_b[k], vehicle[k]))
+        frame = ScenarioFrame("s", k, k, tuple(cavs))
+        out.append(list(tree.messages(frame, 1_000 + k)))
+    topics = [[topic for topic, _ in msgs] for msgs in out]
+    assert topics == [["/tf_static", "/tf"], ["/tf_static", "/tf"], ["/tf"]]
+    # the second /tf_static repeats CAV 7's mount (depth-1 transient local: the last one counts)
+    static = {t.child_frame_id: t for t in out[1][0][1].transforms}
+    assert set(static) == {"cav_7/lidar", "cav_9/lidar"}
+    assert static["cav_7/lidar"].header.stamp.nanosec == 1_000
+    np.testing.assert_allclose(_matrix(static["cav_9/lidar"]), mount, atol=1e-9)
+    for k in (1, 2):
+        (base,) = [t for t in out[k][-1][1].transforms if t.child_frame_id == "cav_9/base_link"]
+        np.testing.assert_allclose(
+            _matrix(base) @ _matrix(static["cav_9/lidar"]), lidar_b[k], atol=1e-6
+        )
+    metres, degrees = tree.offsets["9"]
+    assert metres == pytest.approx(0.05, abs=1e-9) and degrees < 1e-6
+    assert max(tree.offsets["7"]) < 1e-9
