@@ -76,6 +76,14 @@ def bag_topics(bag: Path) -> dict[str, str]:
         return {c.topic: c.msgtype for c in reader.connections}
 
 
+def bag_cavs(bag: Path) -> list[str]:
+    """The CAV ids of a bag (those with a /cav_<id>/lidar/points topic), sorted: the first is
+    the ego."""
+    return sorted(
+        m.group(1) for t in bag_topics(bag) if (m := re.fullmatch(r"/cav_(.+)/lidar/points", t))
+    )
+
+
 def bag_frames(bag: Path, topic: str) -> int:
     from rosbags.rosbag2 import Reader
 
@@ -222,14 +230,11 @@ def demo_inputs(config: DemoConfig) -> tuple[Path, list[str], int]:
     ckpt = config.checkpoint or DEFAULT_WEIGHTS
     if not ckpt.is_file():
         raise DemoError(f"{ckpt}: no model checkpoint (train one: gevbev train, or --checkpoint)")
-    topics = bag_topics(config.bag)
-    bag_cavs = sorted(
-        m.group(1) for t in topics if (m := re.fullmatch(r"/cav_(.+)/lidar/points", t))
-    )
-    cavs = list(config.cavs) if config.cavs else bag_cavs
-    missing = [c for c in cavs if c not in bag_cavs]
+    in_bag = bag_cavs(config.bag)
+    cavs = list(config.cavs) if config.cavs else in_bag
+    missing = [c for c in cavs if c not in in_bag]
     if missing or len(cavs) < 2:
-        raise DemoError(f"CAVs {cavs}: need >= 2 of the bag's CAVs {bag_cavs}")
+        raise DemoError(f"CAVs {cavs}: need >= 2 of the bag's CAVs {in_bag}")
     return ckpt, cavs, bag_frames(config.bag, f"/cav_{cavs[0]}/lidar/points")
 
 

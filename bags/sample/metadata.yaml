@@ -7,11 +7,11 @@ rosbag2_bagfile_information:
   files:
   - duration:
       nanoseconds: 700000000
-    message_count: 105
+    message_count: 106
     path: sample.mcap
     starting_time:
       nanoseconds_since_epoch: 1629310890000000000
-  message_count: 105
+  message_count: 106
   relative_file_paths:
   - sample.mcap
   ros_distro: rosbags
@@ -22,7 +22,22 @@ rosbag2_bagfile_information:
   - message_count: 8
     topic_metadata:
       name: /clock
-      offered_qos_profiles: []
+      offered_qos_profiles:
+      - avoid_ros_namespace_conventions: false
+        deadline:
+          nsec: 0
+          sec: 0
+        depth: 10
+        durability: volatile
+        history: keep_last
+        lifespan:
+          nsec: 0
+          sec: 0
+        liveliness: system_default
+        liveliness_lease_duration:
+          nsec: 0
+          sec: 0
+        reliability: reliable
       serialization_format: cdr
       type: rosgraph_msgs/msg/Clock
       type_description_hash: 
@@ -30,15 +45,91 @@ rosbag2_bagfile_information:
   - message_count: 1
     topic_metadata:
       name: /gt/road
-      offered_qos_profiles: []
+      offered_qos_profiles:
+      - avoid_ros_namespace_conventions: false
+        deadline:
+          nsec: 0
+          sec: 0
+        depth: 1
+        durability: transient_local
+        history: keep_last
+        lifespan:
+          nsec: 0
+          sec: 0
+        liveliness: system_default
+        liveliness_lease_duration:
+          nsec: 0
+          sec: 0
+        reliability: reliable
       serialization_format: cdr
       type: nav_msgs/msg/OccupancyGrid
       type_description_hash: 
         RIHS01_8d348150c12913a31ee0ec170fbf25089e4745d17035792a1ba94d6f0bc0cfc7
+  - message_count: 1
+    topic_metadata:
+      name: /tf_static
+      offered_qos_profiles:
+      - avoid_ros_namespace_conventions: false
+        deadline:
+          nsec: 0
+          sec: 0
+        depth: 1
+        durability: transient_local
+        history: keep_last
+        lifespan:
+          nsec: 0
+          sec: 0
+        liveliness: system_default
+        liveliness_lease_duration:
+          nsec: 0
+          sec: 0
+        reliability: reliable
+      serialization_format: cdr
+      type: tf2_msgs/msg/TFMessage
+      type_description_hash: 
+        RIHS01_e369d0f05a23ae52508854b66f6aa0437f3449d652e8cbf22d5abe85d020f087
+  - message_count: 8
+    topic_metadata:
+      name: /tf
+      offered_qos_profiles:
+      - avoid_ros_namespace_conventions: false
+        deadline:
+          nsec: 0
+          sec: 0
+        depth: 100
+        durability: volatile
+        history: keep_last
+        lifespan:
+          nsec: 0
+          sec: 0
+        liveliness: system_default
+        liveliness_lease_duration:
+          nsec: 0
+          sec: 0
+        reliability: reliable
+      serialization_format: cdr
+      type: tf2_msgs/msg/TFMessage
+      type_description_hash: 
+        RIHS01_e369d0f05a23ae52508854b66f6aa0437f3449d652e8cbf22d5abe85d020f087
   - message_count: 8
     topic_metadata:
       name: /cav_351/lidar/points
-      offered_qos_profiles: []
+      offered_qos_profiles:
+      - avoid_ros_namespace_conventions: false
+        deadline:
+          nsec: 0
+          sec: 0
+        depth: 5
+        durability: volatile
+        history: keep_last
+        lifespan:
+          nsec: 0
+          sec: 0
+        liveliness: system_default
+        liveliness_lease_duration:
+          nsec: 0
+          sec: 0
+        reliability: best_effort
       serialization_format: cdr
       type: sensor_msgs/msg/PointCloud2
       type_description_hash: 
@@ -46,7 +137,22 @@ rosbag2_bagfile_information:
   - message_count: 8
     topic_metadata:
       name: /cav_351/pose
-      offered_qos_profiles: []
+      offered_qos_profiles:
+      - avoid_ros_namespace_conventions: false
+        deadline:
+          nsec: 0
+          sec: 0
+        depth: 10
+        durability: volatile
+        history: keep_last
+        lifespan:
+          nsec: 0
+          sec: 0
+        liveliness: system_default
+        liveliness_lease_duration:
+          nsec: 0
+          sec: 0
+        reliability: reliable
       serialization_format: cdr
       type: geometry_msgs/msg/PoseStamped
       type_description_hash: 
@@ -54,7 +160,22 @@ rosbag2_bagfile_information:
   - message_count: 8
     topic_metadata:
       name: /cav_351/gt/objects
-      offered_qos_profiles: []
+      offered_qos_profiles:
+      - avoid_ros_namespace_conventions: false
+        deadline:
+          nsec: 0
+          sec: 0
+        depth: 10
+        durability: volatile
+        history: keep_last
+        lifespan:
+          nsec: 0
+          sec: 0
+        liveliness: system_default
+        liveliness_lease_duration:
+          nsec: 0
+          sec: 0
+        reliability: reliable
       serialization_format: cdr
       type: gevbev_msgs/msg/BoxArray
       type_description_hash: 
@@ -62,7 +183,22 @@ rosbag2_bagfile_information:
   - message_count: 8
     topic_metadata:
       name: /cav_547/lidar/points
-      offered_qos_profiles: []
+      offered_qos_profiles:
+      - avoid_ros_namespace_conventions: false
+        deadline:
+          nsec: 0
+          sec: 0
+        depth: 5
+        durability: volatile
+        history: keep_last
+        lifespan:
+          nsec: 0
+          sec: 0
+        liveliness: system_default
+        liveliness_lease_duration:
+          nsec: 0
+          sec: 0
+        reliability: best_effort
       serialization_format: cdr
       type: sensor_msgs/msg/PointCloud2
       type_description_hash: 
@@ -70,7 +206,22 @@ rosbag2_bagfile_information:
   - message_count: 8
     topic_metadata:
       name: /cav_547/pose
-      offered_qos_profiles: []
+      offered_qos_profiles:
+      - avoid_ros_namespace_conventions: false
+        deadline:
+          nsec: 0
+          sec: 0
+        depth: 10
+        durability: volatile
+        history: keep_last
+        lifespan:
+          nsec: 0
+          sec: 0
+        liveliness: system_default
+        liveliness_lease_duration:
+          nsec: 0
+          sec: 0
+        reliability: reliable
       serialization_format: cdr
       type: geometry_msgs/msg/PoseStamped
       type_description_hash: 
@@ -78,7 +229,22 @@ rosbag2_bagfile_information:
   - message_count: 8
     topic_metadata:
       name: /cav_547/gt/objects
-      offered_qos_profiles: []
+      offered_qos_profiles:
+      - avoid_ros_namespace_conventions: false
+        deadline:
+          nsec: 0
+          sec: 0
+        depth: 10
+        durability: volatile
+        history: keep_last
+        lifespan:
+          nsec: 0
+          sec: 0
+        liveliness: system_default
+        liveliness_lease_duration:
+          nsec: 0
+          sec: 0
+        reliability: reliable
       serialization_format: cdr
       type: gevbev_msgs/msg/BoxArray
       type_description_hash: 
@@ -86,7 +252,22 @@ rosbag2_bagfile_information:
   - message_count: 8
     topic_metadata:
       name: /cav_570/lidar/points
-      offered_qos_profiles: []
+      offered_qos_profiles:
+      - avoid_ros_namespace_conventions: false
+        deadline:
+          nsec: 0
+          sec: 0
+        depth: 5
+        durability: volatile
+        history: keep_last
+        lifespan:
+          nsec: 0
+          sec: 0
+        liveliness: system_default
+        liveliness_lease_duration:
+          nsec: 0
+          sec: 0
+        reliability: best_effort
       serialization_format: cdr
       type: sensor_msgs/msg/PointCloud2
       type_description_hash: 
@@ -94,7 +275,22 @@ rosbag2_bagfile_information:
   - message_count: 8
     topic_metadata:
       name: /cav_570/pose
-      offered_qos_profiles: []
+      offered_qos_profiles:
+      - avoid_ros_namespace_conventions: false
+        deadline:
+          nsec: 0
+          sec: 0
+        depth: 10
+        durability: volatile
+        history: keep_last
+        lifespan:
+          nsec: 0
+          sec: 0
+        liveliness: system_default
+        liveliness_lease_duration:
+          nsec: 0
+          sec: 0
+        reliability: reliable
       serialization_format: cdr
       type: geometry_msgs/msg/PoseStamped
       type_description_hash: 
@@ -102,23 +298,45 @@ rosbag2_bagfile_information:
   - message_count: 8
     topic_metadata:
       name: /cav_570/gt/objects
-      offered_qos_profiles: []
+      offered_qos_profiles:
+      - avoid_ros_namespace_conventions: false
+        deadline:
+          nsec: 0
+          sec: 0
+        depth: 10
+        durability: volatile
+        history: keep_last
+        lifespan:
+          nsec: 0
+          sec: 0
+        liveliness: system_default
+        liveliness_lease_duration:
+          nsec: 0
+          sec: 0
+        reliability: reliable
       serialization_format: cdr
       type: gevbev_msgs/msg/BoxArray
       type_description_hash: 
         RIHS01_90624b736848e2730a68e68d1856c1324707521bb58d460ad774544bcc8257a3
   - message_count: 8
     topic_metadata:
-      name: /tf
-      offered_qos_profiles: []
-      serialization_format: cdr
-      type: tf2_msgs/msg/TFMessage
-      type_description_hash: 
-        RIHS01_e369d0f05a23ae52508854b66f6aa0437f3449d652e8cbf22d5abe85d020f087
-  - message_count: 8
-    topic_metadata:
       name: /gt/objects
-      offered_qos_profiles: []
+      offered_qos_profiles:
+      - avoid_ros_namespace_conventions: false
+        deadline:
+          nsec: 0
+          sec: 0
+        depth: 10
+        durability: volatile
+        history: keep_last
+        lifespan:
+          nsec: 0
+          sec: 0
+        liveliness: system_default
+        liveliness_lease_duration:
+          nsec: 0
+          sec: 0
+        reliability: reliable
       serialization_format: cdr
       type: gevbev_msgs/msg/BoxArray
       type_description_hash: 
@@ -126,7 +344,22 @@ rosbag2_bagfile_information:
   - message_count: 8
     topic_metadata:
       name: /gt/objects/markers
-      offered_qos_profiles: []
+      offered_qos_profiles:
+      - avoid_ros_namespace_conventions: false
+        deadline:
+          nsec: 0
+          sec: 0
+        depth: 10
+        durability: volatile
+        history: keep_last
+        lifespan:
+          nsec: 0
+          sec: 0
+        liveliness: system_default
+        liveliness_lease_duration:
+          nsec: 0
+          sec: 0
+        reliability: reliable
       serialization_format: cdr
       type: visualization_msgs/msg/MarkerArray
       type_description_hash: 

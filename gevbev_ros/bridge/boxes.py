@@ -80,3 +80,25 @@ def box_markers(
             )
         )
     return MarkerArray(markers=markers)
+
+
+def boxes_from_markers(msg: Any) -> Boxes3D:
+    """Boxes3D of a MarkerArray's CUBE markers (what box_markers writes: centre, scale = l, w, h,
+    yaw from the orientation), in the frame of its first marker; other marker types are
+    ignored. ValueError when the markers are in different frames."""
+    from gevbev_ros.bridge.geometry import matrix_from_pose
+
+    cubes = [m for m in msg.markers if m.type == Marker.CUBE and m.action == Marker.ADD]
+    frames = {m.header.frame_id for m in msg.markers}
+    if len(frames) > 1:
+        raise ValueError(f"MarkerArray markers in several frames {sorted(frames)}")
+    frame = frames.pop() if frames else ""
+    if not cubes:
+        return Boxes3D.empty(frame)
+    rows = []
+    for m in cubes:
+        t = matrix_from_pose(m.pose)
+        yaw = float(np.arctan2(t[1, 0], t[0, 0]))
+        rows.append([*t[:3, 3], m.scale.x, m.scale.y, m.scale.z, yaw])
+    ids = np.array([m.id for m in cubes], np.int64)
+    return Boxes3D(np.array(rows, np.float64), frame, ids, np.zeros(len(cubes), np.uint8))

@@ -1,6 +1,6 @@
 """Child process of test_flood: floods a topic with pre-serialized CPM bytes at a fixed rate.
 
-Usage: flooder.py KIND RATE_HZ SECONDS REPORT_JSON [EGO_ID VICTIM_ID]
+Usage: flooder.py KIND RATE_HZ SECONDS REPORT_JSON EGO_ID VICTIM_ID
 KIND    unsigned   requests of a stranger (ego id 999), valid content, no signature
         forged     requests under EGO_ID signed with vehicle 666's valid key, then one body
                    byte changed: each costs the receiver an ECDSA verify (bad_signature)
@@ -85,7 +85,7 @@ def pool(kind: str, ego: str, victim: str) -> tuple[str, type, list[bytes]]:
 def main() -> int:
     kind, rate, duration = sys.argv[1], float(sys.argv[2]), float(sys.argv[3])
     report = Path(sys.argv[4])
-    ego, victim = (sys.argv[5], sys.argv[6]) if len(sys.argv) > 6 else ("351", "547")
+    ego, victim = sys.argv[5], sys.argv[6]
     from gevbev_ros.rosenv import apply_ros_environment
 
     apply_ros_environment()

@@ -11,11 +11,11 @@ from pathlib import Path
 import pytest
 
 from gevbev_core.trust import init_ca, issue
-from gevbev_ros.demo import DemoConfig, run_demo
+from gevbev_ros.demo import SAMPLE_BAG, DemoConfig, bag_cavs, run_demo
 from gevbev_ros.weights import DEFAULT_WEIGHTS
 
 FLOODER = Path(__file__).with_name("flooder.py")
-EGO, VICTIM = "351", "547"
+EGO, VICTIM = bag_cavs(SAMPLE_BAG)[:2]  # the sample bag's ego and one cooperative CAV
 #: (kind, Hz): three request floods of 400 Hz each, plus the large messages, for FLOOD_S
 FLOODS = (("unsigned", 400), ("forged", 400), ("garbage", 400), ("oversize", 5), ("response", 20))
 FLOOD_S = 45.0

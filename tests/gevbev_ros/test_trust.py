@@ -9,11 +9,11 @@ from pathlib import Path
 import pytest
 
 from gevbev_core.trust import init_ca, issue
-from gevbev_ros.demo import DemoConfig, run_demo
+from gevbev_ros.demo import SAMPLE_BAG, DemoConfig, bag_cavs, run_demo
 from gevbev_ros.weights import DEFAULT_WEIGHTS
 
 ATTACKER = Path(__file__).with_name("attacker.py")
-EGO, VICTIM = "351", "547"  # two CAVs of the sample bag: the ego and its one cooperative CAV
+EGO, VICTIM = bag_cavs(SAMPLE_BAG)[:2]  # the sample bag's ego and its one cooperative CAV
 
 
 @pytest.mark.ros

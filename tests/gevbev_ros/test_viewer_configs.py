@@ -9,7 +9,7 @@ from typing import Any
 
 import yaml
 
-from gevbev_ros.demo import SAMPLE_BAG, bag_topics
+from gevbev_ros.demo import SAMPLE_BAG, bag_cavs, bag_topics
 from gevbev_ros.topics import cav_remaps, ego_remaps, monitor_remaps
 
 CONFIG = Path(__file__).resolve().parents[2] / "config"
@@ -18,7 +18,7 @@ CONFIG = Path(__file__).resolve().parents[2] / "config"
 def _graph() -> tuple[str, set[str]]:
     """(the sample bag's ego id, every topic of the demo on it)."""
     bag = set(bag_topics(SAMPLE_BAG))
-    cavs = sorted(t.split("/")[1][4:] for t in bag if t.endswith("/lidar/points"))
+    cavs = bag_cavs(SAMPLE_BAG)
     ego, modes = cavs[0], ["cpm_all", "cpm_road", "share_all"]
     topics = bag | set(ego_remaps(ego, cavs[1:], modes).values())
     topics |= set(monitor_remaps(ego, modes).values())
@@ -63,3 +63,38 @@ def test_foxglove_layout_shows_the_fused_output() -> None:
     plotted = {p["value"].split(".")[0] for k, v in panels.items() if k.startswith("Plot!")
                for p in v["paths"]}  # fmt: skip
     assert plotted <= topics
+
+
+def _rviz_qos(node: Any) -> list[tuple[str, dict[str, Any]]]:
+    """(topic, its Topic block: Reliability / Durability Policy) of every RViz display."""
+    out = []
+    if isinstance(node, dict):
+        if isinstance(node.get("Topic"), dict):
+            out.append((node["Topic"]["Value"], node["Topic"]))
+        for value in node.values():
+            out += _rviz_qos(value)
+    elif isinstance(node, list):
+        for value in node:
+            out += _rviz_qos(value)
+    return out
+
+
+def test_rviz_requests_what_the_bag_offers() -> None:
+    # a request the recorded offer cannot meet (reliable from best effort, transient local from
+    # volatile) matches no publisher: the display stays empty without an error
+    from rosbags.rosbag2 import Reader
+
+    with Reader(SAMPLE_BAG) as reader:
+        offered = {c.topic: c.ext.offered_qos_profiles for c in reader.connections}
+    rviz = yaml.safe_load((CONFIG / "gevbev.rviz").read_text())
+    checked = 0
+    for topic, block in _rviz_qos(rviz):
+        if topic not in offered:
+            continue  # a node's output, not the bag's
+        (qos,) = offered[topic]
+        if block["Reliability Policy"] == "Reliable":
+            assert qos.reliability.name == "RELIABLE", topic
+        if block["Durability Policy"] == "Transient Local":
+            assert qos.durability.name == "TRANSIENT_LOCAL", topic
+        checked += 1
+    assert checked >= 2  # the ego's LiDAR and the ground-truth markers
