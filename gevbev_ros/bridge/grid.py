@@ -41,8 +41,9 @@ def raster_to_occupancy_grid(raster: BevRaster, stamp_ns: int) -> OccupancyGrid:
     )
 
 
-def occupancy_grid_to_raster(msg: Any, threshold: int = 50) -> BevRaster:
-    """BevRaster of cells >= threshold; the grid origin must not be rotated."""
+def occupancy_grid_values(msg: Any) -> tuple[np.ndarray, GridSpec]:
+    """(values int8[H, W], rows along +y; the grid) of an OccupancyGrid; ValueError for a
+    rotated origin or data that does not fill the grid."""
     info = msg.info
     q = info.origin.orientation
     if abs(q.x) + abs(q.y) + abs(q.z) > 1e-9:
@@ -57,7 +58,13 @@ def occupancy_grid_to_raster(msg: Any, threshold: int = 50) -> BevRaster:
     data = from_seq(msg.data, np.int8)
     if data.size != grid.num_cells:
         raise ValueError(f"OccupancyGrid data has {data.size} cells, info says {grid.num_cells}")
-    return BevRaster(data.reshape(grid.height, grid.width) >= threshold, grid, msg.header.frame_id)
+    return data.reshape(grid.height, grid.width), grid
+
+
+def occupancy_grid_to_raster(msg: Any, threshold: int = 50) -> BevRaster:
+    """BevRaster of cells >= threshold; the grid origin must not be rotated."""
+    values, grid = occupancy_grid_values(msg)
+    return BevRaster(values >= threshold, grid, msg.header.frame_id)
 
 
 def confidence_grids(
