@@ -73,6 +73,7 @@ def _stage(args: argparse.Namespace, ranks: Any) -> tuple[Any, Any, dict[str, An
     """The stage, this rank's sample source and the stage's default TrainConfig fields."""
     import torch
 
+    from gevbev_core.errors import ConfigError
     from gevbev_core.model.gevbev import GevBEV
     from gevbev_core.model.networks import network_config
     from gevbev_core.train.source import FolderSource, ListSource
@@ -98,9 +99,16 @@ def _stage(args: argparse.Namespace, ranks: Any) -> tuple[Any, Any, dict[str, An
     else:
         from gevbev_core.train.stage_one import StageOne
 
-        model = network_config(args.network, args.variant)
         torch.manual_seed(seed)  # the initial weights
-        stage, defaults = StageOne(GevBEV(model)), {}
+        if args.init is not None:  # fine-tuning: the checkpoint's network and variant
+            stage, defaults = StageOne.continue_from(args.init), {}
+            if stage.model.config.variant != args.variant:
+                raise ConfigError(
+                    f"--init {args.init} is a {stage.model.config.variant} model, not "
+                    f"--variant {args.variant}: leave --variant out or give its own"
+                )
+        else:
+            stage, defaults = StageOne(GevBEV(network_config(args.network, args.variant))), {}
     config = stage.model.config
     if args.stream is not None:
         lidar = tuple(args.stream.split(","))
@@ -130,7 +138,10 @@ def add_train(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--stage", default="one", choices=("one", "two", "heads"))
     p.add_argument(
-        "--init", type=Path, help="stage two / heads: the trained checkpoint to build on"
+        "--init",
+        type=Path,
+        help="the trained checkpoint to build on: stage two / heads (required), stage one "
+        "(optional: continue from its weights, network and variant; fine-tuning)",
     )
     p.add_argument("--every", type=int, default=1, help="stage two: every k-th frame")
     p.add_argument("--data", type=Path, default=None, help="OPV2V-format split or scenario")

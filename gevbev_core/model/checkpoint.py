@@ -16,7 +16,16 @@ import torch
 from gevbev_core.errors import ConfigError
 from gevbev_core.model.gevbev import GevBEV, ModelConfig
 
-__all__ = ["checkpoint_summary", "load_checkpoint", "read_checkpoint", "save_checkpoint"]
+__all__ = [
+    "checkpoint_summary",
+    "load_checkpoint",
+    "read_checkpoint",
+    "run_record",
+    "save_checkpoint",
+]
+
+#: Checkpoint entries that are weights or optimiser state, not the record of a run.
+WEIGHT_KEYS = ("model", "optimizer", "scheduler", "sources")
 
 
 def save_checkpoint(path: Path, state: dict[str, Any]) -> None:
@@ -54,6 +63,12 @@ def load_checkpoint(
     except RuntimeError as exc:
         raise ConfigError(f"{path}: weights do not match its model_config ({exc})") from exc
     return model.to(device).eval(), state
+
+
+def run_record(state: dict[str, Any]) -> dict[str, Any]:
+    """A checkpoint's record of how it was trained (everything but WEIGHT_KEYS): what a
+    run built on it keeps as its `init`."""
+    return {k: v for k, v in state.items() if k not in WEIGHT_KEYS}
 
 
 def checkpoint_summary(state: dict[str, Any]) -> dict[str, Any]:

@@ -17,7 +17,7 @@ import torch
 from torch import Tensor, nn
 
 from gevbev_core.errors import ConfigError
-from gevbev_core.model.checkpoint import load_checkpoint
+from gevbev_core.model.checkpoint import load_checkpoint, run_record
 from gevbev_core.model.compress import Sparse2D
 from gevbev_core.model.dist_head import DistOutput, DistributionHead
 from gevbev_core.model.gevbev import GevBEV
@@ -27,8 +27,6 @@ __all__ = ["HEADS_DEFAULTS", "HEAD_VARIANTS", "HeadsStage", "with_fresh_heads"]
 
 #: TrainConfig of `gevbev train --stage heads` unless given.
 HEADS_DEFAULTS: dict[str, Any] = {"steps": 600, "milestones": (0.6, 0.9), "log_every": 50}
-#: Checkpoint entries that are weights or optimiser state, not the record of a run.
-_WEIGHTS = ("model", "optimizer", "scheduler", "sources")
 
 HEAD_VARIANTS = ("gevbev", "evibev", "bev")
 
@@ -87,7 +85,7 @@ class HeadsStage:
         for p in self.module.parameters():
             p.requires_grad_(True)
         self.init, self.variant = init, variant
-        self.init_record = {k: v for k, v in init_state.items() if k not in _WEIGHTS}
+        self.init_record = run_record(init_state)
 
     def prepare(self) -> None:
         self.model.eval()

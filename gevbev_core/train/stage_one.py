@@ -1,14 +1,17 @@
 """Stage one: the whole model (backbone, road and object heads, detection head) trained on
-single-CAV samples, for the one training loop (gevbev_core/train/loop.py)."""
+single-CAV samples, for the one training loop (gevbev_core/train/loop.py); from fresh weights
+or from a trained checkpoint's (continue_from: fine-tuning, e.g. on another sensor model)."""
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 from torch import Tensor, nn
 
+from gevbev_core.model.checkpoint import load_checkpoint, run_record
 from gevbev_core.model.gevbev import GevBEV
 from gevbev_core.train.data import TrainSample, collate
 
@@ -21,9 +24,18 @@ class StageOne:
     name = "one"
     setup_seconds = 0.0
 
-    def __init__(self, model: GevBEV) -> None:
+    def __init__(self, model: GevBEV, init: tuple[Path, dict[str, Any]] | None = None) -> None:
         self.model = model
         self.module: nn.Module = model
+        self.init = init  # (path, record) of the checkpoint it started from
+
+    @staticmethod
+    def continue_from(path: Path) -> StageOne:
+        """Stage one starting from checkpoint `path`'s weights and model (its network and
+        variant); a stage-two RoI head in it is kept as it is (stage one gives it no
+        gradient: retrain it with --stage two on the result)."""
+        model, state = load_checkpoint(path)
+        return StageOne(model, (path, run_record(state)))
 
     def prepare(self) -> None:
         self.model.train()
@@ -51,4 +63,6 @@ class StageOne:
         )
 
     def record(self) -> dict[str, Any]:
-        return {}
+        if self.init is None:
+            return {}
+        return {"init": {**self.init[1], "path": str(self.init[0])}}

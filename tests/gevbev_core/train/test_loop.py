@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from gevbev_core.errors import ConfigError
-from gevbev_core.model.checkpoint import load_checkpoint, save_checkpoint
+from gevbev_core.model.checkpoint import checkpoint_summary, load_checkpoint, save_checkpoint
 from gevbev_core.model.gevbev import GevBEV, ModelConfig
 from gevbev_core.train.data import collate, list_items, load_item
 from gevbev_core.train.loop import TrainConfig, run, train_device
@@ -110,6 +110,24 @@ def test_a_checkpoint_of_other_settings_is_refused(scene: Path, tmp_path: Path) 
     save_checkpoint(out, {"model_config": tiny_model().to_dict(), "model": {}, "stage": "two"})
     with pytest.raises(ConfigError, match="another stage"):
         _train(scene, out, TrainConfig(steps=1, **TINY))
+
+
+def test_stage_one_continues_from_a_checkpoint_and_records_it(scene: Path, tmp_path: Path) -> None:
+    first = tmp_path / "first.pt"
+    _train(scene, first, TrainConfig(steps=1, **TINY))
+    start = load_checkpoint(first)[0].state_dict()
+    stage = StageOne.continue_from(first)
+    for key, value in stage.model.state_dict().items():  # its weights, not fresh ones
+        torch.testing.assert_close(value, start[key], rtol=0, atol=0, msg=key)
+    source = FolderSource(scene, stage.model.config, seed=4, workers=0)
+    out = tmp_path / "tuned.pt"
+    run(stage, source, out, TrainConfig(steps=1, **TINY), log=lambda _: None)
+    tuned, state = load_checkpoint(out)
+    assert state["init"]["path"] == str(first) and state["init"]["step"] == 1
+    assert "model" not in state["init"]  # the record, not a second copy of the weights
+    changed = [k for k, v in tuned.state_dict().items() if not torch.equal(v, start[k])]
+    assert changed  # trained on from there
+    assert checkpoint_summary(state)["init"]["step"] == 1
 
 
 def test_cuda_asked_for_without_a_gpu_says_so() -> None:
