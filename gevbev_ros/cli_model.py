@@ -42,6 +42,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
             "batch_size": args.batch_size,
             "micro_batch": args.micro_batch,
             "lr": args.lr,
+            "annealing": args.annealing,
             "seed": args.seed,
             "threads": args.threads,
             "device": args.device,
@@ -158,6 +159,13 @@ def add_train(p: argparse.ArgumentParser) -> None:
     p.add_argument("--batch-size", type=int, default=None, help="samples per step, all ranks")
     p.add_argument("--micro-batch", type=int, default=None, help="samples per forward pass")
     p.add_argument("--lr", type=float, default=None)
+    p.add_argument(
+        "--annealing",
+        type=float,
+        default=None,
+        help="fraction of the run over which the KL weight rises to 1 (default 1: the whole "
+        "run; small when fine-tuning a model trained with it)",
+    )
     p.add_argument("--seed", type=int, default=None)
     p.add_argument("--workers", type=int, default=1, help="data loading processes")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default 2)")
