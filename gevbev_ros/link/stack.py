@@ -341,10 +341,14 @@ def _wait_frame(player: Child, k: int, timeout_s: float) -> None:
     )
 
 
+def fmt_or_na(value: float | None, spec: str) -> str:
+    """format(value, spec), or "n/a" for a figure that could not be measured."""
+    return "n/a" if value is None else format(value, spec)
+
+
 def _one_line(p: dict[str, Any]) -> str:
     lat = p["latency_ms"]
-    p50 = "n/a" if lat["p50"] is None else f"{lat['p50']:.1f}"
-    p90 = "n/a" if lat["p90"] is None else f"{lat['p90']:.1f}"
+    p50, p90 = fmt_or_na(lat["p50"], ".1f"), fmt_or_na(lat["p90"], ".1f")
     return (
         f"fused {p['fused']}/{p['requests']} ({p['complete']} complete), deadline met "
         f"{100 * p['deadline_met']:.0f} %, latency p50 {p50} / p90 {p90} ms, "
@@ -365,15 +369,12 @@ def print_link_table(r: dict[str, Any]) -> None:
         f"{'CPM kB':>9}{'IoU road':>10}{'IoU obj':>9}"
     )
 
-    def num(v: float | None, f: str) -> str:
-        return "n/a" if v is None else format(v, f)
-
     for mode, p in r["by_mode"].items():
         lat, iou = p["latency_ms"], p["iou_all"]
         print(
             f"{mode:<10}{p['fused']:>4}/{p['requests']:<2}{100 * p['deadline_met']:>7.0f}"
-            f"{num(lat['p50'], '.1f'):>8}{num(lat['p90'], '.1f'):>8}"
+            f"{fmt_or_na(lat['p50'], '.1f'):>8}{fmt_or_na(lat['p90'], '.1f'):>8}"
             f"{p['bytes_on_link'] / 1e3:>10,.1f}{p['cpm_bytes'] / 1e3:>9,.1f}"
-            f"{num(iou['road'], '.1f'):>10}{num(iou['object'], '.1f'):>9}"
+            f"{fmt_or_na(iou['road'], '.1f'):>10}{fmt_or_na(iou['object'], '.1f'):>9}"
         )
     print(f"{r['seconds']} s")

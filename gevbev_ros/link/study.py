@@ -21,7 +21,7 @@ from typing import Any
 from gevbev_ros.demo import MODES, DemoConfig
 from gevbev_ros.link.netns import Link, LinkSpec
 from gevbev_ros.link.profile import PACKET_DEFAULT, PACKET_RADIO
-from gevbev_ros.link.stack import LinkDemoConfig, run_pass
+from gevbev_ros.link.stack import LinkDemoConfig, fmt_or_na, run_pass
 
 __all__ = ["StudyCell", "plot_study", "run_study", "study_cells", "study_table"]
 
@@ -124,7 +124,7 @@ def run_study(
                 f"link-study {done}/{len(cells)}: {cell.rate_mbit:g} Mbit/s, loss "
                 f"{100 * cell.loss:g} %, {cell.mode} {cell.variant}: deadline met "
                 f"{100 * result['deadline_met']:.0f} %, p50 "
-                f"{'n/a' if lat is None else f'{lat:.0f}'} ms; "
+                f"{fmt_or_na(lat, '.0f')} ms; "
                 f"{elapsed / 60:.0f} min, ETA {eta / 60:.0f} min",
                 flush=True,
             )
@@ -193,8 +193,7 @@ def study_table(study: dict[str, Any]) -> str:
         if r is None:
             return "-"
         lat = r["latency_ms"]
-        p50 = "n/a" if lat["p50"] is None else f"{lat['p50']:.0f}"
-        p90 = "n/a" if lat["p90"] is None else f"{lat['p90']:.0f}"
+        p50, p90 = fmt_or_na(lat["p50"], ".0f"), fmt_or_na(lat["p90"], ".0f")
         return (
             f"{100 * r['deadline_met']:.0f} % · {p50} / {p90} ms · "
             f"{r['bytes_on_link'] / frames / 1e3:,.0f} kB"
@@ -250,13 +249,10 @@ def study_table(study: dict[str, Any]) -> str:
                 continue
             per_frame = rs[0]["cpm_bytes"] / frames
             air = " / ".join(f"{per_frame * 8 / (rate * 1e6) * 1e3:.1f}" for rate in RATES)
-            measured = " / ".join(
-                "n/a" if r["latency_ms"]["p50"] is None else f"{r['latency_ms']['p50']:.0f}"
-                for r in rs
-            )
+            measured = " / ".join(fmt_or_na(r["latency_ms"]["p50"], ".0f") for r in rs)
             out.append(f"| {mode} | {per_frame:,.0f} | {air} ms | {measured} ms |")
     return "\n".join(out)
 
 
 def _pct(v: float | None) -> str:
-    return "n/a" if v is None else f"{v:.1f}"
+    return fmt_or_na(v, ".1f")
