@@ -28,6 +28,9 @@ RSS_BOUND_MB = {"cav_node": 1500.0, "ego_node": 1200.0}
 @pytest.mark.ros
 @pytest.mark.slow
 @pytest.mark.skipif(not DEFAULT_WEIGHTS.is_file(), reason="no shipped weights")
+# One rerun: how many real requests survive the flood depends on the 2 cores' scheduling
+# (20-23 of 24 measured; 16 in 1 of 4 full suites on 2026-12-22 with a training beside it).
+@pytest.mark.flaky(reruns=1, reruns_delay=5)
 def test_flood_keeps_real_frames_and_memory_bounded(ros_env: dict[str, str], tmp_path: Path):
     store = tmp_path / "keys"
     init_ca(store)
