@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from collections import OrderedDict
 from typing import TYPE_CHECKING, TypeVar
 
@@ -44,9 +45,13 @@ class OwnShares:
     def has_keypoints(self, stamp_ns: int) -> bool:
         return stamp_ns in self._keypoints
 
-    def share(self, stamp_ns: int) -> StageTwoShare | None:
+    def share(self, stamp_ns: int, wait_s: float = 0.0) -> StageTwoShare | None:
         """The share of frame `stamp_ns`: its proposals (none came: an empty set) and its
-        keypoints (none came: None); None when neither came."""
+        keypoints (none came: None); None when neither came within `wait_s` (the parts come
+        on their own topics and may trail the answers: another thread adds them)."""
+        end = time.monotonic() + wait_s
+        while stamp_ns not in self._proposals and time.monotonic() < end:
+            time.sleep(0.002)
         props, keypoints = self._proposals.get(stamp_ns), self._keypoints.get(stamp_ns)
         if props is None and keypoints is None:
             return None

@@ -55,6 +55,9 @@ from gevbev_ros.params import Counters, declare, watch_live
 from gevbev_ros.spin import run_node
 from gevbev_ros.weights import load_roi_head
 
+#: how long late box fusion waits for the ego's own proposals, which come on their own topic
+#: and may trail the answers (seconds)
+OWN_SHARE_WAIT_S = 0.1
 #: counters whose growth makes /diagnostics WARN
 WARN_ON = (
     "responses_late", "responses_missing", "responses_unmatched", "responses_invalid",
@@ -286,9 +289,9 @@ class EgoNode:
         """Late-fused boxes of the ego's own share and the fused answers' shares, refined by
         stage two; the FusedBoxes, or None (nothing to fuse, or it failed: counted)."""
         stamp, head = out.pending.request.stamp_ns, self.roi_head
+        own = self.own.share(stamp, wait_s=OWN_SHARE_WAIT_S)  # the map is out already
         if head is not None and not self.own.has_keypoints(stamp):
             self.counters.add("ego_keypoints_missing")
-        own = self.own.share(stamp)
         shares = out.box_shares(own)
         if not shares:
             return None
