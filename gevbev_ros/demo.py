@@ -134,6 +134,13 @@ def run_demo(config: DemoConfig) -> dict[str, Any]:
             ]
             extra = [group.start(name, list(args)) for name, args in config.companions]
             wait_ready([meter, ego_node, monitor, *nodes, *extra])
+            # the meter finds topics by polling the graph: the first frames' stats and CPMs
+            # must not go out before it has subscribed to them
+            for topic in ("/ego/stats", "/cpm/request"):
+                if not meter.wait_for_line(f"cpm_meter: subscribed {topic}", 60.0):
+                    raise DemoError(
+                        f"cpm_meter did not subscribe to {topic}:\n" + "\n".join(meter.lines)
+                    )
             clouds = [f"/cav_{c}/lidar/points" for c in cavs]
             player = group.start(
                 "bag_play",

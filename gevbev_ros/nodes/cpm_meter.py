@@ -87,6 +87,7 @@ class Meter:
             self.subscriptions[topic] = self.node.create_subscription(
                 cls, topic, self._callback(topic, msgtype), qos, raw=True
             )
+            print(f"cpm_meter: subscribed {topic}", flush=True)  # run_demo waits for these
 
     def _callback(self, topic: str, msgtype: str) -> Any:
         def cb(raw: bytes) -> None:
