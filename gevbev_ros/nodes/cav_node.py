@@ -229,9 +229,12 @@ class CavNode:
 
     def publish_outputs(self, stamp_ns: int, pose: np.ndarray, pred: Any, elapsed: float) -> None:
         p = self.params
+        # The stage-two share before the map: the ego's ego_node requests on the map and
+        # late-fuses its boxes with these once the answers are in.
         if pred.keypoints is not None and self.pub_kpts.get_subscription_count():
-            # before the map: the ego's ego_node refines with them once the map has arrived
             self.pub_kpts.publish(wire_bytes(keypoints_to_pointcloud2(pred.keypoints, stamp_ns)))
+        boxes = Boxes3D(pred.detections.boxes, self.frame_id)
+        self.pub_props.publish(wire_bytes(to_box_array(boxes, stamp_ns, pred.detections.scores)))
         viewer = p.publish_viewer_layers and (
             self.pub_conf.get_subscription_count() or self.pub_unc.get_subscription_count()
         )
@@ -249,8 +252,6 @@ class CavNode:
                 rasters=rasters,
             )  # fmt: skip
             self.pub_map.publish(wire_bytes(msg))
-        boxes = Boxes3D(pred.detections.boxes, self.frame_id)
-        self.pub_props.publish(wire_bytes(to_box_array(boxes, stamp_ns, pred.detections.scores)))
         if viewer:
             grids = road_viewer_grids(
                 pred.road, rasters, grid=self.grid, frame_id=self.frame_id, stamp_ns=stamp_ns

@@ -219,7 +219,9 @@ class EgoNode:
         channels = self.roi_head.config.keypoint_channels if self.roi_head else None
         # decoded now, while the other answers are on their way
         response, problem = decode_response(msg, request, keypoint_channels=channels)
-        reason = self.gate.plausible(response, request) if response and request else None
+        reason = None
+        if response is not None and request is not None:
+            reason = self.gate.plausible(response, request)
         if reason is not None:
             self.counters.add(f"rejected_{reason.value}")
             self.log.warning(f"response from {msg.sender_id!r} to seq {seq}: {reason.value}")
