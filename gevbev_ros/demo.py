@@ -134,13 +134,8 @@ def run_demo(config: DemoConfig) -> dict[str, Any]:
             ]
             extra = [group.start(name, list(args)) for name, args in config.companions]
             wait_ready([meter, ego_node, monitor, *nodes, *extra])
-            # the meter finds topics by polling the graph: the first frames' stats and CPMs
-            # must not go out before it has subscribed to them
-            for topic in ("/ego/stats", "/cpm/request"):
-                if not meter.wait_for_line(f"cpm_meter: subscribed {topic}", 60.0):
-                    raise DemoError(
-                        f"cpm_meter did not subscribe to {topic}:\n" + "\n".join(meter.lines)
-                    )
+            metered = ["/cpm/request", "/ego/stats", "/ego/evaluation"]
+            wait_metering(meter, metered + [f"/cav_{c}/cpm/response" for c in cavs])
             clouds = [f"/cav_{c}/lidar/points" for c in cavs]
             player = group.start(
                 "bag_play",
@@ -314,6 +309,16 @@ def start_gt_monitor(
         remaps=monitor_remaps(ego, modes), params={"ego_id": ego, "modes": list(modes)}
     )
     return group.start("gt_monitor", ["-m", "gevbev_ros.nodes.gt_monitor", *args], **(where or {}))
+
+
+def wait_metering(meter: Child, topics: Sequence[str], timeout_s: float = 60.0) -> None:
+    """Until the cpm_meter `meter` has subscribed to every one of `topics`: it finds them by
+    polling the graph, and what goes out before it has would not be counted."""
+    for topic in topics:
+        if not meter.wait_for_line(f"cpm_meter: subscribed {topic}", timeout_s):
+            raise DemoError(
+                f"{meter.name} did not subscribe to {topic}:\n" + "\n".join(meter.lines)
+            )
 
 
 def wait_ready(children: list[Child], timeout_s: float = 120.0) -> None:

@@ -35,6 +35,7 @@ from gevbev_ros.demo import (
     start_cav_node,
     start_ego_node,
     start_gt_monitor,
+    wait_metering,
     wait_ready,
 )
 from gevbev_ros.link.netns import Link, LinkSpec
@@ -153,6 +154,8 @@ def run_pass(
             )  # fmt: skip
             monitor = start_gt_monitor(group, ego, [mode], where[ego])
             wait_ready([*meters.values(), *nodes, ego_node, monitor])
+            for cav, meter in meters.items():
+                wait_metering(meter, _meter_topics(cav, is_ego=cav == ego))
             players = {
                 c: _start_player(group, config.bag, c, coops=coops if c == ego else None,
                                  where=where[c])
@@ -290,13 +293,19 @@ def pass_summary(
     }
 
 
+def _meter_topics(cav: str, *, is_ego: bool) -> list[str]:
+    """The topics one vehicle's cpm_meter counts (see _start_meter)."""
+    if is_ego:
+        return [CPM_REQUEST, "/ego/stats", "/ego/evaluation"]
+    return [f"{vehicle_namespace(cav)}/cpm/response"]
+
+
 def _start_meter(
     group: ProcessGroup, cav: str, out: Path, where: Where, *, is_ego: bool, best_effort: bool
 ) -> Child:
     """The cpm_meter of one vehicle: the CPMs it publishes (the ego: its requests, stats and
     evaluations; a CAV: its responses), all on its own loopback, none across the link."""
-    ns = vehicle_namespace(cav)
-    topics = [CPM_REQUEST, "/ego/stats", "/ego/evaluation"] if is_ego else [f"{ns}/cpm/response"]
+    topics = _meter_topics(cav, is_ego=is_ego)
     args = ["-m", "gevbev_ros.nodes.cpm_meter", "--json", str(out), "--topics", *topics]
     if best_effort:  # a reliable reader does not match a best-effort writer
         args.append("--best-effort")

@@ -9,6 +9,7 @@ count beside them; prints a live summary line and, at shutdown (SIGINT / SIGTERM
 from __future__ import annotations
 
 import argparse
+import copy
 import signal
 import sys
 import time
@@ -81,7 +82,7 @@ class Meter:
                 self.subscriptions[topic] = None
                 continue
             self.classes[topic] = cls
-            qos = default_qos(msgtype, topic)
+            qos = copy.copy(default_qos(msgtype, topic))  # may be rclpy's shared profile
             if self.best_effort:
                 qos.reliability = ReliabilityPolicy.BEST_EFFORT
             self.subscriptions[topic] = self.node.create_subscription(
