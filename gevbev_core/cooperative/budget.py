@@ -28,7 +28,7 @@ from gevbev_core.cpm.select import CpmResponseData, LayerEvidence, Omitted, Stag
 from gevbev_core.data.types import F64
 from gevbev_core.errors import ConfigError
 
-__all__ = ["BudgetEstimator", "Omitted", "certainty", "fit_to_budget"]
+__all__ = ["BudgetEstimator", "certainty", "fit_to_budget"]
 
 #: Exact wire bytes of a candidate response (the sender's encoder: gevbev_ros.bridge).
 SizeOf = Callable[[CpmResponseData], int]
@@ -62,19 +62,22 @@ def fit_to_budget(
     """The response cut to at most `budget` wire bytes (0: unlimited) by the module's rule,
     and what it left out. If even no cells exceed the budget, the response goes without any
     (it still carries the proposals: the ego learns the CAV is there)."""
-    if budget <= 0 or size_of(response) <= budget:
+    if budget <= 0:
+        return response, Omitted()
+    full = size_of(response)
+    if full <= budget:
         return response, Omitted()
     share = response.share
     no_kp = response
     dropped_kp = share is not None and share.keypoints is not None
     if dropped_kp and share is not None:
         no_kp = replace(response, share=StageTwoShare(share.boxes, share.scores, None))
-        if size_of(no_kp) <= budget:
+        full = size_of(no_kp)
+        if full <= budget:
             return no_kp, Omitted(keypoints=True)
     n = len(no_kp.road) + len(no_kp.object)
     empty = _top_cells(no_kp, 0)
     fixed = size_of(empty)
-    full = size_of(no_kp)
     k = int(n * max(budget - fixed, 0) / max(full - fixed, 1))
     best = empty
     for _ in range(max_tries):

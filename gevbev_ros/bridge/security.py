@@ -11,7 +11,6 @@ from typing import Any
 from gevbev_msgs.msg import SecurityBlock
 
 from gevbev_core.trust import Gate, Reason, SecurityData, SignerKind
-from gevbev_ros.bridge.arrays import to_seq
 from gevbev_ros.bridge.cdr import CdrError, Cursor, Writer, walk
 from gevbev_ros.bridge.wire import pad_cdr, wire_bytes
 
@@ -23,7 +22,6 @@ __all__ = [
     "block_bound",
     "read_signed",
     "receive",
-    "security_to_msg",
     "sign_to_wire",
     "subscribe_draining",
     "tail_generation_ns",
@@ -48,18 +46,6 @@ MAX_BYTES = {"CpmRequest": 1 << 20, "CpmResponse": 16 << 20}
 REQUEST_DEPTH, RESPONSE_DEPTH = 100, 20
 
 
-def security_to_msg(sec: SecurityData) -> Any:
-    import numpy as np
-
-    return SecurityBlock(
-        signer=int(sec.signer),
-        certificate=to_seq(np.frombuffer(sec.certificate, np.uint8), np.uint8),
-        digest=to_seq(np.frombuffer(sec.digest, np.uint8), np.uint8),
-        generation_time=int(sec.generation_ns),
-        signature=to_seq(np.frombuffer(sec.signature, np.uint8), np.uint8),
-    )
-
-
 def _body(data: bytes, msg_class: Any) -> tuple[bytes, Any]:
     layout = walk(data, msg_class)
     if list(layout.offsets)[-1] != SECURITY_FIELD:
@@ -74,10 +60,9 @@ def sign_to_wire(msg: Any, gate: Gate) -> bytes:
     serialization of the same message need not repeat the signed bytes."""
     from rclpy.serialization import serialize_message
 
-    if gate.signer is None:
-        msg.security = SecurityBlock()
-        return wire_bytes(msg)
     msg.security = SecurityBlock()
+    if gate.signer is None:
+        return wire_bytes(msg)
     data = serialize_message(msg)
     body, layout = _body(data, type(msg))
     sec = gate.sign(body)
