@@ -461,10 +461,13 @@ def _percentiles(values: list[float]) -> dict[str, float | None]:
     }
 
 
-def print_table(r: dict[str, Any]) -> None:
-    def num(v: float | None, f: str = ",.0f") -> str:
-        return "n/a" if v is None else format(v, f)
+def fmt_or_na(value: float | None, spec: str = ",.0f") -> str:
+    """format(value, spec), or "n/a" for a figure that could not be measured."""
+    return "n/a" if value is None else format(value, spec)
 
+
+def print_table(r: dict[str, Any]) -> None:
+    num = fmt_or_na
     print(
         f"\nCPM bytes per frame on the wire (meter), {r['frames']} frames, ego {r['ego']}, "
         f"cooperative CAVs {', '.join(r['cavs'][1:])} (summed):"

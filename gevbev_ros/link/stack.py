@@ -31,6 +31,7 @@ from gevbev_ros.demo import (
     DemoError,
     Where,
     demo_inputs,
+    fmt_or_na,
     node_final,
     start_cav_node,
     start_ego_node,
@@ -348,11 +349,6 @@ def _wait_frame(player: Child, k: int, timeout_s: float) -> None:
         f"{player.name}: frame {k} not done within {timeout_s:.0f} s:\n"
         + "\n".join(list(player.lines)[-20:])
     )
-
-
-def fmt_or_na(value: float | None, spec: str) -> str:
-    """format(value, spec), or "n/a" for a figure that could not be measured."""
-    return "n/a" if value is None else format(value, spec)
 
 
 def _one_line(p: dict[str, Any]) -> str:

@@ -18,10 +18,10 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-from gevbev_ros.demo import MODES, DemoConfig
+from gevbev_ros.demo import MODES, DemoConfig, fmt_or_na
 from gevbev_ros.link.netns import Link, LinkSpec
 from gevbev_ros.link.profile import PACKET_DEFAULT, PACKET_RADIO
-from gevbev_ros.link.stack import LinkDemoConfig, fmt_or_na, run_pass
+from gevbev_ros.link.stack import LinkDemoConfig, run_pass
 
 __all__ = ["StudyCell", "plot_study", "run_study", "study_cells", "study_table"]
 
