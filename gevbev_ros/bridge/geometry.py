@@ -71,13 +71,23 @@ def pose_from_matrix(t: F64) -> Pose:
     )
 
 
-def matrix_from_pose(pose: Any) -> F64:
-    """4x4 matrix of a geometry_msgs/Pose (rclpy or rosbags instance)."""
-    o, p = pose.orientation, pose.position
+def _rigid(q: Any, p: Any) -> F64:
+    """4x4 matrix of a rotation quaternion q (x, y, z, w) and a translation p (x, y, z)."""
     t = np.eye(4)
-    t[:3, :3] = matrix_from_quaternion(o.x, o.y, o.z, o.w)
+    t[:3, :3] = matrix_from_quaternion(q.x, q.y, q.z, q.w)
     t[:3, 3] = [p.x, p.y, p.z]
     return t
+
+
+def matrix_from_pose(pose: Any) -> F64:
+    """4x4 matrix of a geometry_msgs/Pose (rclpy or rosbags instance)."""
+    return _rigid(pose.orientation, pose.position)
+
+
+def matrix_from_transform(tf: Any) -> F64:
+    """4x4 T_parent_from_child of a geometry_msgs/TransformStamped (transform_stamped's
+    inverse)."""
+    return _rigid(tf.transform.rotation, tf.transform.translation)
 
 
 def transform_stamped(t: F64, stamp_ns: int, parent: str, child: str) -> TransformStamped:

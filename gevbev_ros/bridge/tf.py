@@ -7,18 +7,9 @@ from typing import Any
 import numpy as np
 
 from gevbev_core.data.types import F64
-from gevbev_ros.bridge.geometry import matrix_from_quaternion, ns_from_time
+from gevbev_ros.bridge.geometry import matrix_from_transform, ns_from_time
 
-__all__ = ["TfBuffer", "transform_matrix"]
-
-
-def transform_matrix(tf: Any) -> F64:
-    """Float64[4, 4] T_parent_from_child of a geometry_msgs/TransformStamped."""
-    t, q = tf.transform.translation, tf.transform.rotation
-    m = np.eye(4)
-    m[:3, :3] = matrix_from_quaternion(q.x, q.y, q.z, q.w)
-    m[:3, 3] = [t.x, t.y, t.z]
-    return m
+__all__ = ["TfBuffer"]
 
 
 class TfBuffer:
@@ -31,7 +22,7 @@ class TfBuffer:
 
     def add(self, msg: Any, static: bool) -> None:
         for tf in msg.transforms:
-            link = (tf.header.frame_id, transform_matrix(tf))
+            link = (tf.header.frame_id, matrix_from_transform(tf))
             if static:
                 self.static[tf.child_frame_id] = link
             else:

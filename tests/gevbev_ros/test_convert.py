@@ -17,11 +17,10 @@ from gevbev_core.data.types import Boxes3D, CavFrame, PointCloud, ScenarioFrame
 from gevbev_core.errors import DataFormatError
 from gevbev_ros.bridge.bag_qos import from_bag_qos
 from gevbev_ros.bridge.boxes import from_box_array
-from gevbev_ros.bridge.geometry import matrix_from_pose, ns_from_time
+from gevbev_ros.bridge.geometry import matrix_from_pose, matrix_from_transform, ns_from_time
 from gevbev_ros.bridge.grid import occupancy_grid_to_raster
 from gevbev_ros.bridge.msgtypes import default_qos, message_class
 from gevbev_ros.bridge.pointcloud import from_pointcloud2
-from gevbev_ros.bridge.tf import transform_matrix
 from gevbev_ros.convert import TfTree, convert, scenario_epoch_ns
 from tests.gevbev_ros.scenario_fixture import write_scenario
 
@@ -165,7 +164,7 @@ def test_tf_tree_static_mount_and_dynamic_base_link_compose_to_the_lidar_pose(
         assert mounts[f"cav_{cav}/lidar"].header.frame_id == f"cav_{cav}/base_link"
         # the fixture's vehicle pose is the LiDAR pose lowered by 1.9 m
         np.testing.assert_allclose(
-            transform_matrix(mounts[f"cav_{cav}/lidar"]), _pose_z(1.9), atol=1e-9
+            matrix_from_transform(mounts[f"cav_{cav}/lidar"]), _pose_z(1.9), atol=1e-9
         )
     reader_scn = Opv2vScenario(scenario)
     assert len(dynamic) == FRAMES
@@ -176,11 +175,13 @@ def test_tf_tree_static_mount_and_dynamic_base_link_compose_to_the_lidar_pose(
         for cav in CAVS:
             base = by_child[f"cav_{cav}/base_link"]
             assert base.header.frame_id == "map"
-            t_map_lidar = transform_matrix(base) @ transform_matrix(mounts[f"cav_{cav}/lidar"])
+            t_map_lidar = matrix_from_transform(base) @ matrix_from_transform(
+                mounts[f"cav_{cav}/lidar"]
+            )
             np.testing.assert_allclose(t_map_lidar, expected[cav].lidar_pose, atol=1e-6)
             np.testing.assert_allclose(t_map_lidar, poses[f"cav_{cav}"][k], atol=1e-6)
             np.testing.assert_allclose(
-                transform_matrix(base), expected[cav].true_ego_pose, atol=1e-6
+                matrix_from_transform(base), expected[cav].true_ego_pose, atol=1e-6
             )
 
 
@@ -276,11 +277,13 @@ def test_tf_tree_late_cav_rotated_mount_and_a_mount_that_moves() -> None:
     static = {t.child_frame_id: t for t in out[1][0][1].transforms}
     assert set(static) == {"cav_7/lidar", "cav_9/lidar"}
     assert static["cav_7/lidar"].header.stamp.nanosec == 1_000
-    np.testing.assert_allclose(transform_matrix(static["cav_9/lidar"]), mount, atol=1e-9)
+    np.testing.assert_allclose(matrix_from_transform(static["cav_9/lidar"]), mount, atol=1e-9)
     for k in (1, 2):
         (base,) = [t for t in out[k][-1][1].transforms if t.child_frame_id == "cav_9/base_link"]
         np.testing.assert_allclose(
-            transform_matrix(base) @ transform_matrix(static["cav_9/lidar"]), lidar_b[k], atol=1e-6
+            matrix_from_transform(base) @ matrix_from_transform(static["cav_9/lidar"]),
+            lidar_b[k],
+            atol=1e-6,
         )
     metres, degrees = tree.offsets["9"]
     assert metres == pytest.approx(0.05, abs=1e-9) and degrees < 1e-6
