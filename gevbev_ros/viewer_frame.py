@@ -62,29 +62,36 @@ class ViewerCapture:
         on_frame: Callable[[ViewerFrame], None],
     ) -> None:
         from nav_msgs.msg import OccupancyGrid
-        from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+        from rclpy.qos import QoSProfile, ReliabilityPolicy
         from sensor_msgs.msg import PointCloud2
         from tf2_msgs.msg import TFMessage
         from visualization_msgs.msg import MarkerArray
 
+        from gevbev_core.data.types import lidar_frame_id
         from gevbev_ros.bridge.msgtypes import default_qos
         from gevbev_ros.bridge.tf import TfBuffer
 
         self.stamp_ns, self.on_frame = stamp_ns, on_frame
-        self.frame_id = f"cav_{ego_id}/lidar"
+        self.frame_id = lidar_frame_id(ego_id)
         self.tf = TfBuffer()
         self.parts: dict[str, Any] = {}
         self.later_grid = False
         self.done = False
-        reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
-        tf_type = "tf2_msgs/msg/TFMessage"
         subscribe = node.create_subscription
-        subscribe(OccupancyGrid, "/ego/viewer/road_confidence", self._grid, reliable)
-        subscribe(MarkerArray, "/ego/viewer/boxes", self._markers("fused"), reliable)
-        subscribe(MarkerArray, "/gt/objects/markers", self._markers("truth"), reliable)
-        subscribe(PointCloud2, f"/cav_{ego_id}/lidar/points", self._cloud, qos_profile_sensor_data)
-        subscribe(TFMessage, "/tf", self._tf(False), default_qos(tf_type, "/tf"))
-        subscribe(TFMessage, "/tf_static", self._tf(True), default_qos(tf_type, "/tf_static"))
+
+        def sub(cls: Any, type_name: str, topic: str, callback: Callable[[Any], None]) -> None:
+            subscribe(cls, topic, callback, default_qos(type_name, topic))
+
+        # the viewer grids are volatile, unlike the latched OccupancyGrid of the HD map
+        grid_qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+        subscribe(OccupancyGrid, "/ego/viewer/road_confidence", self._grid, grid_qos)
+        markers = "visualization_msgs/msg/MarkerArray"
+        sub(MarkerArray, markers, "/ego/viewer/boxes", self._markers("fused"))
+        sub(MarkerArray, markers, "/gt/objects/markers", self._markers("truth"))
+        cloud = "sensor_msgs/msg/PointCloud2"
+        sub(PointCloud2, cloud, f"/cav_{ego_id}/lidar/points", self._cloud)
+        sub(TFMessage, "tf2_msgs/msg/TFMessage", "/tf", self._tf(False))
+        sub(TFMessage, "tf2_msgs/msg/TFMessage", "/tf_static", self._tf(True))
 
     def _grid(self, msg: Any) -> None:
         stamp = _stamp(msg.header)
