@@ -27,18 +27,23 @@ def _graph() -> tuple[str, set[str]]:
     return ego, topics
 
 
-def _rviz_topics(node: Any) -> list[tuple[str, str]]:
-    """(display class, topic) of every display with a topic."""
+def _rviz_displays(node: Any) -> list[dict[str, Any]]:
+    """Every block of the RViz config with a Topic block (its displays), depth first."""
     out = []
     if isinstance(node, dict):
-        if "Class" in node and isinstance(node.get("Topic"), dict):
-            out.append((node["Class"], node["Topic"]["Value"]))
+        if isinstance(node.get("Topic"), dict):
+            out.append(node)
         for value in node.values():
-            out += _rviz_topics(value)
+            out += _rviz_displays(value)
     elif isinstance(node, list):
         for value in node:
-            out += _rviz_topics(value)
+            out += _rviz_displays(value)
     return out
+
+
+def _rviz_topics(node: Any) -> list[tuple[str, str]]:
+    """(display class, topic) of every display with a topic."""
+    return [(d["Class"], d["Topic"]["Value"]) for d in _rviz_displays(node) if "Class" in d]
 
 
 def test_rviz_config_shows_the_fused_output() -> None:
@@ -65,20 +70,6 @@ def test_foxglove_layout_shows_the_fused_output() -> None:
     assert plotted <= topics
 
 
-def _rviz_qos(node: Any) -> list[tuple[str, dict[str, Any]]]:
-    """(topic, its Topic block: Reliability / Durability Policy) of every RViz display."""
-    out = []
-    if isinstance(node, dict):
-        if isinstance(node.get("Topic"), dict):
-            out.append((node["Topic"]["Value"], node["Topic"]))
-        for value in node.values():
-            out += _rviz_qos(value)
-    elif isinstance(node, list):
-        for value in node:
-            out += _rviz_qos(value)
-    return out
-
-
 def test_rviz_requests_what_the_bag_offers() -> None:
     # a request the recorded offer cannot meet (reliable from best effort, transient local from
     # volatile) matches no publisher: the display stays empty without an error
@@ -88,7 +79,8 @@ def test_rviz_requests_what_the_bag_offers() -> None:
         offered = {c.topic: c.ext.offered_qos_profiles for c in reader.connections}
     rviz = yaml.safe_load((CONFIG / "gevbev.rviz").read_text())
     checked = 0
-    for topic, block in _rviz_qos(rviz):
+    for display in _rviz_displays(rviz):
+        topic, block = display["Topic"]["Value"], display["Topic"]
         if topic not in offered:
             continue  # a node's output, not the bag's
         (qos,) = offered[topic]
