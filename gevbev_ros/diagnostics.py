@@ -7,7 +7,7 @@ from collections.abc import Callable, Collection, Mapping
 from dataclasses import dataclass
 from typing import Any
 
-__all__ = ["ERROR", "OK", "WARN", "Health", "HealthReport", "health_to_msg"]
+__all__ = ["ERROR", "OK", "WARN", "Health", "HealthReport", "health_to_msg", "log_matches"]
 
 OK, WARN, ERROR = 0, 1, 2  # diagnostic_msgs/DiagnosticStatus levels
 LEVEL_NAMES = {OK: "OK", WARN: "WARN", ERROR: "ERROR"}
@@ -88,3 +88,18 @@ def health_to_msg(report: HealthReport, name: str, hardware_id: str, stamp_ns: i
         values=[KeyValue(key=k, value=v) for k, v in report.values],
     )
     return DiagnosticArray(header=header(stamp_ns, ""), status=[status])
+
+
+def log_matches(log: Any, name: str) -> Any:
+    """Subscription event callbacks that log each publisher the input `name` gains or loses
+    ("input points: publisher matched (1 now)"): what a user looks for when an input stays
+    silent, and how an orchestrator knows a restarted node can receive (a best-effort message
+    sent before the reader matched is lost)."""
+    from rclpy.event_handler import SubscriptionEventCallbacks
+
+    def matched(info: Any) -> None:
+        if info.current_count_change:
+            change = "matched" if info.current_count_change > 0 else "left"
+            log.info(f"input {name}: publisher {change} ({info.current_count} now)")
+
+    return SubscriptionEventCallbacks(matched=matched)

@@ -172,12 +172,16 @@ def run_pass(
                 if link.cut is not None and k in link.cut[1:]:
                     net.cut(link.cut[0], down=k == link.cut[1])
                 if link.restart is not None and k == link.restart[1]:
-                    killed = next(n for n in nodes if n.name == f"cav_{link.restart[0]}")
+                    cav = link.restart[0]
+                    killed = next(n for n in nodes if n.name == f"cav_{cav}")
+                    peers = _node_peers(cav)
+                    seen = {t: _matches(players[cav], t) for t in peers}
                     killed.proc.kill()
                     killed.proc.wait(10)
                     killed.name += "_killed"  # its exit code apart from the new one's
-                    nodes.append(cav_node(link.restart[0]))
+                    nodes.append(cav_node(cav))
                     wait_ready(nodes[-1:])
+                    _wait_matched(players[cav], nodes[-1], seen, link.frame_timeout_s)
                 for c in coops:
                     players[c].send("next")
                 for c in coops:
@@ -334,6 +338,36 @@ def _start_player(
         args += ["--wait-graph", f"{CPM_REQUEST}=1:{len(coops) + 2}"]
         args += [f"{vehicle_namespace(c)}/cpm/response=1:2" for c in coops]
     return group.start(f"bag_play_{cav}", args, stdin=True, **where)
+
+
+def _node_peers(cav: str) -> list[str]:
+    """The topics on which the vehicle's player meets its cav_node: its inputs and its map."""
+    ns = vehicle_namespace(cav)
+    return [f"{ns}/lidar/points", f"{ns}/pose", f"{ns}/evidential_map"]
+
+
+def _matches(player: Child, topic: str) -> int:
+    """How many new peers the player has reported on `topic` so far."""
+    return sum(line == f"bag_play: matched {topic}" for line in list(player.lines))
+
+
+def _wait_matched(player: Child, node: Child, seen: dict[str, int], timeout_s: float) -> None:
+    """Wait until a restarted cav_node can take the next frame: the player matched a new peer
+    on every topic of `seen` and the node's cloud input matched the player (a best-effort
+    cloud sent before both ends matched is lost)."""
+    end = time.monotonic() + timeout_s
+    while True:
+        lacking = [t for t, n in seen.items() if _matches(player, t) <= n]
+        if not any("input points: publisher matched" in line for line in list(node.lines)):
+            lacking.append(f"{node.name} input points")
+        if not lacking:
+            return
+        if time.monotonic() > end or player.proc.poll() is not None:
+            raise DemoError(
+                f"{player.name}: the restarted node did not match on {lacking} within "
+                f"{timeout_s:.0f} s:\n" + "\n".join(list(player.lines)[-20:])
+            )
+        time.sleep(0.01)
 
 
 def _wait_frame(player: Child, k: int, timeout_s: float) -> None:

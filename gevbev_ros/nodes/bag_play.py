@@ -8,12 +8,18 @@ Each topic is offered with the QoS profile recorded in the bag (offered_qos_prof
 With --lockstep the nodes pace the replay: the messages of one frame (one header stamp) go out,
 then bag_play waits until each named output topic carried its messages stamped with that frame
 before it publishes the next frame, so a slow machine drops no cloud and gets the same figures.
+With --step-stdin an orchestrator steps the frames and reads the player's events from stdout:
+'frame done STAMP' and 'matched TOPIC' (a publisher or a lock-step subscription of the player
+matched a new peer: after restarting a node, the next frame waits until it is matched, or its
+best-effort cloud would be lost).
 """
 
 from __future__ import annotations
 
 import argparse
+import queue
 import sys
+import threading
 import time
 from collections import Counter
 from collections.abc import Sequence
@@ -73,8 +79,8 @@ def parse_args(argv: Sequence[str]) -> argparse.Namespace:
         "--step-stdin",
         action="store_true",
         help="with --lockstep: publish each frame when a line arrives on stdin and print "
-        "'bag_play: frame done STAMP' once its outputs are there (an orchestrator paces "
-        "players in several network namespaces)",
+        "'bag_play: frame done STAMP' once its outputs are there, 'bag_play: matched TOPIC' "
+        "on every new match (an orchestrator paces players in several network namespaces)",
     )
     p.add_argument(
         "--wait-graph",
@@ -134,7 +140,12 @@ class BagPlayer:
                 self.skipped[conn.topic] = conn.msgtype
                 continue
             qos = self._qos(conn, overrides.get(conn.topic))
-            self.publishers[conn.topic] = node.create_publisher(cls, conn.topic, qos)
+            self.publishers[conn.topic] = node.create_publisher(
+                cls,
+                conn.topic,
+                qos,
+                event_callbacks=matched_callbacks(args.step_stdin, conn.topic),
+            )
             if starts_with_header(cls):
                 self.stamped.add(conn.topic)
             self.connections.append(conn)
@@ -146,7 +157,21 @@ class BagPlayer:
 
             self.clock_pub = node.create_publisher(Clock, "/clock", 10)
         self.counts: Counter[str] = Counter()
-        self.pace = Pace(node, args.lockstep, args.lockstep_timeout) if args.lockstep else None
+        self.pace = (
+            Pace(node, args.lockstep, args.lockstep_timeout, report=args.step_stdin)
+            if args.lockstep
+            else None
+        )
+        self.lines: queue.Queue[str] = queue.Queue()
+        if args.step_stdin:
+            threading.Thread(target=self._read_stdin, daemon=True).start()
+
+    def _read_stdin(self) -> None:
+        """Stdin's lines into self.lines ("" at the end), so the node spins while it waits
+        (the match events are reported meanwhile)."""
+        for line in sys.stdin:
+            self.lines.put(line)
+        self.lines.put("")
 
     def _qos(self, conn: Any, override: str | None) -> Any:
         """The profile to offer one connection of the bag with: the override, the recorded
@@ -274,9 +299,15 @@ class BagPlayer:
             print(f"bag_play: frame done {frame}", flush=True)
 
     def next_step(self) -> bool:
-        """Wait for the orchestrator's line: True to publish the next frame, False (end of
+        """Spin until the orchestrator's line: True to publish the next frame, False (end of
         input) to stop."""
-        return sys.stdin.readline() != ""
+        import rclpy
+
+        while True:
+            try:
+                return self.lines.get_nowait() != ""
+            except queue.Empty:
+                rclpy.spin_once(self.node, timeout_sec=0.02)
 
     def drain(self, timeout_s: float = 5.0) -> None:
         """Wait until reliable subscribers acknowledged everything (before the process exits)."""
@@ -293,9 +324,12 @@ class Pace:
     """Lock-step pacing: counts the messages on the output topics by header stamp (raw
     subscriptions, found through the graph) and waits until a frame's are all there."""
 
-    def __init__(self, node: Any, specs: Sequence[str], timeout_s: float) -> None:
+    def __init__(
+        self, node: Any, specs: Sequence[str], timeout_s: float, *, report: bool = False
+    ) -> None:
         self.node = node
         self.timeout_s = timeout_s
+        self.report = report
         self.need: dict[str, int] = {}
         for spec in specs:
             topic, _, n = spec.partition("=")
@@ -315,7 +349,12 @@ class Pace:
                 self.seen[(topic, header_stamp_ns(raw))] += 1
 
             self.subscriptions[topic] = self.node.create_subscription(
-                message_class(types[0]), topic, count, default_qos(types[0], topic), raw=True
+                message_class(types[0]),
+                topic,
+                count,
+                default_qos(types[0], topic),
+                raw=True,
+                event_callbacks=matched_callbacks(self.report, topic, subscription=True),
             )
 
     def connect(self, timeout_s: float) -> bool:
@@ -361,6 +400,21 @@ class Pace:
                 return False
             rclpy.spin_once(self.node, timeout_sec=0.02)
         return True
+
+
+def matched_callbacks(report: bool, topic: str, *, subscription: bool = False) -> Any:
+    """Event callbacks that print 'bag_play: matched TOPIC' for each new peer of a publisher
+    or subscription on `topic`; None when not reporting."""
+    if not report:
+        return None
+    from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
+
+    def matched(info: Any) -> None:
+        for _ in range(max(info.current_count_change, 0)):
+            print(f"bag_play: matched {topic}", flush=True)
+
+    kind = SubscriptionEventCallbacks if subscription else PublisherEventCallbacks
+    return kind(matched=matched)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

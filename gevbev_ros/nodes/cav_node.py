@@ -41,7 +41,7 @@ from gevbev_ros.bridge.msgtypes import cpm_qos, default_qos
 from gevbev_ros.bridge.pointcloud import CloudFormatError, from_pointcloud2
 from gevbev_ros.bridge.security import REQUEST_DEPTH, receive, subscribe_draining
 from gevbev_ros.bridge.wire import wire_bytes
-from gevbev_ros.diagnostics import LEVEL_NAMES, Health, health_to_msg
+from gevbev_ros.diagnostics import LEVEL_NAMES, Health, health_to_msg, log_matches
 from gevbev_ros.node_params import CavNodeParams
 from gevbev_ros.params import Counters, declare, watch_live
 from gevbev_ros.spin import run_node
@@ -107,7 +107,10 @@ class CavNode:
         self.pub_boxes = pub(MarkerArray, "~/output/viewer/boxes", 1)
         self.pub_diag = pub(DiagnosticArray, "/diagnostics", 10)
         cloud_qos = default_qos("sensor_msgs/msg/PointCloud2", "")
-        node.create_subscription(PointCloud2, "~/input/points", self.on_cloud, cloud_qos)
+        node.create_subscription(
+            PointCloud2, "~/input/points", self.on_cloud, cloud_qos,
+            event_callbacks=log_matches(self.log, "points"),
+        )  # fmt: skip
         node.create_subscription(PoseStamped, "~/input/pose", self.on_pose, rel)
         # the reader keeps a deep queue (a flood must not push real requests out before the
         # drain refuses it), no lifespan; the lifespan and KEEP_LAST 4 are the writers'

@@ -189,10 +189,6 @@ def test_demo_through_a_lossy_27_mbit_link(
 @pytest.mark.slow
 @needs_netns
 @pytest.mark.skipif(not DEFAULT_WEIGHTS.is_file(), reason="no shipped weights")
-# One rerun: 1 of 4 full suites on 2026-12-22 (a nice-19 training beside it) lost bag_play of
-# the restarted CAV (exit 0 after frame 5, no "done" line; cause not found): a second failure
-# fails the suite.
-@pytest.mark.flaky(reruns=1, reruns_delay=5)
 def test_faults_through_the_link_cut_and_restored_killed_and_restarted(
     ros_env: dict[str, str], no_leftovers: None
 ) -> None:
