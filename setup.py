@@ -22,6 +22,8 @@ DATA_FILES = [
     (f"share/{PACKAGE}", ["package.xml"]),
     (f"share/{PACKAGE}/config", [str(p) for p in sorted(Path("config").glob("*"))]),
     (f"share/{PACKAGE}/launch", [str(p) for p in sorted(Path("launch").glob("*.py"))]),
+    # the embedded sample bag, so an installed demo or launch finds it by the package's share
+    (f"share/{PACKAGE}/bags/sample", [str(p) for p in sorted(Path("bags/sample").glob("*"))]),
     (f"lib/{PACKAGE}", exe_files),
 ]
 

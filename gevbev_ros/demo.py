@@ -23,7 +23,7 @@ import numpy as np
 
 from gevbev_ros.meter import SECURITY, STAGE_TWO
 from gevbev_ros.procs import Child, ProcessGroup
-from gevbev_ros.rosenv import REPO_ROOT, random_domain_id, ros_environment
+from gevbev_ros.rosenv import random_domain_id, ros_environment, sample_bag
 from gevbev_ros.topics import (
     cav_remaps,
     ego_remaps,
@@ -32,7 +32,7 @@ from gevbev_ros.topics import (
     vehicle_namespace,
 )
 
-SAMPLE_BAG = REPO_ROOT / "bags" / "sample"
+SAMPLE_BAG = sample_bag()  # by the ament index, as a workspace install has it
 LAYERS = ("road", "object")
 MODES = ("share_all", "cpm_all", "cpm_road")
 

@@ -36,6 +36,16 @@ def share_dir() -> Path:
     return share if share is not None and (share / "config").is_dir() else REPO_ROOT
 
 
+def sample_bag() -> Path:
+    """The embedded sample bag: share/gevbev_ros/bags/sample of the install space (colcon,
+    `make env`), else the source tree's bags/sample."""
+    share = package_share(PACKAGE)
+    installed = share / "bags" / "sample" if share is not None else None
+    if installed is not None and (installed / "metadata.yaml").is_file():
+        return installed
+    return REPO_ROOT / "bags" / "sample"
+
+
 def config_path(name: str) -> Path:
     """A file shipped in config/ (DDS profile, node parameter YAML)."""
     return share_dir() / "config" / name

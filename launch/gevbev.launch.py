@@ -1,7 +1,9 @@
 """ROS 2 launch file: the suite `gevbev demo` runs, for a ROS 2 Jazzy install with ros2launch.
 
-ros2 launch gevbev_ros gevbev.launch.py bag:=/path/to/bag cavs:=641,650,659 rate:=1.0
+ros2 launch gevbev_ros gevbev.launch.py [bag:=/path/to/bag] [cavs:=641,650,659] [rate:=1.0]
   [localhost_only:=false]  (default true: DDS discovery on this host only)
+Without bag: the sample bag installed in the package's share; without cavs: every CAV of the
+bag (a /cav_<id>/lidar/points topic), sorted, the first the ego (as `gevbev demo`).
 Starts one cav_node per CAV in /cav_<id> (the first id is the ego), the ego's ego_node, the
 gt_monitor, the cpm_meter and `ros2 bag play`; the nodes' private topics are remapped to the
 shared names exactly as the demo does (gevbev_ros.topics). Without the ros2 CLI (the pip
@@ -15,7 +17,7 @@ from launch.actions import (
     SetEnvironmentVariable,
 )
 from launch.conditions import IfCondition
-from launch.substitutions import LaunchConfiguration
+from launch.substitutions import LaunchConfiguration, PathJoinSubstitution
 from launch_ros.actions import Node
 from launch_ros.substitutions import FindPackageShare
 
@@ -32,6 +34,12 @@ MODES = ["cpm_all", "cpm_road", "share_all"]
 
 def _nodes(context, *args, **kwargs):
     cavs = [c for c in LaunchConfiguration("cavs").perform(context).split(",") if c]
+    if not cavs:
+        from pathlib import Path
+
+        from gevbev_ros.demo import bag_cavs
+
+        cavs = bag_cavs(Path(LaunchConfiguration("bag").perform(context)))
     share = FindPackageShare("gevbev_ros").perform(context)
     ckpt = LaunchConfiguration("checkpoint").perform(context)
     deadline = float(LaunchConfiguration("deadline_ms").perform(context))
@@ -98,8 +106,18 @@ def _nodes(context, *args, **kwargs):
 def generate_launch_description():
     return LaunchDescription(
         [
-            DeclareLaunchArgument("bag", description="rosbag2 directory (gevbev convert)"),
-            DeclareLaunchArgument("cavs", description="comma-separated CAV ids, ego first"),
+            DeclareLaunchArgument(
+                "bag",
+                default_value=PathJoinSubstitution(
+                    [FindPackageShare("gevbev_ros"), "bags", "sample"]
+                ),
+                description="rosbag2 directory (gevbev convert); default: the sample bag",
+            ),
+            DeclareLaunchArgument(
+                "cavs",
+                default_value="",
+                description="comma-separated CAV ids, ego first; default: every CAV of the bag",
+            ),
             DeclareLaunchArgument("rate", default_value="1.0"),
             DeclareLaunchArgument("checkpoint", default_value=""),
             DeclareLaunchArgument(

@@ -57,7 +57,11 @@ def test_colcon_workspace_builds_and_installed_nodes_start(
     assert build.returncode == 0, build.stdout[-4000:] + build.stderr[-4000:]
     assert "2 packages finished" in build.stdout
     share = ws / "install" / "gevbev_ros" / "share" / "gevbev_ros"
-    for shipped in ("config/fastdds_shm.xml", "config/cav_node.yaml", "launch/gevbev.launch.py"):
+    shipped_files = (
+        "config/fastdds_shm.xml", "config/cav_node.yaml", "launch/gevbev.launch.py",
+        "bags/sample/metadata.yaml", "bags/sample/sample.mcap",
+    )  # fmt: skip
+    for shipped in shipped_files:
         assert (share / shipped).is_file(), shipped
 
     def installed(script: str) -> list[str]:
@@ -67,15 +71,17 @@ def test_colcon_workspace_builds_and_installed_nodes_start(
     where = subprocess.run(
         installed(
             "python -c 'import gevbev_ros, gevbev_msgs.msg; from gevbev_ros.rosenv import "
-            'node_environment as e; print(gevbev_ros.__file__); print(gevbev_msgs.msg.__file__);'
+            'node_environment as e, sample_bag; print(gevbev_ros.__file__); '
+            'print(gevbev_msgs.msg.__file__); print(sample_bag());'
             " print(e({})[\"FASTRTPS_DEFAULT_PROFILES_FILE\"])'"
         ),
         cwd=ws, env=env, capture_output=True, text=True, check=True, timeout=120,
     )  # fmt: skip
-    code, msgs, profile = where.stdout.split()
-    for path in (code, msgs, profile):
+    code, msgs, bag, profile = where.stdout.split()
+    for path in (code, msgs, bag, profile):
         assert path.startswith(str(ws / "install")), where.stdout
     assert profile == str(share / "config" / "fastdds_shm.xml")
+    assert bag == str(share / "bags" / "sample")  # the demo's default bag, by the share
     assert "<segment_size>33554432</segment_size>" in Path(profile).read_text()
 
     lib = "install/gevbev_ros/lib/gevbev_ros"
