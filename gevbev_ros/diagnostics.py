@@ -7,7 +7,16 @@ from collections.abc import Callable, Collection, Mapping
 from dataclasses import dataclass
 from typing import Any
 
-__all__ = ["ERROR", "OK", "WARN", "Health", "HealthReport", "health_to_msg", "log_matches"]
+__all__ = [
+    "ERROR",
+    "OK",
+    "WARN",
+    "Health",
+    "HealthReport",
+    "Reporter",
+    "health_to_msg",
+    "log_matches",
+]
 
 OK, WARN, ERROR = 0, 1, 2  # diagnostic_msgs/DiagnosticStatus levels
 LEVEL_NAMES = {OK: "OK", WARN: "WARN", ERROR: "ERROR"}
@@ -72,6 +81,36 @@ class Health:
         rows = [(k, v) for k, v in values.items()]
         rows += [(k, str(v)) for k, v in sorted(counters.items())]
         return HealthReport(level, message, tuple(rows))
+
+
+class Reporter:
+    """A node's Health, reported: the periodic log line ("<prefix><LEVEL> <message>; counters
+    {...}") and the stamped /diagnostics status `name` of vehicle `hardware_id`."""
+
+    def __init__(self, node: Any, health: Health, name: str, hardware_id: str) -> None:
+        from diagnostic_msgs.msg import DiagnosticArray
+
+        self.node, self.health, self.name, self.hardware_id = node, health, name, hardware_id
+        self.pub = node.create_publisher(DiagnosticArray, "/diagnostics", 10)
+
+    def heard(self, name: str) -> None:
+        """Input `name` arrived now."""
+        self.health.heard(name)
+
+    def report(
+        self, counters: Mapping[str, int], headline: str, prefix: str, *, publish: bool = True,
+        **values: str,
+    ) -> HealthReport:  # fmt: skip
+        """Log the status now; publish it unless publish is False (the context may be shut
+        down, e.g. at exit after Ctrl-C)."""
+        report = self.health.report(counters, headline, **values)
+        self.node.get_logger().info(
+            f"{prefix}{LEVEL_NAMES[report.level]} {report.message}; counters {dict(counters)}"
+        )
+        if publish:
+            now = int(self.node.get_clock().now().nanoseconds)
+            self.pub.publish(health_to_msg(report, self.name, self.hardware_id, now))
+        return report
 
 
 def health_to_msg(report: HealthReport, name: str, hardware_id: str, stamp_ns: int) -> Any:

@@ -11,12 +11,19 @@ from gevbev_core.cooperative.outcome import (
 from gevbev_core.cooperative.own import OwnShares
 from gevbev_core.cooperative.pending import Admission, Arrival, Pending, PendingTable, WireSize
 from gevbev_core.cooperative.planner import EgoView, RequestMode, RequestPlanner
-from gevbev_core.cooperative.responder import Answer, AnswerKind, FrameEvidence, Responder
+from gevbev_core.cooperative.responder import (
+    Answer,
+    AnswerKind,
+    AnswerTimes,
+    FrameEvidence,
+    Responder,
+)
 
 __all__ = [
     "Admission",
     "Answer",
     "AnswerKind",
+    "AnswerTimes",
     "Arrival",
     "BudgetEstimator",
     "EgoView",

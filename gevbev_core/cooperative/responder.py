@@ -6,7 +6,7 @@ import threading
 import time
 from collections import OrderedDict
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from enum import Enum
 from typing import TYPE_CHECKING
 
@@ -88,6 +88,27 @@ class Answer:
     response: CpmResponseData | None = None
     waited_s: float = 0.0
     answer_s: float = 0.0
+
+
+@dataclass
+class AnswerTimes:
+    """What a responder's published answers took and weighed: per answer the whole (request
+    received -> response published) and each stage (queued for its frame, make_response,
+    message, publish) in ms, and (ego id, request seq, bytes)."""
+
+    total_ms: list[float] = field(default_factory=list)
+    stages_ms: dict[str, list[float]] = field(default_factory=dict)
+    published: list[tuple[str, int, int]] = field(default_factory=list)
+
+    def record(self, answer: Answer, message_s: float, publish_s: float, size: int) -> None:
+        stages = {
+            "queued": answer.waited_s, "make_response": answer.answer_s,
+            "message": message_s, "publish": publish_s,
+        }  # fmt: skip
+        for stage, seconds in stages.items():
+            self.stages_ms.setdefault(stage, []).append(1000 * seconds)
+        self.total_ms.append(1000 * sum(stages.values()))
+        self.published.append((answer.request.ego_id, answer.request.seq, size))
 
 
 class Responder:

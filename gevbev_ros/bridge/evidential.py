@@ -146,6 +146,43 @@ def map_to_msg(
     )
 
 
+def prediction_messages(
+    pred: Any,
+    cav_id: str,
+    stamp_ns: int,
+    *,
+    t_map_from_sensor: np.ndarray,
+    grid: GridSpec,
+    frame_id: str,
+    processing_time: float,
+    with_cells: bool,
+    viewer: bool,
+) -> tuple[EvidentialMap | None, tuple[Any, ...]]:
+    """A CAV's frame for the wire: the EvidentialMap of its Prediction (None unless both
+    layers are evidence fields; the bev ablation's softmax maps are not) and, with viewer,
+    its road layer's confidence and uncertainty OccupancyGrids (else ()); both layers are
+    rasterized once for both."""
+    from gevbev_ros.bridge.grid import road_viewer_grids
+
+    gaussian = isinstance(pred.road, EvidenceField) and isinstance(pred.object, EvidenceField)
+    rasters = None
+    if gaussian and (with_cells or viewer):
+        rasters = rasterize_shared([pred.road, pred.object], grid)
+    msg = None
+    if gaussian:
+        msg = map_to_msg(
+            cav_id, stamp_ns, t_map_from_sensor=t_map_from_sensor, grid=grid, road=pred.road,
+            obj=pred.object, processing_time=processing_time, with_cells=with_cells,
+            rasters=rasters,
+        )  # fmt: skip
+    grids: tuple[Any, ...] = ()
+    if viewer:
+        grids = road_viewer_grids(
+            pred.road, rasters, grid=grid, frame_id=frame_id, stamp_ns=stamp_ns
+        )
+    return msg, grids
+
+
 def map_from_msg(msg: Any) -> MapData:
     """MapData of an EvidentialMap; CpmDecodeError when its arrays are inconsistent."""
     frame = msg.header.frame_id

@@ -17,31 +17,29 @@ from __future__ import annotations
 import dataclasses
 import json
 import sys
-import threading
 import time
 from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
 
-from gevbev_core.cooperative import AnswerKind, FrameEvidence, Responder
+from gevbev_core.cooperative import AnswerKind, AnswerTimes, FrameEvidence, Responder
 from gevbev_core.cooperative.poses import PoseBook
 from gevbev_core.data.types import Boxes3D, GridSpec
 from gevbev_core.errors import CpmDecodeError
-from gevbev_core.evidential.field import EvidenceField, rasterize_shared
 from gevbev_core.trust import Gate
 from gevbev_ros.bridge.answers import ResponseEncoder
 from gevbev_ros.bridge.boxes import box_markers, to_box_array
 from gevbev_ros.bridge.cpm import request_from_msg
-from gevbev_ros.bridge.evidential import map_to_msg
+from gevbev_ros.bridge.evidential import prediction_messages
 from gevbev_ros.bridge.geometry import matrix_from_pose, ns_from_time
-from gevbev_ros.bridge.grid import road_viewer_grids
 from gevbev_ros.bridge.keypoints import keypoints_to_pointcloud2
 from gevbev_ros.bridge.msgtypes import cpm_qos, default_qos
 from gevbev_ros.bridge.pointcloud import CloudFormatError, from_pointcloud2
 from gevbev_ros.bridge.security import REQUEST_DEPTH, receive, subscribe_draining
 from gevbev_ros.bridge.wire import wire_bytes
-from gevbev_ros.diagnostics import LEVEL_NAMES, Health, health_to_msg, log_matches
+from gevbev_ros.diagnostics import Health, Reporter, log_matches
+from gevbev_ros.newest import NewestOnly
 from gevbev_ros.node_params import CavNodeParams
 from gevbev_ros.params import Counters, declare, watch_live
 from gevbev_ros.spin import run_node
@@ -58,7 +56,6 @@ class CavNode:
     """The ROS wiring around gevbev_core's Perception (model) and Responder (CPM answers)."""
 
     def __init__(self, node: Any, params: CavNodeParams) -> None:
-        from diagnostic_msgs.msg import DiagnosticArray
         from geometry_msgs.msg import PoseStamped
         from gevbev_msgs.msg import BoxArray, CpmRequest, CpmResponse, EvidentialMap
         from nav_msgs.msg import OccupancyGrid
@@ -87,14 +84,11 @@ class CavNode:
             size_of=self.encoder.size,
         )  # fmt: skip
         self.counters = Counters()
-        self.health = Health(["points"], WARN_ON, stale_s=params.input_timeout)
-        self.lock, self.wake, self.stopping = threading.Lock(), threading.Event(), False
-        self.cloud: tuple[int, Any] | None = None  # the newest cloud waiting for the model
+        health = Health(["points"], WARN_ON, stale_s=params.input_timeout)
+        self.health = Reporter(node, health, f"gevbev/cav_node/{params.cav_id}", params.cav_id)
         self.poses = PoseBook(keep=4 * params.keep_frames)
         self.processing_ms: list[float] = []
-        self.published: list[tuple[str, int, int]] = []  # (ego id, request seq, bytes)
-        self.answer_ms: list[float] = []  # request received -> response published
-        self.answer_stages: dict[str, list[float]] = {}  # per answer, ms by stage
+        self.answer_times = AnswerTimes()
         rel = default_qos("gevbev_msgs/msg/EvidentialMap", "")
         pub = node.create_publisher
         self.pub_map = pub(EvidentialMap, "~/output/evidential_map", rel)
@@ -102,10 +96,11 @@ class CavNode:
         cpm = cpm_qos(params.cpm_reliability, params.cpm_lifespan_ms)
         self.pub_resp = pub(CpmResponse, "~/output/cpm_response", cpm)
         self.pub_kpts = pub(PointCloud2, "~/output/keypoints", rel)
-        self.pub_conf = pub(OccupancyGrid, "~/output/viewer/road_confidence", 1)
-        self.pub_unc = pub(OccupancyGrid, "~/output/viewer/road_uncertainty", 1)
+        self.pub_viewer = [
+            pub(OccupancyGrid, f"~/output/viewer/{name}", 1)
+            for name in ("road_confidence", "road_uncertainty")
+        ]
         self.pub_boxes = pub(MarkerArray, "~/output/viewer/boxes", 1)
-        self.pub_diag = pub(DiagnosticArray, "/diagnostics", 10)
         cloud_qos = default_qos("sensor_msgs/msg/PointCloud2", "")
         node.create_subscription(
             PointCloud2, "~/input/points", self.on_cloud, cloud_qos,
@@ -118,8 +113,8 @@ class CavNode:
         subscribe_draining(node, CpmRequest, "~/input/cpm_request", self.on_request, deep)
         node.create_timer(params.summary_period, self.summary)
         watch_live(node, CavNodeParams, self.set_live)
-        self.worker = threading.Thread(target=self.run, name="inference", daemon=True)
-        self.worker.start()
+        # the newest cloud waits for the model; one arriving meanwhile replaces it
+        self.worker = NewestOnly(self.process, self.frame_failed, name="inference")
 
     def set_live(self, name: str, value: Any) -> None:
         """A live parameter changed: the next answer (u_coop, cpm_encoding) or frame
@@ -143,11 +138,8 @@ class CavNode:
                 f"cloud of {points:,} points refused (max_points {self.params.max_points:,})"
             )
             return
-        with self.lock:
-            if self.cloud is not None:
-                self.counters.add("dropped_stale")
-            self.cloud = (ns_from_time(msg.header.stamp), msg)
-        self.wake.set()
+        if self.worker.offer((ns_from_time(msg.header.stamp), msg)):
+            self.counters.add("dropped_stale")
 
     def on_pose(self, msg: Any) -> None:
         try:
@@ -178,23 +170,12 @@ class CavNode:
         return ego_id == self.params.cav_id
 
     # ------------------------------------------------------------------ inference thread
-    def run(self) -> None:
-        while not self.stopping:
-            if not self.wake.wait(0.2):
-                continue
-            self.wake.clear()
-            with self.lock:
-                job, self.cloud = self.cloud, None
-            if job is None:
-                continue
-            try:
-                self.process(*job)
-            except Exception as exc:
-                self.counters.add("failed_frames")
-                self.log.error(f"frame {job[0]}: {type(exc).__name__}: {exc}")
+    def frame_failed(self, job: tuple[int, Any], exc: Exception) -> None:
+        self.counters.add("failed_frames")
+        self.log.error(f"frame {job[0]}: {type(exc).__name__}: {exc}")
 
-    def process(self, stamp_ns: int, msg: Any) -> None:
-        started = time.monotonic()
+    def process(self, job: tuple[int, Any]) -> None:
+        (stamp_ns, msg), started = job, time.monotonic()
         try:
             cloud = from_pointcloud2(msg, self.params.intensity_scale)
         except CloudFormatError as exc:
@@ -238,29 +219,18 @@ class CavNode:
             self.pub_kpts.publish(wire_bytes(keypoints_to_pointcloud2(pred.keypoints, stamp_ns)))
         boxes = Boxes3D(pred.detections.boxes, self.frame_id)
         self.pub_props.publish(wire_bytes(to_box_array(boxes, stamp_ns, pred.detections.scores)))
-        viewer = p.publish_viewer_layers and (
-            self.pub_conf.get_subscription_count() or self.pub_unc.get_subscription_count()
+        viewer = p.publish_viewer_layers and any(
+            q.get_subscription_count() for q in self.pub_viewer
         )
-        gaussian = isinstance(pred.road, EvidenceField) and isinstance(pred.object, EvidenceField)
-        # Both layers' observed cells, once, for the map message and the viewer grids.
-        rasters = (
-            rasterize_shared([pred.road, pred.object], self.grid)
-            if gaussian and (p.publish_cells or viewer)
-            else None
-        )
-        if gaussian:
-            msg = map_to_msg(
-                p.cav_id, stamp_ns, t_map_from_sensor=pose, grid=self.grid, road=pred.road,
-                obj=pred.object, processing_time=elapsed, with_cells=p.publish_cells,
-                rasters=rasters,
-            )  # fmt: skip
+        msg, grids = prediction_messages(
+            pred, p.cav_id, stamp_ns, t_map_from_sensor=pose, grid=self.grid,
+            frame_id=self.frame_id, processing_time=elapsed, with_cells=p.publish_cells,
+            viewer=viewer,
+        )  # fmt: skip
+        if msg is not None:
             self.pub_map.publish(wire_bytes(msg))
-        if viewer:
-            grids = road_viewer_grids(
-                pred.road, rasters, grid=self.grid, frame_id=self.frame_id, stamp_ns=stamp_ns
-            )
-            self.pub_conf.publish(grids[0])
-            self.pub_unc.publish(grids[1])
+        for pub, grid in zip(self.pub_viewer, grids, strict=False):
+            pub.publish(grid)
         if p.publish_viewer_layers and self.pub_boxes.get_subscription_count():
             self.pub_boxes.publish(box_markers(boxes, stamp_ns, "detections", (1, 0.2, 0.2, 0.6)))
 
@@ -284,12 +254,7 @@ class CavNode:
                 self.counters.add("failed_responses")
                 self.log.error(f"response to {a.request.ego_id}/{a.request.seq}: {exc}")
                 continue
-            done = time.monotonic()
-            for stage, ms in (("queued", a.waited_s), ("make_response", a.answer_s),
-                              ("message", t_msg - t), ("publish", done - t_msg)):  # fmt: skip
-                self.answer_stages.setdefault(stage, []).append(1000 * ms)
-            self.answer_ms.append(1000 * (a.waited_s + a.answer_s + done - t))
-            self.published.append((a.request.ego_id, a.request.seq, len(data)))
+            self.answer_times.record(a, t_msg - t, time.monotonic() - t_msg, len(data))
             self.counters.add("responses")
 
     # ------------------------------------------------------------------ diagnostics
@@ -297,35 +262,29 @@ class CavNode:
         times = self.processing_ms[-100:]
         median = float(np.median(times)) if times else float("nan")
         values = dict(self.counters.values)
-        report = self.health.report(
-            values, f"median {median:.0f} ms/frame", median_ms=f"{median:.1f}"
-        )
-        self.log.info(
+        prefix = (
             f"cav {self.params.cav_id}: {values.get('clouds', 0)} clouds, "
             f"{values.get('dropped_stale', 0)} dropped, {values.get('responses', 0)} responses, "
-            f"median {median:.0f} ms/frame; {LEVEL_NAMES[report.level]} {report.message}; "
-            f"counters {values}"
+            f"median {median:.0f} ms/frame; "
         )
-        if publish:
-            name, cav = f"gevbev/cav_node/{self.params.cav_id}", self.params.cav_id
-            now = int(self.node.get_clock().now().nanoseconds)
-            self.pub_diag.publish(health_to_msg(report, name, cav, now))
+        self.health.report(
+            values, f"median {median:.0f} ms/frame", prefix, publish=publish,
+            median_ms=f"{median:.1f}",
+        )  # fmt: skip
 
     def final(self) -> dict[str, Any]:
         return {
             "cav_id": self.params.cav_id,
             "counters": dict(self.counters.values),
             "processing_ms": self.processing_ms,
-            "published_responses": self.published,
-            "answer_ms": self.answer_ms,
-            "answer_stages_ms": self.answer_stages,
+            "published_responses": self.answer_times.published,
+            "answer_ms": self.answer_times.total_ms,
+            "answer_stages_ms": self.answer_times.stages_ms,
             "security": self.gate.summary(),
         }
 
     def close(self) -> None:
-        self.stopping = True
-        self.wake.set()
-        self.worker.join(5)
+        self.worker.close()
 
 
 def main(argv: Sequence[str] | None = None) -> int:

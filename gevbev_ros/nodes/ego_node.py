@@ -49,7 +49,7 @@ from gevbev_ros.bridge.msgtypes import cpm_qos, default_qos, received_ns
 from gevbev_ros.bridge.security import RESPONSE_DEPTH, receive, sign_to_wire, subscribe_draining
 from gevbev_ros.bridge.stats import fusion_stats_to_msg
 from gevbev_ros.bridge.wire import wire_bytes
-from gevbev_ros.diagnostics import LEVEL_NAMES, Health, health_to_msg
+from gevbev_ros.diagnostics import Health, Reporter
 from gevbev_ros.node_params import MODES, EgoNodeParams
 from gevbev_ros.params import Counters, declare, watch_live
 from gevbev_ros.spin import run_node
@@ -68,7 +68,6 @@ WARN_ON = (
 
 class EgoNode:
     def __init__(self, node: Any, params: EgoNodeParams) -> None:
-        from diagnostic_msgs.msg import DiagnosticArray
         from gevbev_msgs.msg import BoxArray, CpmRequest, CpmResponse, EvidentialMap, FusionStats
         from nav_msgs.msg import OccupancyGrid
         from sensor_msgs.msg import PointCloud2
@@ -100,7 +99,8 @@ class EgoNode:
             {m.value: BudgetEstimator() for m in self.modes} if params.adaptive_budget else {}
         )
         self.counters = Counters()
-        self.health = Health(["evidential_map"], WARN_ON, stale_s=params.input_timeout)
+        health = Health(["evidential_map"], WARN_ON, stale_s=params.input_timeout)
+        self.health = Reporter(node, health, f"gevbev/ego_node/{params.ego_id}", params.ego_id)
         self.hd_map: Any = None
         self.own = OwnShares()  # the ego's own proposals and keypoints, by frame
         self.latencies: list[float] = []
@@ -122,7 +122,6 @@ class EgoNode:
             for name in ("road_confidence", "road_uncertainty")
         ]
         self.pub_markers = pub(MarkerArray, "~/output/viewer/boxes", 1)
-        self.pub_diag = pub(DiagnosticArray, "/diagnostics", 10)
         sub = node.create_subscription
         sub(EvidentialMap, "~/input/evidential_map", self.on_map, rel)
         latched = default_qos("nav_msgs/msg/OccupancyGrid", "/gt/road")
@@ -319,17 +318,10 @@ class EgoNode:
     def summary(self, publish: bool = True) -> None:
         lat = self.latencies[-200:]
         p50 = float(np.median(lat)) if lat else float("nan")
-        values = dict(self.counters.values)
-        report = self.health.report(
-            values, f"median request -> fused latency {p50:.1f} ms", median_latency_ms=f"{p50:.1f}"
-        )
-        self.log.info(
-            f"ego {self.params.ego_id}: {LEVEL_NAMES[report.level]} {report.message}; "
-            f"counters {values}"
-        )
-        if publish:
-            name = f"gevbev/ego_node/{self.params.ego_id}"
-            self.pub_diag.publish(health_to_msg(report, name, self.params.ego_id, self.now_ns()))
+        self.health.report(
+            dict(self.counters.values), f"median request -> fused latency {p50:.1f} ms",
+            f"ego {self.params.ego_id}: ", publish=publish, median_latency_ms=f"{p50:.1f}",
+        )  # fmt: skip
 
     def final(self) -> dict[str, Any]:
         return {

@@ -7,7 +7,9 @@ import pytest
 
 from gevbev_core.cooperative import (
     Admission,
+    Answer,
     AnswerKind,
+    AnswerTimes,
     Arrival,
     EgoView,
     FrameEvidence,
@@ -152,6 +154,25 @@ def test_responder_skips_requests_for_others_and_bounds_its_queue() -> None:
     assert [(a.kind, a.request.seq) for a in out] == [(AnswerKind.DROPPED, waiting[0].seq)]  # type: ignore[union-attr]
     nothing = FrameEvidence(500, np.eye(4), None, None)
     assert [a.kind for a in responder.add_frame(nothing)] == [AnswerKind.NO_EVIDENCE] * 2
+
+
+def test_answer_times_sum_the_stages_of_each_published_answer() -> None:
+    rng = np.random.default_rng(4)
+    planner = RequestPlanner("ego", deadline_ns=None)
+    request = planner.plan(
+        EgoView(700, T_EGO, GRID, ego_layer(rng), ego_layer(rng)), RequestMode.SHARE_ALL
+    )
+    assert request is not None
+    times = AnswerTimes()
+    times.record(
+        Answer(request, AnswerKind.ANSWERED, waited_s=0.010, answer_s=0.002), 0.003, 0.001, 900
+    )
+    times.record(Answer(request, AnswerKind.OLDER_FRAME, answer_s=0.004), 0.0, 0.002, 400)
+    np.testing.assert_allclose(times.total_ms, [16.0, 6.0])
+    assert list(times.stages_ms) == ["queued", "make_response", "message", "publish"]
+    np.testing.assert_allclose(times.stages_ms["queued"], [10.0, 0.0])
+    np.testing.assert_allclose(times.stages_ms["publish"], [1.0, 2.0])
+    assert times.published == [("ego", request.seq, 900), ("ego", request.seq, 400)]
 
 
 def test_fuse_pending_fuses_what_fits_and_counts_the_rest() -> None:
