@@ -35,6 +35,12 @@ class NewestOnly(Generic[T]):
         self._wake.set()
         return replaced
 
+    @property
+    def waiting(self) -> bool:
+        """An item is queued and not taken yet."""
+        with self._lock:
+            return self._item is not None
+
     def close(self, timeout_s: float = 5.0) -> None:
         """Stop after the item being processed (the waiting one is dropped)."""
         self._stopping = True

@@ -133,3 +133,10 @@ class GtMonitorParams(EgoCarParams):
     modes: list[str] = param(list(MODES), "request modes to score")  # noqa: RUF009
     grid_extent: float = param(50.0, "half size (m) of the ego's grid", lo=5.0, hi=200.0)
     grid_resolution: float = param(0.4, "cell size (m) of the ego's grid", lo=0.1, hi=2.0)
+    input_wait_s: float = param(
+        5.0,
+        "how long a fused map waits for the ego's own map and the ground truth of its frame "
+        "before it is scored with what is there (s)",
+        lo=0.0,
+        hi=600.0,
+    )

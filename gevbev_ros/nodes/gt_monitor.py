@@ -4,6 +4,10 @@ Production nodes need no ground truth; this one reads it from the bag's /gt topi
 publishes one MapEvaluation per fused map: IoU_all of the fused map and of the ego's own map
 alone, per layer, on the ego's grid; the ego's own car's cells are not scored in the object
 layer, prediction and ground truth alike (gevbev_core.boxes.ego, the evaluation's rule).
+A fused map is scored once the ego's own map and the ground truth of its frame are there:
+they come from other publishers and may arrive after it (scoring at once left the ego-only
+IoU or a layer out of the frames that lost that race, so the demo's means moved between
+runs). After input_wait_s it is scored with what is there, counted evaluations_incomplete.
 Topics are private (the demo remaps them):
   in   ~/input/road nav_msgs/OccupancyGrid (latched, "map" frame), ~/input/objects BoxArray
        ("map"), ~/input/ego_map EvidentialMap (the ego's own), ~/input/fused_map/<mode>
@@ -14,6 +18,7 @@ Topics are private (the demo remaps them):
 from __future__ import annotations
 
 import sys
+import time
 from collections import OrderedDict
 from collections.abc import Sequence
 from typing import Any
@@ -46,6 +51,8 @@ class GtMonitor:
         self.counters = Counters()
         self.road: Any = None
         self.recent: OrderedDict[tuple[str, int], Any] = OrderedDict()  # (kind, stamp) -> value
+        # fused maps waiting for their frame's inputs: (mode, stamp) -> (header, MapData, since)
+        self.waiting: OrderedDict[tuple[str, int], tuple[Any, Any, float]] = OrderedDict()
         rel = default_qos("gevbev_msgs/msg/MapEvaluation", "")
         self.pub = node.create_publisher(MapEvaluation, "~/output/evaluation", rel)
         sub = node.create_subscription
@@ -59,6 +66,7 @@ class GtMonitor:
         sub(EvidentialMap, "~/input/ego_map", self.on_ego_map, rel)
         for mode in params.modes:
             sub(EvidentialMap, f"~/input/fused_map/{mode}", self.on_fused(mode), rel)
+        node.create_timer(0.25, self.flush)  # the waits that run out
 
     def keep(self, kind: str, stamp_ns: int, value: Any) -> None:
         self.recent[(kind, stamp_ns)] = value
@@ -73,6 +81,7 @@ class GtMonitor:
         except ValueError as exc:
             self.counters.add("bad_road")
             self.log.error(f"road: {exc}")
+        self.flush()
 
     def on_objects(self, msg: Any) -> None:
         from gevbev_ros.bridge.boxes import from_box_array
@@ -83,6 +92,7 @@ class GtMonitor:
         except ValueError as exc:
             self.counters.add("bad_objects")
             self.log.error(f"objects: {exc}")
+        self.flush()
 
     def on_ego_map(self, msg: Any) -> None:
         from gevbev_ros.bridge.evidential import map_from_msg
@@ -93,16 +103,48 @@ class GtMonitor:
         except Exception as exc:
             self.counters.add("bad_ego_map")
             self.log.error(f"ego map: {exc}")
+        self.flush()
 
     def on_fused(self, mode: str) -> Any:
         def callback(msg: Any) -> None:
+            from gevbev_ros.bridge.evidential import map_from_msg
+
             try:
-                self.evaluate(mode, msg)
+                data = map_from_msg(msg)
             except Exception as exc:
                 self.counters.add("failed_evaluations")
                 self.log.error(f"fused map ({mode}): {exc}")
+                return
+            self.waiting[(mode, data.stamp_ns)] = (msg.header, data, time.monotonic())
+            self.flush()
 
         return callback
+
+    def lacking(self, stamp_ns: int) -> list[str]:
+        """The inputs a fused map of frame stamp_ns is still waiting for."""
+        out = [] if self.road is not None else ["road"]
+        return out + [k for k in ("objects", "ego") if (k, stamp_ns) not in self.recent]
+
+    def flush(self) -> None:
+        """Score every waiting fused map whose inputs are there, and those that waited
+        input_wait_s with what is there (counted, logged)."""
+        now = time.monotonic()
+        for (mode, stamp), (header, data, since) in list(self.waiting.items()):
+            lacking = self.lacking(stamp)
+            if lacking and now - since < self.params.input_wait_s:
+                continue
+            del self.waiting[(mode, stamp)]
+            if lacking:
+                self.counters.add("evaluations_incomplete")
+                self.log.warning(
+                    f"fused map ({mode}) {stamp}: scored without {', '.join(lacking)} after "
+                    f"{self.params.input_wait_s:.1f} s"
+                )
+            try:
+                self.evaluate(mode, header, data)
+            except Exception as exc:
+                self.counters.add("failed_evaluations")
+                self.log.error(f"fused map ({mode}) {stamp}: {exc}")
 
     def truth(self, stamp_ns: int, t_map_from_ego: np.ndarray) -> dict[str, np.ndarray]:
         """GT masks bool[H*W] on the grid: road from the HD map, objects inside GT boxes."""
@@ -119,14 +161,13 @@ class GtMonitor:
             gts["object"] = object_gt(ego_boxes[keep], self.grid)
         return gts
 
-    def evaluate(self, mode: str, msg: Any) -> None:
+    def evaluate(self, mode: str, header: Any, data: Any) -> None:
+        """Publish the MapEvaluation of one fused map (MapData, its message's header)."""
         from gevbev_msgs.msg import MapEvaluation
 
         from gevbev_core.metrics.bev import BevIouMeter, positive_prediction
-        from gevbev_ros.bridge.evidential import map_from_msg
         from gevbev_ros.bridge.wire import wire_bytes
 
-        data = map_from_msg(msg)
         fused = dict(zip(("road", "object"), data.on_grid(self.grid), strict=True))
         own = self.recent.get(("ego", data.stamp_ns))
         ego = dict(zip(("road", "object"), own, strict=True)) if own is not None else {}
@@ -143,7 +184,7 @@ class GtMonitor:
                     meter = BevIouMeter()
                     meter.add(pos, gt_k, obs)
                     iou[key] = 100.0 * meter.result().iou_all
-        out = MapEvaluation(header=msg.header, ego_id=self.params.ego_id, mode=mode)
+        out = MapEvaluation(header=header, ego_id=self.params.ego_id, mode=mode)
         for key in ("iou_road", "iou_object", "iou_road_ego_only", "iou_object_ego_only"):
             setattr(out, key, iou.get(key, float("nan")))
         self.pub.publish(wire_bytes(out))

@@ -320,7 +320,7 @@ def test_ten_million_point_cloud_is_refused_before_it_is_queued(nodes: Nodes) ->
     msg = float32_pointcloud2(points, ["x", "y", "z", "intensity"], 5, f"cav_{COOP}/lidar")
     del points
     nodes.cav.on_cloud(msg)
-    assert nodes.cav.counters["cloud_too_large"] == 1 and nodes.cav.cloud is None
+    assert nodes.cav.counters["cloud_too_large"] == 1 and not nodes.cav.worker.waiting
     small = float32_pointcloud2(np.zeros((100, 4), np.float32), ["x", "y", "z", "intensity"],
                                 6, f"cav_{COOP}/lidar")  # fmt: skip
     nodes.cav.on_cloud(small)  # a real-sized cloud right after is taken

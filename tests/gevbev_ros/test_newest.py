@@ -28,7 +28,7 @@ def test_the_newest_item_replaces_the_waiting_one_and_failures_are_reported() ->
     try:
         assert worker.offer(1) is False
         assert started.wait(5)
-        assert worker.offer(2) is False  # waits while 1 runs
+        assert worker.offer(2) is False and worker.waiting  # waits while 1 runs
         assert worker.offer(3) is True  # replaces 2: a drop
         release.set()
         assert finished.acquire(timeout=5) and finished.acquire(timeout=5)
