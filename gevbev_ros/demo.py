@@ -136,7 +136,11 @@ def run_demo(config: DemoConfig) -> dict[str, Any]:
             wait_ready([meter, ego_node, monitor, *nodes, *extra])
             metered = ["/cpm/request", "/ego/stats", "/ego/evaluation"]
             wait_metering(meter, metered + [f"/cav_{c}/cpm/response" for c in cavs])
-            clouds = [f"/cav_{c}/lidar/points" for c in cavs]
+            # every topic a node reads from the bag has its subscriber before frame 1: a
+            # volatile message published before the match is lost (the first frames' GT
+            # objects went missing that way and with them those frames' object IoU)
+            inputs = [f"/cav_{c}/{t}" for c in cavs for t in ("lidar/points", "pose")]
+            inputs.append("/gt/objects")
             player = group.start(
                 "bag_play",
                 [
@@ -147,7 +151,7 @@ def run_demo(config: DemoConfig) -> dict[str, Any]:
                     "--wait-subscribers",
                     "30",
                     "--wait-topics",
-                    *clouds,
+                    *inputs,
                     "--quiet",
                 ],
             )

@@ -321,7 +321,8 @@ def _start_player(
     group: ProcessGroup, bag: Path, cav: str, *, coops: list[str] | None, where: Where
 ) -> Child:
     """bag_play of one vehicle's own topics (the ego's, coops given: also the ground truth),
-    stepped by stdin; lock-step on the vehicle's own map (the ego's also on its stats)."""
+    stepped by stdin; lock-step on the vehicle's own map (the ego's also on its stats). It
+    starts once every topic it plays has a subscriber (/gt/road is latched: late ones get it)."""
     is_ego = coops is not None
     ns = vehicle_namespace(cav)
     topics = [f"{ns}/lidar/points", f"{ns}/pose"]
@@ -331,7 +332,7 @@ def _start_player(
         lockstep.append("/ego/stats")
     args = [
         "-m", "gevbev_ros.nodes.bag_play", str(bag), "--topics", *topics,
-        "--wait-subscribers", "30", "--wait-topics", f"{ns}/lidar/points",
+        "--wait-subscribers", "30", "--wait-topics", *[t for t in topics if t != "/gt/road"],
         "--lockstep", *lockstep, "--lockstep-timeout", "120", "--step-stdin", "--quiet",
     ]  # fmt: skip
     if coops is not None:  # the CAVs' answers can reach the ego before the first request goes out

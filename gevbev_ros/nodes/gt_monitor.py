@@ -5,9 +5,9 @@ publishes one MapEvaluation per fused map: IoU_all of the fused map and of the e
 alone, per layer, on the ego's grid; the ego's own car's cells are not scored in the object
 layer, prediction and ground truth alike (gevbev_core.boxes.ego, the evaluation's rule).
 A fused map is scored once the ego's own map and the ground truth of its frame are there:
-they come from other publishers and may arrive after it (scoring at once left the ego-only
-IoU or a layer out of the frames that lost that race, so the demo's means moved between
-runs). After input_wait_s it is scored with what is there, counted evaluations_incomplete.
+they come from other publishers and may arrive after it (scored at once, such a frame would
+lose its ego-only IoU or a layer). After input_wait_s it is scored with what is there,
+counted evaluations_incomplete and logged.
 Topics are private (the demo remaps them):
   in   ~/input/road nav_msgs/OccupancyGrid (latched, "map" frame), ~/input/objects BoxArray
        ("map"), ~/input/ego_map EvidentialMap (the ego's own), ~/input/fused_map/<mode>
