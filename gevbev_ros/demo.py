@@ -11,6 +11,7 @@ loopback and are stopped cleanly at the end.
 from __future__ import annotations
 
 import json
+import math
 import re
 import tempfile
 import time
@@ -439,6 +440,13 @@ def summarize(
         "responses": len(responses),
         "fused_frames": len([s for s in stats if s["mode"] == MODES[1]]),
         "evaluated_frames": len([s for s in evaluations if s["mode"] == MODES[1]]),
+        # evaluations with every IoU (fused and ego-only, both layers): a missing input of
+        # the gt_monitor leaves a NaN, and that frame out of the means
+        "evaluations": len(evaluations),
+        "evaluations_complete": sum(
+            all(math.isfinite(v) for k, v in s["extra"].items() if k.startswith("iou_"))
+            for s in evaluations
+        ),
         "late": sum(s["extra"]["late"] for s in stats),
         "missing": sum(len(s["extra"]["missing"]) for s in stats),
         "node_counters": {f.get("cav_id", "?"): f.get("counters", {}) for f in finals},
@@ -493,7 +501,10 @@ def print_table(r: dict[str, Any]) -> None:
         f"per frame; {num(s2['boxes_refined_per_frame'], '.1f')} fused boxes refined per frame "
         f"from {num(s2['keypoints_per_frame'])} keypoints"
     )
-    print("\nIoU_all (%) vs ground truth, mean over frames:")
+    print(
+        f"\nIoU_all (%) vs ground truth, mean over frames ({r['evaluations_complete']} of "
+        f"{r['evaluations']} evaluations complete):"
+    )
     print(f"{'layer':<8}{'ego only':>10}{'share-all':>11}{'CPM_all':>10}{'CPM_road':>10}")
     for layer in LAYERS:
         m = r["iou_fused_by_mode"][layer]

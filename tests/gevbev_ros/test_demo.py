@@ -56,6 +56,9 @@ def test_demo_on_one_core_fuses_every_frame_and_beats_the_ego_alone(
         assert round(r["iou_fused"][layer], 1) == printed[2]
         assert set(r["bytes_per_frame"][layer]) == {"share_all", "cpm_all", "cpm_road"}
     assert r["drops"] == 0 and r["fused_frames"] == 8
+    # every frame scored with all its inputs (3 modes x 8 frames): no frame left out of a mean
+    assert r["evaluations"] == r["evaluations_complete"] == 24, r
+    assert "mean over frames (24 of 24 evaluations complete)" in text
     # signed CPMs (enforce, the demo's default): nothing honest refused, the overhead shown
     sec = r["security"]
     assert sec["mode"] == "enforce" and sec["rejected"] == {} and sec["cpm_messages"] == 72
