@@ -32,6 +32,10 @@ from gevbev_ros.rosenv import apply_ros_environment
 
 PROGRESS_PERIOD_S = 2.0
 CLOCK_PERIOD_S = 0.05
+#: after every waited-for topic has a subscriber: how long the readers get to match us back
+#: (s). Our writer sees a reader first; a best-effort message sent before the reader has
+#: matched the writer is lost (the writer cannot tell when that happened).
+SETTLE_S = 0.5
 
 
 def parse_args(argv: Sequence[str]) -> argparse.Namespace:
@@ -55,7 +59,8 @@ def parse_args(argv: Sequence[str]) -> argparse.Namespace:
         type=float,
         default=0.0,
         metavar="S",
-        help="before playing, wait up to S seconds until every topic has a subscriber",
+        help="before playing, wait up to S seconds until every topic has a subscriber (then "
+        f"{SETTLE_S} s more, for the subscribers to match back)",
     )
     p.add_argument(
         "--wait-topics", nargs="+", default=None, help="topics --wait-subscribers checks"
@@ -207,6 +212,9 @@ class BagPlayer:
         deadline = time.monotonic() + self.args.wait_subscribers
         while time.monotonic() < deadline:
             if all(self.publishers[t].get_subscription_count() > 0 for t in topics):
+                settled = time.monotonic() + SETTLE_S
+                while time.monotonic() < settled:
+                    rclpy.spin_once(self.node, timeout_sec=0.05)
                 return True
             rclpy.spin_once(self.node, timeout_sec=0.05)
         missing = [t for t in topics if self.publishers[t].get_subscription_count() == 0]
