@@ -191,7 +191,8 @@ def run_demo(config: DemoConfig) -> dict[str, Any]:
     finals = [node_final(n.lines) for n in nodes]
     finals = [f for f in finals if f]  # a killed node leaves none
     ego_final = node_final(ego_node.lines, "ego_node")
-    result = summarize(meter_data["messages"], finals, frames=frames, cavs=cavs)
+    scores = node_final(monitor.lines, "gt_monitor")
+    result = summarize(meter_data["messages"], finals, frames=frames, cavs=cavs, scores=scores)
     result["security"] = security_summary(
         config.security, meter_data["messages"], [ego_final, *finals]
     )
@@ -386,9 +387,15 @@ def security_summary(
 
 
 def summarize(
-    messages: list[dict[str, Any]], finals: list[dict[str, Any]], *, frames: int, cavs: list[str]
+    messages: list[dict[str, Any]],
+    finals: list[dict[str, Any]],
+    *,
+    frames: int,
+    cavs: list[str],
+    scores: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
-    """The demo's figures from the meter's records and the nodes' final counters."""
+    """The demo's figures from the meter's records, the nodes' final counters and the
+    gt_monitor's final scores (IoU_all pooled over the frames; None without them)."""
     responses = [m for m in messages if m["msgtype"].endswith("/CpmResponse")]
     stats = [m for m in messages if m["msgtype"].endswith("/FusionStats")]
     evaluations = [m for m in messages if m["msgtype"].endswith("/MapEvaluation")]
@@ -400,16 +407,23 @@ def summarize(
         for layer in LAYERS:
             bytes_per_frame[layer][mode] = sum(m["layer_bytes"][layer] for m in rs) / frames
             paper_per_frame[layer][mode] = 8 * sum(m["layer_cells"][layer] for m in rs) / frames
+    # IoU_all pooled over the frames (gt_monitor's final; `gevbev eval`'s headline) and the
+    # mean of the per-frame IoUs (the MapEvaluations; the GevBEV reference code's figure)
+    pooled = (scores or {}).get("iou_all", {})
     iou: dict[str, dict[str, float | None]] = {layer: {} for layer in LAYERS}
+    iou_mean: dict[str, dict[str, float | None]] = {layer: {} for layer in LAYERS}
     iou_ego: dict[str, float | None] = {}
+    iou_ego_mean: dict[str, float | None] = {}
     for layer in LAYERS:
         for mode in MODES:
             vals = [s["extra"][f"iou_{layer}"] for s in evaluations if s["mode"] == mode]
-            iou[layer][mode] = _mean(vals)
+            iou_mean[layer][mode] = _mean(vals)
+            iou[layer][mode] = _mean([pooled.get(mode, {}).get(f"iou_{layer}", math.nan)])
         ego_vals = [
             s["extra"][f"iou_{layer}_ego_only"] for s in evaluations if s["mode"] == MODES[1]
         ]
-        iou_ego[layer] = _mean(ego_vals)
+        iou_ego_mean[layer] = _mean(ego_vals)
+        iou_ego[layer] = _mean([pooled.get(MODES[1], {}).get(f"iou_{layer}_ego_only", math.nan)])
     primary = [s for s in stats if s["mode"] == MODES[1]]
     stage_two = {
         "bytes_per_frame": sum(
@@ -434,6 +448,8 @@ def summarize(
         "iou_fused": {layer: iou[layer]["cpm_all"] for layer in LAYERS},
         "iou_fused_by_mode": iou,
         "iou_ego_only": iou_ego,
+        "iou_fused_by_mode_frame_mean": iou_mean,
+        "iou_ego_only_frame_mean": iou_ego_mean,
         "latency_ms": _percentiles(latency),
         "inference_ms": _percentiles(processing),
         "drops": drops,
@@ -502,8 +518,8 @@ def print_table(r: dict[str, Any]) -> None:
         f"from {num(s2['keypoints_per_frame'])} keypoints"
     )
     print(
-        f"\nIoU_all (%) vs ground truth, mean over frames ({r['evaluations_complete']} of "
-        f"{r['evaluations']} evaluations complete):"
+        f"\nIoU_all (%) vs ground truth, pooled over the frames as `gevbev eval` "
+        f"({r['evaluations_complete']} of {r['evaluations']} evaluations complete):"
     )
     print(f"{'layer':<8}{'ego only':>10}{'share-all':>11}{'CPM_all':>10}{'CPM_road':>10}")
     for layer in LAYERS:

@@ -210,7 +210,10 @@ def run_pass(
         for cav in cavs:
             records += json.loads((Path(tmp) / f"meter_{cav}.json").read_text())["messages"]
     tx = {v: after[v] - before[v] for v in cavs}
-    out = pass_summary(records, mode, frames=frames, expected=len(coops), tx_bytes=tx)
+    scores = node_final(monitor.lines, "gt_monitor").get("iou_all", {}).get(mode, {})
+    out = pass_summary(
+        records, mode, frames=frames, expected=len(coops), tx_bytes=tx, scores=scores
+    )
     answer = [
         t for n in nodes if n is not killed for t in node_final(n.lines).get("answer_ms", [])
     ]
@@ -231,8 +234,10 @@ def pass_summary(
     frames: int,
     expected: int,
     tx_bytes: dict[str, int],
+    scores: dict[str, float] | None = None,
 ) -> dict[str, Any]:
-    """A pass's figures from its meters' records and the radios' byte counters.
+    """A pass's figures from its meters' records, the radios' byte counters and the
+    gt_monitor's IoU_all pooled over the frames (`scores`: {MapEvaluation field: %}).
 
     latency_ms: request published -> fused map published (FusionStats), p50/p90 over the
     frames fused; deadline_met: the fraction of the pass's requests fused complete (every
@@ -255,6 +260,10 @@ def pass_summary(
     def mean(key: str) -> float | None:
         vals = [e["extra"][key] for e in evaluations if np.isfinite(e["extra"][key])]
         return float(np.mean(vals)) if vals else None
+
+    def pooled(key: str) -> float | None:
+        value = (scores or {}).get(key)
+        return float(value) if value is not None and np.isfinite(value) else None
 
     return {
         "requests": len(requests),
@@ -283,8 +292,10 @@ def pass_summary(
         ),
         "cells_per_response": sum(sum(r["layer_cells"].values()) for r in responses)
         / max(len(responses), 1),
-        "iou_all": {layer: mean(f"iou_{layer}") for layer in LAYERS},
-        "iou_ego_only": {layer: mean(f"iou_{layer}_ego_only") for layer in LAYERS},
+        "iou_all": {layer: pooled(f"iou_{layer}") for layer in LAYERS},
+        "iou_ego_only": {layer: pooled(f"iou_{layer}_ego_only") for layer in LAYERS},
+        "iou_all_frame_mean": {layer: mean(f"iou_{layer}") for layer in LAYERS},
+        "iou_ego_only_frame_mean": {layer: mean(f"iou_{layer}_ego_only") for layer in LAYERS},
         "evaluated": len(evaluations),
         "per_frame": [
             {

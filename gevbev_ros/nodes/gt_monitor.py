@@ -7,7 +7,9 @@ layer, prediction and ground truth alike (gevbev_core.boxes.ego, the evaluation'
 A fused map is scored once the ego's own map and the ground truth of its frame are there:
 they come from other publishers and may arrive after it (scored at once, such a frame would
 lose its ego-only IoU or a layer). After input_wait_s it is scored with what is there,
-counted evaluations_incomplete and logged.
+counted evaluations_incomplete and logged. At exit it prints "gt_monitor final: {json}":
+per mode the IoU_all pooled over every scored frame (sum of intersections over sum of unions,
+the headline convention of `gevbev eval`) and the mean of the per-frame IoUs beside it.
 Topics are private (the demo remaps them):
   in   ~/input/road nav_msgs/OccupancyGrid (latched, "map" frame), ~/input/objects BoxArray
        ("map"), ~/input/ego_map EvidentialMap (the ego's own), ~/input/fused_map/<mode>
@@ -17,6 +19,7 @@ Topics are private (the demo remaps them):
 
 from __future__ import annotations
 
+import json
 import sys
 import time
 from collections import OrderedDict
@@ -49,6 +52,7 @@ class GtMonitor:
             "object": ~ego_cells(self.grid.cell_centers(), params.ego_box()),
         }
         self.counters = Counters()
+        self.pooled: dict[tuple[str, str], Any] = {}  # (mode, MapEvaluation field) -> meter
         self.road: Any = None
         self.recent: OrderedDict[tuple[str, int], Any] = OrderedDict()  # (kind, stamp) -> value
         # fused maps waiting for their frame's inputs: (mode, stamp) -> (header, MapData, since)
@@ -184,18 +188,31 @@ class GtMonitor:
                     meter = BevIouMeter()
                     meter.add(pos, gt_k, obs)
                     iou[key] = 100.0 * meter.result().iou_all
+                    self.pooled.setdefault((mode, key), BevIouMeter()).add(pos, gt_k, obs)
         out = MapEvaluation(header=header, ego_id=self.params.ego_id, mode=mode)
         for key in ("iou_road", "iou_object", "iou_road_ego_only", "iou_object_ego_only"):
             setattr(out, key, iou.get(key, float("nan")))
         self.pub.publish(wire_bytes(out))
         self.counters.add("evaluations")
 
+    def final(self) -> dict[str, Any]:
+        """{iou_all, iou_all_frame_mean: {mode: {field: %}}, frames: {mode: {field: n}},
+        counters}: every scored frame pooled, and the per-frame mean beside it."""
+        out: dict[str, Any] = {"iou_all": {}, "iou_all_frame_mean": {}, "frames": {}}
+        for (mode, key), meter in sorted(self.pooled.items()):
+            r = meter.result()
+            out["iou_all"].setdefault(mode, {})[key] = 100.0 * r.iou_all
+            out["iou_all_frame_mean"].setdefault(mode, {})[key] = 100.0 * r.iou_all_frame_mean
+            out["frames"].setdefault(mode, {})[key] = r.frames
+        out["counters"] = dict(self.counters.values)
+        return out
+
 
 def main(argv: Sequence[str] | None = None) -> int:
     from gevbev_ros.params import declare
 
-    def done(monitor: GtMonitor) -> None:
-        monitor.log.info(f"gt_monitor: counters {dict(monitor.counters.values)}")
+    def done(monitor: GtMonitor) -> None:  # the context may be shut down: print, not log
+        print(f"gt_monitor final: {json.dumps(monitor.final())}", flush=True)
 
     return run_node(
         "gt_monitor", lambda n: GtMonitor(n, declare(n, GtMonitorParams)), argv, on_exit=done

@@ -58,7 +58,12 @@ def test_demo_on_one_core_fuses_every_frame_and_beats_the_ego_alone(
     assert r["drops"] == 0 and r["fused_frames"] == 8
     # every frame scored with all its inputs (3 modes x 8 frames): no frame left out of a mean
     assert r["evaluations"] == r["evaluations_complete"] == 24, r
-    assert "mean over frames (24 of 24 evaluations complete)" in text
+    assert "pooled over the frames as `gevbev eval` (24 of 24 evaluations complete)" in text
+    # pooled over the frames (the table) and the mean of per-frame IoUs (beside it) differ,
+    # but not by much on 8 frames of one town
+    for layer in ("road", "object"):
+        pooled, mean = r["iou_ego_only"][layer], r["iou_ego_only_frame_mean"][layer]
+        assert pooled is not None and mean is not None and abs(pooled - mean) < 5.0, r
     # signed CPMs (enforce, the demo's default): nothing honest refused, the overhead shown
     sec = r["security"]
     assert sec["mode"] == "enforce" and sec["rejected"] == {} and sec["cpm_messages"] == 72

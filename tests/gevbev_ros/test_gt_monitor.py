@@ -100,6 +100,20 @@ def test_a_fused_map_waits_for_its_frames_inputs(ros) -> None:
         assert values["iou_road"] == values["iou_road_ego_only"]
         assert values["iou_object"] == values["iou_object_ego_only"]
         assert monitor.counters.values.get("evaluations_incomplete", 0) == 0
+        # a second frame: the final pools both frames' cells, beside the per-frame mean
+        ego2, _, objects2 = _frame(1_700_000_000_300_000_000)
+        ego2.sensor_pose.position.x += 20.0  # another part of the road band
+        monitor.on_objects(objects2)
+        monitor.on_ego_map(ego2)
+        monitor.on_fused("cpm_all")(ego2)
+        _spin(executor, lambda: len(got) == 2)
+        final = monitor.final()
+        assert final["frames"]["cpm_all"]["iou_road"] == 2
+        per_frame = [e.iou_road for e in got]
+        mean = final["iou_all_frame_mean"]["cpm_all"]["iou_road"]
+        assert mean == pytest.approx(sum(per_frame) / 2, abs=1e-3)  # float32 on the wire
+        pooled = final["iou_all"]["cpm_all"]["iou_road"]
+        assert min(per_frame) - 1e-3 <= pooled <= max(per_frame) + 1e-3
     finally:
         monitor.node.destroy_node()
 
