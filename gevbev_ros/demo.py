@@ -407,23 +407,17 @@ def summarize(
         for layer in LAYERS:
             bytes_per_frame[layer][mode] = sum(m["layer_bytes"][layer] for m in rs) / frames
             paper_per_frame[layer][mode] = 8 * sum(m["layer_cells"][layer] for m in rs) / frames
-    # IoU_all pooled over the frames (gt_monitor's final; `gevbev eval`'s headline) and the
-    # mean of the per-frame IoUs (the MapEvaluations; the GevBEV reference code's figure)
-    pooled = (scores or {}).get("iou_all", {})
-    iou: dict[str, dict[str, float | None]] = {layer: {} for layer in LAYERS}
-    iou_mean: dict[str, dict[str, float | None]] = {layer: {} for layer in LAYERS}
-    iou_ego: dict[str, float | None] = {}
-    iou_ego_mean: dict[str, float | None] = {}
+    # IoU_all pooled over the frames (`gevbev eval`'s headline) and the mean of the per-frame
+    # IoUs (the GevBEV reference code's figure), both from gt_monitor's final
+    iou, iou_mean, iou_ego, iou_ego_mean = {}, {}, {}, {}
     for layer in LAYERS:
-        for mode in MODES:
-            vals = [s["extra"][f"iou_{layer}"] for s in evaluations if s["mode"] == mode]
-            iou_mean[layer][mode] = _mean(vals)
-            iou[layer][mode] = _mean([pooled.get(mode, {}).get(f"iou_{layer}", math.nan)])
-        ego_vals = [
-            s["extra"][f"iou_{layer}_ego_only"] for s in evaluations if s["mode"] == MODES[1]
-        ]
-        iou_ego_mean[layer] = _mean(ego_vals)
-        iou_ego[layer] = _mean([pooled.get(MODES[1], {}).get(f"iou_{layer}_ego_only", math.nan)])
+        iou[layer] = {m: monitor_score(scores, "iou_all", m, f"iou_{layer}") for m in MODES}
+        iou_mean[layer] = {
+            m: monitor_score(scores, "iou_all_frame_mean", m, f"iou_{layer}") for m in MODES
+        }
+        ego_key = f"iou_{layer}_ego_only"
+        iou_ego[layer] = monitor_score(scores, "iou_all", MODES[1], ego_key)
+        iou_ego_mean[layer] = monitor_score(scores, "iou_all_frame_mean", MODES[1], ego_key)
     primary = [s for s in stats if s["mode"] == MODES[1]]
     stage_two = {
         "bytes_per_frame": sum(
@@ -473,9 +467,11 @@ def _seq_of(record: dict[str, Any]) -> int:
     return int(record.get("extra", {}).get("request_seq", -1))
 
 
-def _mean(values: list[float]) -> float | None:
-    good = [v for v in values if v is not None and np.isfinite(v)]
-    return float(np.mean(good)) if good else None
+def monitor_score(scores: dict[str, Any] | None, kind: str, mode: str, key: str) -> float | None:
+    """One figure of gt_monitor's final ({kind: {mode: {MapEvaluation field: %}}}, kind
+    iou_all or iou_all_frame_mean); None when it is missing or NaN (nothing scored)."""
+    value = (scores or {}).get(kind, {}).get(mode, {}).get(key)
+    return float(value) if value is not None and math.isfinite(value) else None
 
 
 def _percentiles(values: list[float]) -> dict[str, float | None]:

@@ -32,6 +32,7 @@ from gevbev_ros.demo import (
     Where,
     demo_inputs,
     fmt_or_na,
+    monitor_score,
     node_final,
     start_cav_node,
     start_ego_node,
@@ -210,7 +211,7 @@ def run_pass(
         for cav in cavs:
             records += json.loads((Path(tmp) / f"meter_{cav}.json").read_text())["messages"]
     tx = {v: after[v] - before[v] for v in cavs}
-    scores = node_final(monitor.lines, "gt_monitor").get("iou_all", {}).get(mode, {})
+    scores = node_final(monitor.lines, "gt_monitor")
     out = pass_summary(
         records, mode, frames=frames, expected=len(coops), tx_bytes=tx, scores=scores
     )
@@ -234,10 +235,10 @@ def pass_summary(
     frames: int,
     expected: int,
     tx_bytes: dict[str, int],
-    scores: dict[str, float] | None = None,
+    scores: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """A pass's figures from its meters' records, the radios' byte counters and the
-    gt_monitor's IoU_all pooled over the frames (`scores`: {MapEvaluation field: %}).
+    gt_monitor's final `scores` (IoU_all pooled over the frames, the per-frame mean beside).
 
     latency_ms: request published -> fused map published (FusionStats), p50/p90 over the
     frames fused; deadline_met: the fraction of the pass's requests fused complete (every
@@ -257,13 +258,8 @@ def pass_summary(
     ]
     n_requests = max(len(requests), len(stats), 1)
 
-    def mean(key: str) -> float | None:
-        vals = [e["extra"][key] for e in evaluations if np.isfinite(e["extra"][key])]
-        return float(np.mean(vals)) if vals else None
-
-    def pooled(key: str) -> float | None:
-        value = (scores or {}).get(key)
-        return float(value) if value is not None and np.isfinite(value) else None
+    def score(kind: str, key: str) -> float | None:
+        return monitor_score(scores, kind, mode, key)
 
     return {
         "requests": len(requests),
@@ -292,10 +288,14 @@ def pass_summary(
         ),
         "cells_per_response": sum(sum(r["layer_cells"].values()) for r in responses)
         / max(len(responses), 1),
-        "iou_all": {layer: pooled(f"iou_{layer}") for layer in LAYERS},
-        "iou_ego_only": {layer: pooled(f"iou_{layer}_ego_only") for layer in LAYERS},
-        "iou_all_frame_mean": {layer: mean(f"iou_{layer}") for layer in LAYERS},
-        "iou_ego_only_frame_mean": {layer: mean(f"iou_{layer}_ego_only") for layer in LAYERS},
+        "iou_all": {layer: score("iou_all", f"iou_{layer}") for layer in LAYERS},
+        "iou_ego_only": {layer: score("iou_all", f"iou_{layer}_ego_only") for layer in LAYERS},
+        "iou_all_frame_mean": {
+            layer: score("iou_all_frame_mean", f"iou_{layer}") for layer in LAYERS
+        },
+        "iou_ego_only_frame_mean": {
+            layer: score("iou_all_frame_mean", f"iou_{layer}_ego_only") for layer in LAYERS
+        },
         "evaluated": len(evaluations),
         "per_frame": [
             {

@@ -188,7 +188,8 @@ class GtMonitor:
                     meter = BevIouMeter()
                     meter.add(pos, gt_k, obs)
                     iou[key] = 100.0 * meter.result().iou_all
-                    self.pooled.setdefault((mode, key), BevIouMeter()).add(pos, gt_k, obs)
+                    # the frame's counts, once, into the pooled meter too
+                    self.pooled.setdefault((mode, key), BevIouMeter()).counts += meter.counts
         out = MapEvaluation(header=header, ego_id=self.params.ego_id, mode=mode)
         for key in ("iou_road", "iou_object", "iou_road_ego_only", "iou_object_ego_only"):
             setattr(out, key, iou.get(key, float("nan")))
