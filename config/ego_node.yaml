@@ -15,6 +15,7 @@
     stage_two: true            # ask the primary mode for keypoints and refine the fused boxes
     cpm_reliability: "reliable"  # CPM QoS: reliable | best_effort (lifespan = deadline_ms)
     adaptive_budget: false     # ask each CAV for at most what the link delivered by the deadline
+    link_rate_mbit: 0.0        # nominal radio rate: the first adaptive budget (0: unlimited)
     ego_length: 4.41           # m, the ego's own car (dropped from the fused boxes)
     ego_width: 1.98            # m
     ego_offset_x: 0.0          # m, its centre ahead of the LiDAR

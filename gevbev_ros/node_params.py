@@ -125,6 +125,14 @@ class EgoNodeParams(EgoCarParams, SecurityParams):
     adaptive_budget: bool = param(
         False, "ask each CAV for at most the bytes the link delivered before the deadline"
     )
+    link_rate_mbit: float = param(
+        0.0,
+        "the radio's nominal data rate (Mbit/s), shared by the answering CAVs: with "
+        "adaptive_budget the first request's budget is what it carries in the budget's share "
+        "of the deadline (0: unknown, the first request is unlimited)",
+        lo=0.0,
+        hi=100000.0,
+    )
 
 
 @dataclass(frozen=True)

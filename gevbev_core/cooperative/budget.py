@@ -2,10 +2,14 @@
 responses arrived, and the responder's rule for fitting an answer into it.
 
 The ego (BudgetEstimator) asks each CAV for at most `byte_budget` bytes per response: what
-its link delivered before the deadline. After each closed request it compares when the answers
-arrived with a target share of the deadline window and scales the budget by that ratio (a
+its link delivers before the deadline. After each closed request it splits every answer's wait
+into the CAV's part (request published -> answer published: the answer's DDS source
+timestamp) and the link's (answer published -> received), and scales the budget so that the
+link's part fits what the CAVs leave of a target share of the deadline window (a
 multiplicative controller, bounded per step); an incomplete request (an answer missing or
-late) halves it. Before the first observation the budget is 0: unlimited.
+late) halves it. When the CAVs' part alone fills the target share, fewer bytes would not help:
+the budget is held, and counted (`held`). Without source timestamps the whole wait counts as
+link time. Before the first observation the budget is 0: unlimited.
 
 The CAV (fit_to_budget) answers the most useful requested cells first. Every requested cell
 has ego uncertainty >= the request's threshold (a bitmask says no more), so the CAV ranks
@@ -102,7 +106,8 @@ class BudgetEstimator:
     target: the share of the deadline window by which the last answer should arrive; step:
     the largest factor one observation may change the budget by (up or down; an incomplete
     request halves it); floor_bytes: the smallest budget; start_bytes: the budget after a first
-    incomplete request with nothing to go by."""
+    incomplete request with nothing to go by; initial_bytes: the first request's budget (0:
+    unlimited; for_link gives what a link of known rate carries)."""
 
     def __init__(
         self,
@@ -111,15 +116,29 @@ class BudgetEstimator:
         step: float = 1.5,
         floor_bytes: int = 1024,
         start_bytes: int = 65536,
+        initial_bytes: int = 0,
     ) -> None:
         if not 0.0 < target <= 1.0 or step <= 1.0 or floor_bytes < 1 or start_bytes < 1:
             raise ConfigError(
                 "BudgetEstimator: needs 0 < target <= 1, step > 1, floor and start bytes >= 1"
             )
+        if initial_bytes < 0:
+            raise ConfigError("BudgetEstimator: initial_bytes must be >= 0 (0: unlimited)")
         self.target, self.step = target, step
         self.floor_bytes, self.start_bytes = floor_bytes, start_bytes
-        self._budget = 0
+        self._budget = initial_bytes and max(initial_bytes, floor_bytes)
+        self.held = 0  # requests whose budget was held: the CAVs' answer time filled the window
         self._lock = threading.Lock()
+
+    @classmethod
+    def for_link(cls, rate_bps: float, deadline_s: float, senders: int) -> BudgetEstimator:
+        """An estimator whose first budget is each of `senders` CAVs' share of what a link of
+        rate_bps (0: unknown, unlimited) carries in the target share of the deadline."""
+        est = cls()
+        if rate_bps > 0 and deadline_s > 0:
+            share = rate_bps / 8.0 * est.target * deadline_s / max(senders, 1)
+            est = cls(initial_bytes=int(share))
+        return est
 
     def budget(self) -> int:
         """Bytes per response for the next request (0: unlimited, nothing learned yet)."""
@@ -127,19 +146,30 @@ class BudgetEstimator:
             return self._budget
 
     def observe(
-        self, *, opened_ns: int, deadline_ns: int, arrivals: list[tuple[int, int]], complete: bool
+        self,
+        *,
+        opened_ns: int,
+        deadline_ns: int,
+        arrivals: list[tuple[int, int, int]],
+        complete: bool,
     ) -> int:
-        """Learn from one closed request: arrivals (arrival ns, wire bytes) of its fused
-        answers, complete: every expected CAV's answer was fused. The new budget."""
+        """Learn from one closed request: arrivals (sent ns, arrival ns, wire bytes) of every
+        decoded answer it got, fused or late (sent: 0 when unknown); complete: every expected
+        CAV's answer was fused. The new budget."""
         with self._lock:
-            sent = max((b for _, b in arrivals), default=0)
+            window = deadline_ns - opened_ns
+            answering = max((s - opened_ns for s, _, _ in arrivals if s > 0), default=0)
+            if arrivals and answering >= self.target * window:
+                self.held += 1  # the CAVs' own time fills the window: bytes are not the cause
+                return self._budget
+            sent = max((b for _, _, b in arrivals), default=0)
             base = self._budget or sent or self.start_bytes
             if not complete or not arrivals:
                 new = base / 2.0
             else:
-                elapsed = max(max(t for t, _ in arrivals) - opened_ns, 1)
-                wanted = sent * self.target * (deadline_ns - opened_ns) / elapsed
-                new = float(np.clip(wanted, base / self.step, base * self.step))
+                link = max(*(t - max(s, opened_ns) for s, t, _ in arrivals), 1)
+                room = self.target * window - max(answering, 0)
+                new = float(np.clip(sent * room / link, base / self.step, base * self.step))
                 if sent < base:  # the CAVs had less to say: grow slowly past what they sent
                     new = min(new, max(base, self.step * sent))
             self._budget = max(int(new), self.floor_bytes)
@@ -155,6 +185,10 @@ class BudgetEstimator:
         return self.observe(
             opened_ns=p.opened_ns,
             deadline_ns=p.request.deadline_ns,
-            arrivals=[(a.arrival_ns, a.wire.total) for a in out.used],
+            arrivals=[
+                (a.sent_ns, a.arrival_ns, a.wire.total)
+                for a in p.arrivals
+                if a.response is not None
+            ],
             complete=complete,
         )

@@ -29,13 +29,15 @@ class WireSize:
 @dataclass(frozen=True)
 class Arrival:
     """One response as it arrived: decoded (or why it could not be), its sender, its arrival
-    time (ns, the clock of the request's deadline) and its size on the wire."""
+    time (ns, the clock of the request's deadline), its size on the wire and when the sender
+    published it (sent_ns: the writer's source timestamp, same clock; 0: unknown)."""
 
     sender_id: str
     arrival_ns: int
     response: CpmResponseData | None
     wire: WireSize = field(default_factory=WireSize)
     problem: str = ""  # why the response could not be decoded (response is None then)
+    sent_ns: int = 0
 
 
 @dataclass

@@ -68,6 +68,13 @@ def received_ns(info: dict[str, int] | None, fallback_ns: int) -> int:
     return value if value > 0 else fallback_ns
 
 
+def sent_ns(info: dict[str, int] | None) -> int:
+    """When the writer published a sample (message info's source_timestamp, ns on the
+    writer's system clock: the same clock here, GNSS-disciplined between vehicles); 0 where
+    the middleware gives none."""
+    return max(int((info or {}).get("source_timestamp", 0)), 0)
+
+
 def qos_from_name(name: str) -> QoSProfile:
     """'sensor' | 'reliable' | 'latched' -> profile (for --qos TOPIC=NAME overrides)."""
     profiles = {

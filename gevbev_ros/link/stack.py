@@ -153,6 +153,7 @@ def run_pass(
                 group, ego, coops, where[ego], deadline_ms=config.deadline_ms,
                 u_ego=config.u_ego, checkpoint=ckpt, modes=[mode],
                 cpm_reliability=link.reliability, adaptive_budget=link.adaptive,
+                link_rate_mbit=link.spec.rate_mbit,
             )  # fmt: skip
             monitor = start_gt_monitor(group, ego, [mode], where[ego])
             wait_ready([*meters.values(), *nodes, ego_node, monitor])
@@ -215,13 +216,20 @@ def run_pass(
     out = pass_summary(
         records, mode, frames=frames, expected=len(coops), tx_bytes=tx, scores=scores
     )
-    answer = [
-        t for n in nodes if n is not killed for t in node_final(n.lines).get("answer_ms", [])
-    ]
+    finals = [node_final(n.lines) for n in nodes if n is not killed]
+    answer = [t for f in finals for t in f.get("answer_ms", [])]
     out["answer_ms"] = {  # a CAV's request received -> response published (CPU, not link)
         "p50": float(np.percentile(answer, 50)) if answer else None,
         "p90": float(np.percentile(answer, 90)) if answer else None,
     }
+    stages: dict[str, list[float]] = {}
+    for f in finals:
+        for stage, times in f.get("answer_stages_ms", {}).items():
+            stages.setdefault(stage, []).extend(times)
+    out["answer_stages_ms_p50"] = {s: float(np.percentile(t, 50)) for s, t in stages.items() if t}
+    # requests whose byte budget the ego held: the CAVs' answer time alone filled the window
+    ego_counters = node_final(ego_node.lines, "ego_node").get("counters", {})
+    out["budget_held"] = int(ego_counters.get("budget_held", 0))
     out["replay_s"] = round(replay_s, 2)
     out["domain_id"] = domain
     out["dropped_packets"] = net.dropped()

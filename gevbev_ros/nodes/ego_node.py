@@ -45,7 +45,7 @@ from gevbev_ros.bridge.evidential import ego_view_from_msg, fused_map_to_msg
 from gevbev_ros.bridge.geometry import ns_from_time
 from gevbev_ros.bridge.grid import fused_layer_grids, occupancy_grid_to_raster
 from gevbev_ros.bridge.keypoints import keypoints_from_pointcloud2
-from gevbev_ros.bridge.msgtypes import cpm_qos, default_qos, received_ns
+from gevbev_ros.bridge.msgtypes import cpm_qos, default_qos, received_ns, sent_ns
 from gevbev_ros.bridge.security import RESPONSE_DEPTH, receive, sign_to_wire, subscribe_draining
 from gevbev_ros.bridge.stats import fusion_stats_to_msg
 from gevbev_ros.bridge.wire import wire_bytes
@@ -95,9 +95,12 @@ class EgoNode:
         )
         self.table = PendingTable(self.expected)
         # rate-adaptive answers: per mode the byte budget learned from earlier arrivals
-        self.budgets = (
-            {m.value: BudgetEstimator() for m in self.modes} if params.adaptive_budget else {}
-        )
+        rate, window = params.link_rate_mbit * 1e6, params.deadline_ms / 1000
+        self.budgets = {
+            m.value: BudgetEstimator.for_link(rate, window, len(self.expected))
+            for m in self.modes
+            if params.adaptive_budget
+        }
         self.counters = Counters()
         health = Health(["evidential_map"], WARN_ON, stale_s=params.input_timeout)
         self.health = Reporter(node, health, f"gevbev/ego_node/{params.ego_id}", params.ego_id)
@@ -225,7 +228,8 @@ class EgoNode:
             self.counters.add(f"rejected_{reason.value}")
             self.log.warning(f"response from {msg.sender_id!r} to seq {seq}: {reason.value}")
             return
-        arrival = Arrival(msg.sender_id, arrival_ns, response, wire_size(msg, len(raw)), problem)
+        size = wire_size(msg, len(raw))
+        arrival = Arrival(msg.sender_id, arrival_ns, response, size, problem, sent_ns(info))
         admission, done = self.table.add(seq, arrival)
         if admission in (Admission.LATE, Admission.UNKNOWN):
             closed = self.table.closed_at(seq)
@@ -250,8 +254,6 @@ class EgoNode:
 
     def fuse(self, pending: Any, closed_ns: int) -> None:
         out = fuse_pending(pending, closed_ns, expected=self.expected)
-        if self.budgets:
-            self.budgets[pending.mode].observe_outcome(out)
         request, primary = pending.request, pending.mode == self.modes[0].value
         by_mode = self.pub_by_mode[pending.mode]
         targets = [self.pub_fused] * primary + [by_mode] * (by_mode.get_subscription_count() > 0)
@@ -271,7 +273,12 @@ class EgoNode:
             for pub, grid in zip(self.pub_viewer, grids, strict=True):
                 pub.publish(grid)
         latency_ms = (self.now_ns() - pending.opened_ns) / 1e6
-        # the fused map is out: boxes, logs and stats do not delay it
+        # the fused map is out: budgets, boxes, logs and stats do not delay it
+        if self.budgets:
+            budget = self.budgets[pending.mode]
+            held = budget.held
+            budget.observe_outcome(out)
+            self.counters.add("budget_held", budget.held - held)
         boxes = self.publish_boxes(out) if primary else None
         for line in out.problems:
             self.log.warning(line)

@@ -102,8 +102,8 @@ class GtMonitor:
         from gevbev_ros.bridge.evidential import map_from_msg
 
         try:
-            data = map_from_msg(msg)
-            self.keep("ego", data.stamp_ns, data.on_grid(self.grid))
+            data = map_from_msg(msg)  # drawn on the grid when scored, not while CAVs answer
+            self.keep("ego", data.stamp_ns, data)
         except Exception as exc:
             self.counters.add("bad_ego_map")
             self.log.error(f"ego map: {exc}")
@@ -165,6 +165,18 @@ class GtMonitor:
             gts["object"] = object_gt(ego_boxes[keep], self.grid)
         return gts
 
+    def ego_layers(self, stamp_ns: int) -> dict[str, Any]:
+        """The ego's own map of a frame on the grid, per layer ({} if it never came); drawn
+        once, for the first mode scored."""
+        key = ("ego", stamp_ns)
+        own = self.recent.get(key)
+        if own is None:
+            return {}
+        if not isinstance(own, dict):
+            own = dict(zip(("road", "object"), own.on_grid(self.grid), strict=True))
+            self.recent[key] = own
+        return own
+
     def evaluate(self, mode: str, header: Any, data: Any) -> None:
         """Publish the MapEvaluation of one fused map (MapData, its message's header)."""
         from gevbev_msgs.msg import MapEvaluation
@@ -173,8 +185,7 @@ class GtMonitor:
         from gevbev_ros.bridge.wire import wire_bytes
 
         fused = dict(zip(("road", "object"), data.on_grid(self.grid), strict=True))
-        own = self.recent.get(("ego", data.stamp_ns))
-        ego = dict(zip(("road", "object"), own, strict=True)) if own is not None else {}
+        ego = self.ego_layers(data.stamp_ns)
         iou: dict[str, float] = {}
         for name, gt in self.truth(data.stamp_ns, data.t_map_from_sensor).items():
             for key, layers in ((f"iou_{name}", fused), (f"iou_{name}_ego_only", ego)):

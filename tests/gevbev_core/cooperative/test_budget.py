@@ -154,31 +154,42 @@ def test_responder_honours_the_budget_with_a_size_function() -> None:
     assert unlimited is not None and not unlimited.omitted.any
 
 
-def _simulate(rate_bps: float, have: int, frames: int, loss_every: int = 0) -> list[bool]:
-    """A link of rate_bps shared by two CAVs that each have `have` bytes to say: arrival =
-    opened + 5 ms + 2 x bytes / rate. Returns per frame whether the deadline (100 ms) held."""
+def _simulate(
+    rate_bps: float,
+    have: int,
+    frames: int,
+    *,
+    loss_every: int = 0,
+    answer_ms: float = 5.0,
+    stamped: bool = True,
+) -> tuple[list[bool], BudgetEstimator]:
+    """A link of rate_bps shared by two CAVs that each have `have` bytes to say, answering
+    answer_ms after the request (their CPU: sent then, stamped or not), arrival = sent + 2 x
+    bytes / rate. Per frame whether the deadline (100 ms) held, and the estimator."""
     est = BudgetEstimator()
     met = []
     for f in range(frames):
         budget = est.budget()
-        sent = have if budget == 0 else min(have, budget)
-        arrival = int(5e6 + 2 * sent * 8 / rate_bps * 1e9)
+        size = have if budget == 0 else min(have, budget)
+        sent = int(answer_ms * 1e6)
+        arrival = int(sent + 2 * size * 8 / rate_bps * 1e9)
         lost = bool(loss_every) and f % loss_every == loss_every - 1
         ok = arrival <= 100_000_000 and not lost
         met.append(ok)
-        arrivals = [(arrival, sent)] * (1 if lost else 2) if arrival <= 100_000_000 else []
+        one = (sent if stamped else 0, arrival, size)
+        arrivals = [one] * (1 if lost else 2)
         est.observe(opened_ns=0, deadline_ns=100_000_000, arrivals=arrivals, complete=ok)
-    return met
+    return met, est
 
 
 def test_budget_estimator_learns_what_the_link_delivers_by_the_deadline() -> None:
     # 6 Mbit/s, 300 KB to say each: unlimited, a frame takes 0.8 s; the budget learns ~20 KB
-    met = _simulate(6e6, 300_000, 40)
+    met, _ = _simulate(6e6, 300_000, 40)
     assert not met[0] and all(met[15:])
     # a fast link with little to say: never limiting
-    assert all(_simulate(1e9, 20_000, 20))
+    assert all(_simulate(1e9, 20_000, 20)[0])
     # every 10th request incomplete (an answer lost): the budget halves, then recovers
-    met = _simulate(6e6, 300_000, 60, loss_every=10)
+    met, _ = _simulate(6e6, 300_000, 60, loss_every=10)
     assert sum(met[20:]) >= 36
     est = BudgetEstimator()
     assert est.budget() == 0
@@ -186,3 +197,33 @@ def test_budget_estimator_learns_what_the_link_delivers_by_the_deadline() -> Non
     assert est.observe(opened_ns=0, deadline_ns=100, arrivals=[], complete=False) == 16384
     with pytest.raises(ConfigError, match="target"):
         BudgetEstimator(target=0.0)
+
+
+def test_budget_estimator_leaves_the_cavs_answer_time_out_of_the_link_time() -> None:
+    # The CAVs need 40 ms to answer: the link has what is left of the target share (60 - 40 ms
+    # = 20 ms: 2 x 7.5 KB at 6 Mbit/s); the estimator settles there and meets the deadline.
+    met, est = _simulate(6e6, 300_000, 40, answer_ms=40.0)
+    assert all(met[15:]) and 7_000 < est.budget() <= 7_500 and est.held == 0
+    # Answering alone takes 70 ms of a 60 ms target: no budget meets it; held, not cut.
+    met, est = _simulate(6e6, 300_000, 20, answer_ms=70.0)
+    assert est.budget() == 0 and est.held == 20 and not any(met)
+    # Without source timestamps that is not seen: the budget falls to the floor for nothing.
+    _, blind = _simulate(6e6, 300_000, 20, answer_ms=70.0, stamped=False)
+    assert blind.budget() == blind.floor_bytes and blind.held == 0
+    # Once learned, a CPU-bound request leaves the budget where it was.
+    est = BudgetEstimator()
+    learned = est.observe(opened_ns=0, deadline_ns=100, arrivals=[(10, 50, 4000)], complete=True)
+    assert est.observe(opened_ns=0, deadline_ns=100, arrivals=[(80, 99, 100)], complete=False) == (
+        learned
+    )
+    assert est.held == 1
+
+
+def test_budget_estimator_starts_from_a_known_link_rate() -> None:
+    # 6 Mbit/s, 100 ms, two CAVs: each may send its half of 60 % of what 100 ms carry
+    est = BudgetEstimator.for_link(6e6, 0.1, 2)
+    assert est.budget() == 22_500
+    assert BudgetEstimator.for_link(0.0, 0.1, 2).budget() == 0  # unknown rate: unlimited
+    assert BudgetEstimator(initial_bytes=10).budget() == est.floor_bytes
+    with pytest.raises(ConfigError, match="initial_bytes"):
+        BudgetEstimator(initial_bytes=-1)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 from rclpy.qos import HistoryPolicy, ReliabilityPolicy
 
-from gevbev_ros.bridge.msgtypes import cpm_qos, received_ns
+from gevbev_ros.bridge.msgtypes import cpm_qos, received_ns, sent_ns
 
 
 def test_cpm_qos_has_the_deadline_as_lifespan_and_a_small_depth() -> None:
@@ -24,3 +24,4 @@ def test_arrival_is_the_received_timestamp_not_the_callback_time() -> None:
     assert received_ns(info, 9_999) == 2_000
     assert received_ns({"received_timestamp": 0}, 9_999) == 9_999
     assert received_ns(None, 7) == 7
+    assert sent_ns(info) == 1_000 and sent_ns({}) == 0 and sent_ns(None) == 0
