@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 from gevbev_msgs.msg import BoxArray, CpmRequest, CpmResponse, EvidentialMap, FusionStats
 from nav_msgs.msg import OccupancyGrid
-from rclpy.serialization import deserialize_message
+from rclpy.serialization import deserialize_message, serialize_message
 from visualization_msgs.msg import Marker, MarkerArray
 
 from gevbev_core.cooperative import fuse_boxes
@@ -177,3 +177,21 @@ def test_default_deadline_drops_a_late_cav_and_counts_it(spawn, tmp_path) -> Non
     errors = [m for level, m, _, _ in diags if level == 2]
     assert errors and all("no evidential_map for " in m for m in errors), diags
     assert all(abs(received - stamp) < 10e9 for _, _, stamp, received in diags)
+
+
+@pytest.mark.ros
+def test_adaptive_budget_starts_from_the_link_rate_and_learns_from_the_answers(
+    spawn, tmp_path
+) -> None:
+    # 10 kbit/s over 5 s, two CAVs: each may send its half of 60 % of 6,250 bytes
+    got, counters, _ = _run(
+        spawn, tmp_path, "fusion", 2, deadline_ms=5000.0, adaptive_budget=True,
+        link_rate_mbit=0.01,
+    )  # fmt: skip
+    budgets = [int(r.byte_budget) for r in got["got_request"]]
+    sent = [len(serialize_message(m)) for m in got["sent_A"][:1] + got["sent_B"][:1]]
+    # both answered at once, in far less than the window: the budget grows by the step (1.5x;
+    # the answers, which ignore it, were larger than it)
+    assert min(sent) > 1875 and budgets == [1875, 2812], (budgets, sent)
+    assert counters.get("budget_held", 0) == 0
+    assert [int(s.byte_budget) for s in got["got_stats"]] == budgets
