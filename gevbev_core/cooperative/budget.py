@@ -26,13 +26,27 @@ from collections.abc import Callable
 from dataclasses import replace
 
 import numpy as np
+from numpy.typing import NDArray
 
 from gevbev_core.cooperative.outcome import FusionOutcome
-from gevbev_core.cpm.select import CpmResponseData, LayerEvidence, Omitted, StageTwoShare
-from gevbev_core.data.types import F64
+from gevbev_core.cpm.select import (
+    CpmRequestData,
+    CpmResponseData,
+    LayerEvidence,
+    Omitted,
+    StageTwoShare,
+    requested_in_frame,
+)
+from gevbev_core.data.types import F32, F64, GridSpec
 from gevbev_core.errors import ConfigError
 
-__all__ = ["BudgetEstimator", "certainty", "fit_to_budget"]
+__all__ = [
+    "BudgetEstimator",
+    "certainty",
+    "fit_to_budget",
+    "narrowed",
+    "own_map_candidates",
+]
 
 #: Exact wire bytes of a candidate response (the sender's encoder: gevbev_ros.bridge).
 SizeOf = Callable[[CpmResponseData], int]
@@ -98,6 +112,57 @@ def fit_to_budget(
         len(no_kp.road) - len(best.road), len(no_kp.object) - len(best.object), dropped_kp
     )
     return best, omitted
+
+
+#: Cells drawn per budget byte at first when narrowing a budgeted answer: COMPACT cells cost at
+#: least about 1 byte each (dense answers 1.0-1.1 on the sample bag), so 1.5 overfills the budget.
+CELLS_PER_BYTE = 1.5
+
+
+def own_map_candidates(
+    request: CpmRequestData,
+    certainty: tuple[F32, F32],
+    own_grid: GridSpec,
+    t_coop_from_ego: F64,
+    u_coop: float,
+) -> tuple[tuple[NDArray[np.intp], F32], tuple[NDArray[np.intp], F32]]:
+    """Per layer the requested cells that the CAV's own map says it can answer, with that
+    evidence: certainty = per layer float32[H*W] of own_grid (its sensor frame), e_fg + e_bg
+    at each cell centre, -1 where unobserved; a requested cell counts by the own cell its
+    centre falls in (<= 0.28 m away on a 0.4 m grid) and is kept above the answer's bar
+    (e_fg + e_bg > 2 / u_coop - 2, as answer_layer). Returns (cells intp[K], evidence
+    float32[K]) per layer: the ranking a budgeted answer draws first, before the exact draw."""
+    bar = 2.0 / u_coop - 2.0
+    out = []
+    for (cells, xy), image in zip(
+        requested_in_frame(request, t_coop_from_ego), certainty, strict=True
+    ):
+        own, inside = own_grid.cell_of(xy)
+        s = np.where(inside, image[np.maximum(own, 0)], np.float32(-1.0))
+        keep = s > bar
+        out.append((cells[keep], s[keep].astype(np.float32)))
+    return out[0], out[1]
+
+
+def narrowed(
+    request: CpmRequestData,
+    candidates: tuple[tuple[NDArray[np.intp], F32], tuple[NDArray[np.intp], F32]],
+    k: int,
+) -> tuple[CpmRequestData, tuple[int, int]]:
+    """The request restricted to the k candidate cells of both layers with the most own-map
+    evidence (ties: layer, then cell), and per layer how many candidates it leaves out."""
+    (road, s_road), (obj, s_obj) = candidates
+    score = np.concatenate([s_road, s_obj])
+    which = np.concatenate([np.zeros(len(road), np.int8), np.ones(len(obj), np.int8)])
+    cells = np.concatenate([road, obj])
+    top = np.lexsort((cells, which, -score))[: max(k, 0)]
+    masks = []
+    for i in (0, 1):
+        m = np.zeros(request.grid.num_cells, np.bool_)
+        m[cells[top][which[top] == i]] = True
+        masks.append(m)
+    left = (len(road) - int(masks[0].sum()), len(obj) - int(masks[1].sum()))
+    return replace(request, road_mask=masks[0], object_mask=masks[1]), left
 
 
 class BudgetEstimator:

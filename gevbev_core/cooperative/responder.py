@@ -8,9 +8,17 @@ from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from enum import Enum
+from functools import cached_property
 from typing import TYPE_CHECKING
 
-from gevbev_core.cooperative.budget import fit_to_budget
+import numpy as np
+
+from gevbev_core.cooperative.budget import (
+    CELLS_PER_BYTE,
+    fit_to_budget,
+    narrowed,
+    own_map_candidates,
+)
 from gevbev_core.cpm.select import (
     CpmRequestData,
     CpmResponseData,
@@ -18,7 +26,7 @@ from gevbev_core.cpm.select import (
     StageTwoShare,
     make_response,
 )
-from gevbev_core.data.types import F64
+from gevbev_core.data.types import F32, F64, GridSpec
 from gevbev_core.errors import ConfigError
 from gevbev_core.evidential.field import EvidenceField
 
@@ -33,13 +41,34 @@ __all__ = ["Answer", "AnswerKind", "FrameEvidence", "Responder"]
 class FrameEvidence:
     """What a CAV answers from, for one LiDAR frame: its road and object evidence (sensor
     frame; None for a model without evidence, which cannot answer), its pose
-    t_map_from_sensor float64[4, 4] and its stage-two share (proposals, keypoints)."""
+    t_map_from_sensor float64[4, 4], its stage-two share (proposals, keypoints) and the grid
+    of its own map (own_grid, sensor frame; None: unknown), on which a budgeted answer ranks
+    the requested cells before drawing the best of them (own_certainty)."""
 
     stamp_ns: int
     t_map_from_sensor: F64
     road: EvidenceSource | None
     object: EvidenceSource | None
     share: StageTwoShare | None = None
+    own_grid: GridSpec | None = None
+
+    @cached_property
+    def own_certainty(self) -> tuple[F32, F32] | None:
+        """Per layer float32[H*W] of own_grid: e_fg + e_bg at each cell centre, -1 where
+        unobserved (None without own_grid or evidence fields). Computed once per frame."""
+        road, obj, grid = self.road, self.object, self.own_grid
+        if grid is None or not (
+            isinstance(road, EvidenceField) and isinstance(obj, EvidenceField)
+        ):
+            return None
+        from gevbev_core.evidential.field import rasterize_shared
+
+        out = []
+        for idx, ev in rasterize_shared([road, obj], grid):
+            image = np.full(grid.num_cells, -1.0, np.float32)
+            image[idx] = ev.sum(axis=1)
+            out.append(image)
+        return out[0], out[1]
 
     @staticmethod
     def of_prediction(
@@ -47,11 +76,12 @@ class FrameEvidence:
         t_map_from_sensor: F64,
         prediction: Prediction,
         keypoints: Keypoints | None,
+        own_grid: GridSpec | None = None,
     ) -> FrameEvidence:
         """A frame's evidence from the model's Prediction: its evidence fields prepared for
         queries now (their search structures, before a request needs them; a softmax field,
         the bev ablation's, cannot answer: None), its proposals and `keypoints` as the
-        stage-two share (None: not shared)."""
+        stage-two share (None: not shared), the grid of its own map."""
         road, obj = prediction.road, prediction.object
         fields = [f if isinstance(f, EvidenceField) else None for f in (road, obj)]
         for f in fields:
@@ -60,7 +90,7 @@ class FrameEvidence:
         d = prediction.detections
         return FrameEvidence(
             stamp_ns, t_map_from_sensor, fields[0], fields[1],
-            StageTwoShare(d.boxes, d.scores, keypoints),
+            StageTwoShare(d.boxes, d.scores, keypoints), own_grid,
         )  # fmt: skip
 
 
@@ -145,6 +175,7 @@ class Responder:
         self.validate()
         self._frames: OrderedDict[int, FrameEvidence] = OrderedDict()
         self._waiting: list[tuple[CpmRequestData, float]] = []
+        self._budgets_seen = False
         self._lock = threading.Lock()
 
     def validate(self) -> None:
@@ -159,23 +190,64 @@ class Responder:
         share = frame.share
         if share is not None and not request.stage_two and share.keypoints is not None:
             share = StageTwoShare(share.boxes, share.scores, None, share.problems)
-        response = make_response(
-            request,
-            frame.road,
-            frame.object,
-            frame.t_map_from_sensor,
-            self.u_coop,
-            sender_id=self.sender_id,
-            stamp_ns=frame.stamp_ns,
-            share=share,
-        )
         size_of = self.size_of
         if request.byte_budget <= 0 or size_of is None:
-            return response
+            return self._draw(request, frame, share)
+        budgeted = self._budgeted(request, frame, share, size_of)
+        if budgeted is not None:
+            return budgeted
         fitted, omitted = fit_to_budget(
-            response, request.byte_budget, lambda r: size_of(request, r)
+            self._draw(request, frame, share),
+            request.byte_budget,
+            lambda r: size_of(request, r),
         )
         return replace(fitted, omitted=omitted)
+
+    def _draw(
+        self, request: CpmRequestData, frame: FrameEvidence, share: StageTwoShare | None
+    ) -> CpmResponseData:
+        """make_response: the frame's fields drawn at every cell `request` asks for."""
+        assert frame.road is not None and frame.object is not None
+        return make_response(
+            request, frame.road, frame.object, frame.t_map_from_sensor, self.u_coop,
+            sender_id=self.sender_id, stamp_ns=frame.stamp_ns, share=share,
+        )  # fmt: skip
+
+    def _budgeted(
+        self,
+        request: CpmRequestData,
+        frame: FrameEvidence,
+        share: StageTwoShare | None,
+        size_of: Callable[[CpmRequestData, CpmResponseData], int],
+    ) -> CpmResponseData | None:
+        """A budgeted answer drawing only the most promising requested cells: ranked by the
+        frame's own map (own_map_candidates), the best CELLS_PER_BYTE x budget are drawn
+        exactly and fitted (fit_to_budget: most certain first); while that fits without a cut,
+        twice as many. The candidates never drawn count as omitted. None: no own map to rank
+        on, or the budget may hold every candidate: the caller draws every requested cell
+        (the ranking misses cells at the edge of the own map's coverage)."""
+        self._budgets_seen = True
+        certainty, grid = frame.own_certainty, frame.own_grid
+        if certainty is None or grid is None:
+            return None
+        t_coop_from_ego = np.linalg.inv(frame.t_map_from_sensor) @ request.t_map_from_ego
+        candidates = own_map_candidates(request, certainty, grid, t_coop_from_ego, self.u_coop)
+        total = sum(len(c) for c, _ in candidates)
+        k = int(CELLS_PER_BYTE * request.byte_budget)
+        while k < total:
+            sub, left = narrowed(request, candidates, k)
+            fitted, omitted = fit_to_budget(
+                self._draw(sub, frame, share),
+                request.byte_budget,
+                lambda r: size_of(request, r),
+            )
+            if omitted.road + omitted.object > 0:  # the budget is full
+                cut = replace(
+                    omitted, road=omitted.road + left[0], object=omitted.object + left[1]
+                )
+                return replace(fitted, omitted=cut)
+            k *= 2
+        return None
 
     def submit(self, request: CpmRequestData) -> list[Answer]:
         """A request arrived: its answer now, or [] while its frame is still coming (and the
@@ -192,7 +264,11 @@ class Responder:
         return dropped + self._serve()
 
     def add_frame(self, frame: FrameEvidence) -> list[Answer]:
-        """A frame was processed: keep it, answer the requests waiting for it."""
+        """A frame was processed: keep it, answer the requests waiting for it. Once budgeted
+        requests came, its own-map ranking is made now (the caller's thread), not on the
+        answer path."""
+        if self._budgets_seen:
+            _ = frame.own_certainty
         with self._lock:
             self._frames[frame.stamp_ns] = frame
             self._frames.move_to_end(frame.stamp_ns)

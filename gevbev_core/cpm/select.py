@@ -30,6 +30,7 @@ __all__ = [
     "make_request",
     "make_response",
     "planar",
+    "requested_in_frame",
     "road_cells_in_frame",
 ]
 
@@ -99,6 +100,19 @@ def _cell_centers(grid: GridSpec, cells: NDArray[np.intp]) -> F64:
     xs = grid.origin_x + (col + 0.5) * grid.resolution
     ys = grid.origin_y + (row + 0.5) * grid.resolution
     return np.stack([xs, ys], axis=1)
+
+
+def requested_in_frame(
+    request: CpmRequestData, t_coop_from_ego: F64
+) -> tuple[tuple[NDArray[np.intp], F64], tuple[NDArray[np.intp], F64]]:
+    """Per layer (road, object) the requested cells intp[K] and their centres float64[K, 2]
+    moved into the coop's frame (t_coop_from_ego float64[4, 4], see planar)."""
+    rot, shift = planar(t_coop_from_ego)
+    out = []
+    for mask in (request.road_mask, request.object_mask):
+        cells = np.flatnonzero(mask)
+        out.append((cells, _cell_centers(request.grid, cells) @ rot.T + shift))
+    return out[0], out[1]
 
 
 def make_request(u_ego: F32, cared: BoolA | None, u_threshold: float) -> BoolA:

@@ -205,7 +205,7 @@ class CavNode:
                 self.counters.add("keypoints_not_encodable")
                 self.log.error(f"keypoints not shared: {exc}")
                 kp = None
-        frame = FrameEvidence.of_prediction(stamp_ns, pose, pred, kp)
+        frame = FrameEvidence.of_prediction(stamp_ns, pose, pred, kp, self.grid)
         elapsed = time.monotonic() - started
         self.processing_ms.append(1000 * elapsed)
         self.publish_outputs(stamp_ns, pose, pred, elapsed)

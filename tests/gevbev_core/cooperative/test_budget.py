@@ -7,8 +7,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from gevbev_core.cooperative import BudgetEstimator, Responder, fit_to_budget
-from gevbev_core.cooperative.budget import certainty
+from gevbev_core.cooperative import BudgetEstimator, FrameEvidence, Responder, fit_to_budget
+from gevbev_core.cooperative.budget import certainty, own_map_candidates
 from gevbev_core.cpm.encoding import encode_compact
 from gevbev_core.cpm.keypoint_encoding import encode_keypoints
 from gevbev_core.cpm.select import (
@@ -21,6 +21,7 @@ from gevbev_core.cpm.select import (
 )
 from gevbev_core.data.types import GridSpec
 from gevbev_core.errors import ConfigError
+from gevbev_core.evidential.field import EvidenceField
 from gevbev_core.model.keypoints import Keypoints
 from tests.gevbev_core.cooperative.test_cooperative import _frame
 from tests.gevbev_core.cpm.fields import rigid
@@ -227,3 +228,74 @@ def test_budget_estimator_starts_from_a_known_link_rate() -> None:
     assert BudgetEstimator(initial_bytes=10).budget() == est.floor_bytes
     with pytest.raises(ConfigError, match="initial_bytes"):
         BudgetEstimator(initial_bytes=-1)
+
+
+def _lattice_frame(own_grid: GridSpec | None) -> FrameEvidence:
+    """A CAV's frame whose road and object fields have their centres on the cells of its own
+    0.4 m map (as the distribution head puts them), its pose not the identity."""
+    rng = np.random.default_rng(11)
+    own = GridSpec.centered(6.0, 0.4)
+    centres = own.cell_centers()[rng.random(own.num_cells) < 0.5]
+    n = len(centres)
+    sig = rng.uniform(0.2, 0.7, (n, 4)).astype(np.float32)
+    road, obj = (
+        EvidenceField(centres, rng.gamma(0.6, 2.0, (n, 2)).astype(np.float32), sig, "coop")
+        for _ in range(2)
+    )
+    return FrameEvidence(100, rigid(31.0, 0.5, 0.6), road, obj, None, own_grid)
+
+
+def test_a_budgeted_answer_draws_the_cells_its_own_map_ranks_first() -> None:
+    request = _request()
+    ranked, exact = _lattice_frame(GridSpec.centered(6.0, 0.4)), _lattice_frame(None)
+    full = Responder("coop").answer(request, exact)
+    assert full is not None and len(full.road) > 100 and len(full.object) > 100
+    want = {
+        layer: dict(
+            zip(full.layer(layer).cells.tolist(), full.layer(layer).evidence.tolist(), strict=True)
+        )
+        for layer in ("road", "object")
+    }
+    empty = replace(full, road=LayerEvidence(), object=LayerEvidence())
+    for share in (0.15, 0.3):
+        budget = int(
+            size_of(request, empty) + share * (size_of(request, full) - size_of(request, empty))
+        )
+        small = Responder("coop", size_of=size_of).answer(
+            replace(request, byte_budget=budget), ranked
+        )
+        reference = Responder("coop", size_of=size_of).answer(
+            replace(request, byte_budget=budget), exact
+        )
+        assert small is not None and reference is not None
+        assert size_of(request, small) <= budget and small.omitted.road + small.omitted.object > 0
+        # ranked on the own map: what it sent and left out are the own map's candidates
+        assert vars(ranked).get("own_certainty") is not None
+        cands = own_map_candidates(
+            request, ranked.own_certainty, ranked.own_grid,
+            np.linalg.inv(ranked.t_map_from_sensor) @ request.t_map_from_ego, 1.0,
+        )  # type: ignore[arg-type]  # fmt: skip
+        for (cells, _), layer in zip(cands, ("road", "object"), strict=True):
+            sent = small.layer(layer).cells
+            assert np.isin(sent, cells).all()
+            assert len(sent) + getattr(small.omitted, layer) == len(cells)
+        # what it sends is drawn exactly, as the unbudgeted answer has it
+        for layer in ("road", "object"):
+            got = small.layer(layer)
+            assert len(got) > 0
+            np.testing.assert_array_equal(
+                got.evidence, np.asarray([want[layer][c] for c in got.cells.tolist()], np.float32)
+            )
+        # and about as certain as ranking every cell by its exact draw
+        mass = [
+            float(sum(certainty(r.layer(x)).sum() for x in ("road", "object")))
+            for r in (small, reference)
+        ]
+        assert mass[0] >= 0.9 * mass[1], mass
+    # a budget that holds everything: exactly the unbudgeted answer (every requested cell drawn)
+    roomy = Responder("coop", size_of=size_of).answer(
+        replace(request, byte_budget=2 * size_of(request, full)), ranked
+    )
+    assert roomy is not None and not roomy.omitted.any
+    for layer in ("road", "object"):
+        np.testing.assert_array_equal(roomy.layer(layer).cells, full.layer(layer).cells)
