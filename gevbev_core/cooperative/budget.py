@@ -3,13 +3,16 @@ responses arrived, and the responder's rule for fitting an answer into it.
 
 The ego (BudgetEstimator) asks each CAV for at most `byte_budget` bytes per response: what
 its link delivers before the deadline. After each closed request it splits every answer's wait
-into the CAV's part (request published -> answer published: the answer's DDS source
-timestamp) and the link's (answer published -> received), and scales the budget so that the
-link's part fits what the CAVs leave of a target share of the deadline window (a
-multiplicative controller, bounded per step); an incomplete request (an answer missing or
-late) halves it. When the CAVs' part alone fills the target share, fewer bytes would not help:
-the budget is held, and counted (`held`). Without source timestamps the whole wait counts as
-link time. Before the first observation the budget is 0: unlimited.
+into the CAV's part (request published -> answer published, the answer's DDS source
+timestamp: the request's way to the CAV and the CAV's answer) and the link's (answer
+published -> received), and scales the budget so that the link's part fits what the CAVs'
+part leaves of a target share of the deadline window (a multiplicative controller, bounded
+per step); an incomplete request (an answer missing or late) halves it, and so does one whose
+CAVs' part alone filled the target share (counted, `cpu_bound`): a smaller budget is a
+shorter answer, since the CAV draws only what its budget can carry (Responder). Without
+source timestamps (or with one outside [request published, received]: clock skew) the whole
+wait counts as link time. Before the first observation the budget is 0 (unlimited) or the
+link's nominal share (for_link).
 
 The CAV (fit_to_budget) answers the most useful requested cells first. Every requested cell
 has ego uncertainty >= the request's threshold (a bitmask says no more), so the CAV ranks
@@ -192,7 +195,7 @@ class BudgetEstimator:
         self.target, self.step = target, step
         self.floor_bytes, self.start_bytes = floor_bytes, start_bytes
         self._budget = initial_bytes and max(initial_bytes, floor_bytes)
-        self.held = 0  # requests whose budget was held: the CAVs' answer time filled the window
+        self.cpu_bound = 0  # requests whose CAVs' part alone filled the target share
         self._lock = threading.Lock()
 
     @classmethod
@@ -202,7 +205,7 @@ class BudgetEstimator:
         est = cls()
         if rate_bps > 0 and deadline_s > 0:
             share = rate_bps / 8.0 * est.target * deadline_s / max(senders, 1)
-            est = cls(initial_bytes=int(share))
+            est = cls(initial_bytes=max(int(share), 1))
         return est
 
     def budget(self) -> int:
@@ -218,22 +221,24 @@ class BudgetEstimator:
         arrivals: list[tuple[int, int, int]],
         complete: bool,
     ) -> int:
-        """Learn from one closed request: arrivals (sent ns, arrival ns, wire bytes) of every
-        decoded answer it got, fused or late (sent: 0 when unknown); complete: every expected
-        CAV's answer was fused. The new budget."""
+        """Learn from one closed request: arrivals (sent ns, arrival ns, wire bytes) of the
+        decoded answers it held when it closed (fused, or stamped past the deadline; one that
+        came after the close is not among them), sent 0 when unknown; complete: every
+        expected CAV's answer was fused. The new budget."""
         with self._lock:
             window = deadline_ns - opened_ns
-            answering = max((s - opened_ns for s, _, _ in arrivals if s > 0), default=0)
-            if arrivals and answering >= self.target * window:
-                self.held += 1  # the CAVs' own time fills the window: bytes are not the cause
-                return self._budget
-            sent = max((b for _, _, b in arrivals), default=0)
+            # when each answer was published; unknown or impossible (skew): at the request
+            spans = [(s if opened_ns <= s <= t else opened_ns, t, b) for s, t, b in arrivals]
+            answering = max((s - opened_ns for s, _, _ in spans), default=0)
+            sent = max((b for _, _, b in spans), default=0)
             base = self._budget or sent or self.start_bytes
-            if not complete or not arrivals:
+            cpu_bound = bool(spans) and answering >= self.target * window
+            self.cpu_bound += cpu_bound
+            if cpu_bound or not complete or not spans:
                 new = base / 2.0
             else:
-                link = max(*(t - max(s, opened_ns) for s, t, _ in arrivals), 1)
-                room = self.target * window - max(answering, 0)
+                link = max(*(t - s for s, t, _ in spans), 1)
+                room = self.target * window - answering
                 new = float(np.clip(sent * room / link, base / self.step, base * self.step))
                 if sent < base:  # the CAVs had less to say: grow slowly past what they sent
                     new = min(new, max(base, self.step * sent))

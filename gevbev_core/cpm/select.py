@@ -249,7 +249,9 @@ class StageTwoShare:
 @dataclass(frozen=True)
 class Omitted:
     """What a response left out to fit the request's byte budget: cells with evidence per
-    layer, and whether the stage-two keypoints were."""
+    layer, and whether the stage-two keypoints were. Cells a budgeted answer never drew are
+    counted by the sender's own map (Responder: an estimate, off by the cells at its
+    coverage's edge)."""
 
     road: int = 0
     object: int = 0

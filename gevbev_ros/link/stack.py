@@ -227,9 +227,9 @@ def run_pass(
         for stage, times in f.get("answer_stages_ms", {}).items():
             stages.setdefault(stage, []).extend(times)
     out["answer_stages_ms_p50"] = {s: float(np.percentile(t, 50)) for s, t in stages.items() if t}
-    # requests whose byte budget the ego held: the CAVs' answer time alone filled the window
+    # requests whose CAVs' part (request -> answer published) alone filled the budget's target
     ego_counters = node_final(ego_node.lines, "ego_node").get("counters", {})
-    out["budget_held"] = int(ego_counters.get("budget_held", 0))
+    out["budget_cpu_bound"] = int(ego_counters.get("budget_cpu_bound", 0))
     out["replay_s"] = round(replay_s, 2)
     out["domain_id"] = domain
     out["dropped_packets"] = net.dropped()

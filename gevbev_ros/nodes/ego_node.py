@@ -276,9 +276,9 @@ class EgoNode:
         # the fused map is out: budgets, boxes, logs and stats do not delay it
         if self.budgets:
             budget = self.budgets[pending.mode]
-            held = budget.held
+            cpu_bound = budget.cpu_bound
             budget.observe_outcome(out)
-            self.counters.add("budget_held", budget.held - held)
+            self.counters.add("budget_cpu_bound", budget.cpu_bound - cpu_bound)
         boxes = self.publish_boxes(out) if primary else None
         for line in out.problems:
             self.log.warning(line)

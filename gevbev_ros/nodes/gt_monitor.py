@@ -173,7 +173,12 @@ class GtMonitor:
         if own is None:
             return {}
         if not isinstance(own, dict):
-            own = dict(zip(("road", "object"), own.on_grid(self.grid), strict=True))
+            try:
+                own = dict(zip(("road", "object"), own.on_grid(self.grid), strict=True))
+            except Exception as exc:  # the fused map is still scored, without ego-only IoUs
+                self.counters.add("bad_ego_map")
+                self.log.error(f"ego map {stamp_ns}: {exc}")
+                own = {}
             self.recent[key] = own
         return own
 

@@ -178,7 +178,8 @@ def _simulate(
         ok = arrival <= 100_000_000 and not lost
         met.append(ok)
         one = (sent if stamped else 0, arrival, size)
-        arrivals = [one] * (1 if lost else 2)
+        # a late answer came after the deadline closed the request: the ego never learns it
+        arrivals = [one] * (1 if lost else 2) if arrival <= 100_000_000 else []
         est.observe(opened_ns=0, deadline_ns=100_000_000, arrivals=arrivals, complete=ok)
     return met, est
 
@@ -204,20 +205,27 @@ def test_budget_estimator_leaves_the_cavs_answer_time_out_of_the_link_time() -> 
     # The CAVs need 40 ms to answer: the link has what is left of the target share (60 - 40 ms
     # = 20 ms: 2 x 7.5 KB at 6 Mbit/s); the estimator settles there and meets the deadline.
     met, est = _simulate(6e6, 300_000, 40, answer_ms=40.0)
-    assert all(met[15:]) and 7_000 < est.budget() <= 7_500 and est.held == 0
-    # Answering alone takes 70 ms of a 60 ms target: no budget meets it; held, not cut.
+    assert all(met[15:]) and 7_000 < est.budget() <= 7_500 and est.cpu_bound == 0
+    # Near it, one observation lands on it: from 8 KB (link part 21.3 ms after 40 ms of
+    # answering) the link's part alone scales the budget to exactly 7.5 KB; unstamped, the
+    # whole wait counts as link time and the budget stays above what fits.
+    stamped, blind = BudgetEstimator(initial_bytes=8_000), BudgetEstimator(initial_bytes=8_000)
+    arrival = int(40e6 + 2 * 8_000 * 8 / 6e6 * 1e9)
+    for e, sent in ((stamped, 40_000_000), (blind, 0)):
+        e.observe(
+            opened_ns=0, deadline_ns=100_000_000, arrivals=[(sent, arrival, 8_000)] * 2,
+            complete=True,
+        )  # fmt: skip
+    assert stamped.budget() == 7_500 and blind.budget() > 7_800
+    # Answering alone takes 70 ms of a 60 ms target: counted; the budget shrinks (a smaller
+    # budget is a shorter answer for a CAV that narrows its draw) and the link part fits.
     met, est = _simulate(6e6, 300_000, 20, answer_ms=70.0)
-    assert est.budget() == 0 and est.held == 20 and not any(met)
-    # Without source timestamps that is not seen: the budget falls to the floor for nothing.
-    _, blind = _simulate(6e6, 300_000, 20, answer_ms=70.0, stamped=False)
-    assert blind.budget() == blind.floor_bytes and blind.held == 0
-    # Once learned, a CPU-bound request leaves the budget where it was.
-    est = BudgetEstimator()
-    learned = est.observe(opened_ns=0, deadline_ns=100, arrivals=[(10, 50, 4000)], complete=True)
-    assert est.observe(opened_ns=0, deadline_ns=100, arrivals=[(80, 99, 100)], complete=False) == (
-        learned
-    )
-    assert est.held == 1
+    assert est.cpu_bound >= 10 and est.budget() == est.floor_bytes and all(met[-5:])
+    # A sender clock ahead of the ego's (published "after" it arrived): counted as unstamped
+    ahead, plain = BudgetEstimator(initial_bytes=8_000), BudgetEstimator(initial_bytes=8_000)
+    ahead.observe(opened_ns=0, deadline_ns=100, arrivals=[(90, 50, 8_000)], complete=True)
+    plain.observe(opened_ns=0, deadline_ns=100, arrivals=[(0, 50, 8_000)], complete=True)
+    assert ahead.budget() == plain.budget() and ahead.cpu_bound == 0
 
 
 def test_budget_estimator_starts_from_a_known_link_rate() -> None:
