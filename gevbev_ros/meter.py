@@ -84,7 +84,7 @@ def measure(
         return record
     from rclpy.serialization import deserialize_message, serialize_message
 
-    from gevbev_ros.bridge.cpm import stage_two_bytes
+    from gevbev_ros.bridge.cpm import wire_size
 
     msg = deserialize_message(raw, msg_class)
     modes = {} if modes is None else modes
@@ -97,12 +97,12 @@ def measure(
             "cells_omitted": int(msg.road_omitted) + int(msg.object_omitted),
             "keypoints_omitted": bool(msg.keypoints_omitted),
         }
-        for layer in LAYERS:
-            part = getattr(msg, layer)
-            record.layer_bytes[layer] = len(serialize_message(part)) - 4
-            record.layer_cells[layer] = int(part.num_cells)
-        record.layer_bytes[STAGE_TWO] = stage_two_bytes(msg)
-        record.layer_bytes[SECURITY] = len(serialize_message(msg.security)) - 4
+        size = wire_size(msg, len(raw))  # as the ego_node counts what it received
+        record.layer_bytes = {
+            "road": size.road, "object": size.object, STAGE_TWO: size.stage_two,
+            SECURITY: size.security,
+        }  # fmt: skip
+        record.layer_cells = {layer: int(getattr(msg, layer).num_cells) for layer in LAYERS}
     elif msgtype == CPM_REQUEST:
         record.sender = msg.ego_id
         record.mode = request_mode(int(msg.strategy), float(msg.u_threshold))
