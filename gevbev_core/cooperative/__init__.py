@@ -18,6 +18,7 @@ from gevbev_core.cooperative.responder import (
     FrameEvidence,
     Responder,
 )
+from gevbev_core.cooperative.session import EgoSession
 
 __all__ = [
     "Admission",
@@ -26,6 +27,7 @@ __all__ = [
     "AnswerTimes",
     "Arrival",
     "BudgetEstimator",
+    "EgoSession",
     "EgoView",
     "FrameEvidence",
     "FusedBoxes",

@@ -4,8 +4,9 @@ Per ego map and request mode (cpm_all, cpm_road: only HD-map road cells, share_a
 cell) it publishes a CpmRequest, collects the answers until every listed CAV answered or the
 deadline passed (default 50 ms), fuses them and publishes the fused map (the first mode's),
 the late-fused boxes refined by stage two, and FusionStats per mode. The logic is
-gevbev_core.cooperative's (RequestPlanner, PendingTable, fuse_pending, fuse_boxes); fusion
-runs on a worker thread. Topics are private (the demo remaps them, docs/dataflow.md):
+gevbev_core.cooperative's (EgoSession: planning, the pending table, fusion, byte budgets;
+fuse_boxes); fusion runs on a worker thread. Topics are private (the demo remaps them,
+docs/dataflow.md):
   in   ~/input/evidential_map (the ego's own cav_node), ~/input/proposals, ~/input/keypoints,
        ~/input/hd_map nav_msgs/OccupancyGrid (latched), ~/input/cpm_response/cav_<id> per CAV
   out  ~/output/cpm_request, ~/output/fused_map, ~/output/fused_boxes, ~/output/stats,
@@ -25,18 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from gevbev_core.cooperative import (
-    Admission,
-    Arrival,
-    BudgetEstimator,
-    OwnShares,
-    Pending,
-    PendingTable,
-    RequestMode,
-    RequestPlanner,
-    fuse_boxes,
-    fuse_pending,
-)
+from gevbev_core.cooperative import Admission, Arrival, EgoSession, OwnShares, fuse_boxes
 from gevbev_core.data.types import Boxes3D, GridSpec
 from gevbev_core.trust import Gate
 from gevbev_ros.bridge.boxes import box_markers, from_box_array, to_box_array
@@ -50,7 +40,7 @@ from gevbev_ros.bridge.security import RESPONSE_DEPTH, receive, sign_to_wire, su
 from gevbev_ros.bridge.stats import fusion_stats_to_msg
 from gevbev_ros.bridge.wire import wire_bytes
 from gevbev_ros.diagnostics import Health, Reporter
-from gevbev_ros.node_params import MODES, EgoNodeParams
+from gevbev_ros.node_params import EgoNodeParams
 from gevbev_ros.params import Counters, declare, watch_live
 from gevbev_ros.spin import run_node
 from gevbev_ros.weights import load_roi_head
@@ -75,32 +65,19 @@ class EgoNode:
 
         if not params.ego_id:
             raise ValueError("ego_node: parameter ego_id is required (e.g. -p ego_id:=641)")
-        if not params.modes or any(m not in MODES for m in params.modes):
-            raise ValueError(f"ego_node: modes must be among {MODES}, got {params.modes}")
         self.node, self.params, self.log = node, params, node.get_logger()
         self.gate = Gate.open(params.security, params.keys_dir, params.ego_id)
-        self.modes = [RequestMode(m) for m in params.modes]
         self.grid = GridSpec.centered(params.grid_extent, params.grid_resolution)
         self.frame_id = f"cav_{params.ego_id}/lidar"
         self.ego_box = params.ego_box()  # the ego's own car: dropped from the fused boxes
-        self.expected = [c for c in params.cavs if c and c != params.ego_id]
         self.roi_head = load_roi_head(params.checkpoint) if params.stage_two else None
         if params.stage_two and self.roi_head is None:
             self.log.warning("stage_two: the checkpoint has no RoI head; boxes stay stage one")
-        self.planner = RequestPlanner(
-            params.ego_id,
-            u_ego=params.u_ego,
-            deadline_ns=int(params.deadline_ms * 1e6),
-            stage_two_mode=self.modes[0] if self.roi_head is not None else None,
-        )
-        self.table = PendingTable(self.expected)
-        # rate-adaptive answers: per mode the byte budget learned from earlier arrivals
-        rate, window = params.link_rate_mbit * 1e6, params.deadline_ms / 1000
-        self.budgets = {
-            m.value: BudgetEstimator.for_link(rate, window, len(self.expected))
-            for m in self.modes
-            if params.adaptive_budget
-        }
+        self.session = EgoSession(
+            params.ego_id, params.cavs, params.modes, u_ego=params.u_ego,
+            deadline_ms=params.deadline_ms, stage_two=self.roi_head is not None,
+            adaptive_budget=params.adaptive_budget, link_rate_mbit=params.link_rate_mbit,
+        )  # fmt: skip
         self.counters = Counters()
         health = Health(["evidential_map"], WARN_ON, stale_s=params.input_timeout)
         self.health = Reporter(node, health, f"gevbev/ego_node/{params.ego_id}", params.ego_id)
@@ -115,8 +92,7 @@ class EgoNode:
         self.pub_request = pub(CpmRequest, "~/output/cpm_request", cpm)
         self.pub_fused = pub(EvidentialMap, "~/output/fused_map", rel)
         self.pub_by_mode = {
-            m.value: pub(EvidentialMap, f"~/output/by_mode/{m.value}/fused_map", rel)
-            for m in self.modes
+            m: pub(EvidentialMap, f"~/output/by_mode/{m}/fused_map", rel) for m in params.modes
         }
         self.pub_boxes = pub(BoxArray, "~/output/fused_boxes", rel)
         self.pub_stats = pub(FusionStats, "~/output/stats", rel)
@@ -135,7 +111,7 @@ class EgoNode:
         # deep reader queues against floods (docs/security.md), no lifespan (a late answer is
         # still counted late); the lifespan and KEEP_LAST 4 are the writers'
         deep = cpm_qos(params.cpm_reliability, depth=RESPONSE_DEPTH)
-        for cav in self.expected:
+        for cav in self.session.expected:
             topic = f"~/input/cpm_response/cav_{cav}"
             subscribe_draining(node, CpmResponse, topic, self.on_response, deep)
         node.create_timer(0.005, self.check_deadlines)
@@ -145,9 +121,9 @@ class EgoNode:
     def set_live(self, name: str, value: Any) -> None:
         """A live parameter changed (u_ego, deadline_ms): the next request uses it."""
         if name == "u_ego":
-            self.planner.u_ego = value
+            self.session.set_u_ego(value)
         elif name == "deadline_ms":
-            self.planner.deadline_ns = int(value * 1e6)
+            self.session.set_deadline_ms(value)
         self.log.info(f"parameter {name} := {value}")
 
     def now_ns(self) -> int:
@@ -193,14 +169,10 @@ class EgoNode:
             self.log.error(f"ego map {msg.header.stamp.sec}.{msg.header.stamp.nanosec}: {exc}")
             return
         self.counters.add("maps")
-        for mode in self.modes:
-            now = self.now_ns()
-            budget = self.budgets[mode.value].budget() if self.budgets else 0
-            request = self.planner.plan(view, mode, now_ns=now, byte_budget=budget)
+        for mode, request in self.session.plan(view, self.now_ns()):
             if request is None:
                 self.counters.add(f"no_hd_map_for_{mode.value}")
                 continue
-            self.table.open(Pending(mode.value, request, view, now))
             self.pub_request.publish(sign_to_wire(request_to_msg(request, frame_id), self.gate))
             self.counters.add(f"requests_{mode.value}")
 
@@ -216,8 +188,8 @@ class EgoNode:
         )
         if msg is None:
             return
-        seq = int(msg.request_seq)
-        request = self.table.request(seq)
+        seq, table = int(msg.request_seq), self.session.table
+        request = table.request(seq)
         channels = self.roi_head.config.keypoint_channels if self.roi_head else None
         # decoded now, while the other answers are on their way
         response, problem = decode_response(msg, request, keypoint_channels=channels)
@@ -230,9 +202,9 @@ class EgoNode:
             return
         size = wire_size(msg, len(raw))
         arrival = Arrival(msg.sender_id, arrival_ns, response, size, problem, sent_ns(info))
-        admission, done = self.table.add(seq, arrival)
+        admission, done = self.session.admit(seq, arrival)
         if admission in (Admission.LATE, Admission.UNKNOWN):
-            closed = self.table.closed_at(seq)
+            closed = table.closed_at(seq)
             self.counters.add("responses_late" if closed else "responses_unmatched")
             after = f"{(arrival_ns - closed) / 1e6:.0f} ms after" if closed else "without"
             self.log.warning(f"response from {msg.sender_id!r} to seq {seq}: {after} its request")
@@ -241,7 +213,7 @@ class EgoNode:
 
     def check_deadlines(self) -> None:
         now = self.now_ns()
-        for pending in self.table.due(now):
+        for pending in self.session.due(now):
             self.worker.submit(self.finish, pending, now)
 
     # ------------------------------------------------------------------ fusion (worker)
@@ -253,8 +225,8 @@ class EgoNode:
             self.log.error(f"fusion of request {pending.request.seq}: {exc}")
 
     def fuse(self, pending: Any, closed_ns: int) -> None:
-        out = fuse_pending(pending, closed_ns, expected=self.expected)
-        request, primary = pending.request, pending.mode == self.modes[0].value
+        out, cpu_bound = self.session.close(pending, closed_ns)
+        request, primary = pending.request, pending.mode == self.session.primary
         by_mode = self.pub_by_mode[pending.mode]
         targets = [self.pub_fused] * primary + [by_mode] * (by_mode.get_subscription_count() > 0)
         if targets:
@@ -273,12 +245,8 @@ class EgoNode:
             for pub, grid in zip(self.pub_viewer, grids, strict=True):
                 pub.publish(grid)
         latency_ms = (self.now_ns() - pending.opened_ns) / 1e6
-        # the fused map is out: budgets, boxes, logs and stats do not delay it
-        if self.budgets:
-            budget = self.budgets[pending.mode]
-            cpu_bound = budget.cpu_bound
-            budget.observe_outcome(out)
-            self.counters.add("budget_cpu_bound", budget.cpu_bound - cpu_bound)
+        # the fused map is out: boxes, logs and stats do not delay it
+        self.counters.add("budget_cpu_bound", int(cpu_bound))
         boxes = self.publish_boxes(out) if primary else None
         for line in out.problems:
             self.log.warning(line)

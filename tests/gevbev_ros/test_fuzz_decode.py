@@ -84,8 +84,8 @@ def nodes(request, ros_env, monkeypatch, tmp_path, checkpoint) -> Iterator[Nodes
     for node, vid in ((cav, COOP), (ego, EGO)):
         node.gate = Gate.open(mode, store, vid, policy=policy)
     ego.on_map(sample("EvidentialMap"))  # opens the ego's requests
-    seq = min(ego.table._open)
-    req = ego.table.request(seq)
+    seq = min(ego.session.table._open)
+    req = ego.session.table.request(seq)
     sender, asker = Gate.open("enforce", store, COOP), Gate.open("enforce", store, EGO)
     request_bytes = sign_to_wire(request_to_msg(req, f"cav_{EGO}/lidar"), asker)
     try:
@@ -141,7 +141,7 @@ def traces(nodes: Nodes) -> int:
     the ego keeps for fusion."""
     n = sum(nodes.cav.counters.values.values()) + sum(nodes.ego.counters.values.values())
     n += nodes.cav.gate.flagged.total() + nodes.ego.gate.flagged.total()
-    return n + sum(len(p.arrivals) for p in nodes.ego.table._open.values())
+    return n + sum(len(p.arrivals) for p in nodes.ego.session.table._open.values())
 
 
 def feed(nodes: Nodes, raw: bytes, cls: Any, callback: Callable[..., None], *,
@@ -191,7 +191,7 @@ def test_mutated_cpm_response_and_request(nodes: Nodes) -> None:
     ego, cav = nodes.ego, nodes.cav
     if enforce:  # nothing mutated got past the gate: every one refused, by reason
         assert cav.counters["requests"] == 1
-        assert sum(len(p.arrivals) for p in ego.table._open.values()) == 1
+        assert sum(len(p.arrivals) for p in ego.session.table._open.values()) == 1
         assert ego.gate.rejected.total() >= 140 and cav.gate.rejected.total() >= 140
     else:  # sign: all admitted and decoded; both outcomes of decoding occur
         assert cav.counters["requests"] > 1 and cav.counters["bad_request"] > 0

@@ -1,0 +1,100 @@
+"""The ego's side of the CPM exchange, for every request mode it runs: plan a request per ego
+map (RequestPlanner), keep it open until every expected CAV answered or its deadline passed
+(PendingTable), fuse what came (fuse_pending) and learn the byte budget from how it came
+(BudgetEstimator, with rate-adaptive answers). The ego_node wires it to topics."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+from gevbev_core.cooperative.budget import BudgetEstimator
+from gevbev_core.cooperative.outcome import FusionOutcome, fuse_pending
+from gevbev_core.cooperative.pending import Admission, Arrival, Pending, PendingTable
+from gevbev_core.cooperative.planner import EgoView, RequestMode, RequestPlanner
+from gevbev_core.cpm.select import CpmRequestData
+from gevbev_core.errors import ConfigError
+
+__all__ = ["EgoSession"]
+
+
+class EgoSession:
+    """Requests of ego `ego_id` to `cavs` (the ego itself is not expected to answer) in
+    `modes` (the first is the primary: its answers carry the stage-two share when
+    stage_two); u_ego and deadline_ms as RequestPlanner's (both may change between frames);
+    adaptive_budget: each request carries a learned byte budget, the first from the radio's
+    nominal link_rate_mbit (0: unknown, unlimited). plan() runs on the executor, close() on
+    the fusion worker: the table and the estimators are thread-safe."""
+
+    def __init__(
+        self,
+        ego_id: str,
+        cavs: Sequence[str],
+        modes: Sequence[str],
+        *,
+        u_ego: float,
+        deadline_ms: float,
+        stage_two: bool,
+        adaptive_budget: bool = False,
+        link_rate_mbit: float = 0.0,
+    ) -> None:
+        known = [m.value for m in RequestMode]
+        if not modes or any(m not in known for m in modes):
+            raise ConfigError(f"ego session: modes must be among {known}, got {list(modes)}")
+        self.modes = [RequestMode(m) for m in modes]
+        self.expected = [c for c in cavs if c and c != ego_id]
+        self.planner = RequestPlanner(
+            ego_id,
+            u_ego=u_ego,
+            deadline_ns=int(deadline_ms * 1e6),
+            stage_two_mode=self.modes[0] if stage_two else None,
+        )
+        self.table = PendingTable(self.expected)
+        rate, window = link_rate_mbit * 1e6, deadline_ms / 1000
+        self.budgets = {
+            m.value: BudgetEstimator.for_link(rate, window, len(self.expected))
+            for m in self.modes
+            if adaptive_budget
+        }
+
+    @property
+    def primary(self) -> str:
+        """The mode whose fused map is the ego's output."""
+        return self.modes[0].value
+
+    def set_u_ego(self, value: float) -> None:
+        self.planner.u_ego = value
+
+    def set_deadline_ms(self, value: float) -> None:
+        self.planner.deadline_ns = int(value * 1e6)
+
+    def plan(self, view: EgoView, now_ns: int) -> list[tuple[RequestMode, CpmRequestData | None]]:
+        """One request per mode for the ego's map `view`, opened at now_ns (None: the mode
+        cannot be asked, CPM_road without the HD map)."""
+        out: list[tuple[RequestMode, CpmRequestData | None]] = []
+        for mode in self.modes:
+            budget = self.budgets[mode.value].budget() if self.budgets else 0
+            request = self.planner.plan(view, mode, now_ns=now_ns, byte_budget=budget)
+            if request is not None:
+                self.table.open(Pending(mode.value, request, view, now_ns))
+            out.append((mode, request))
+        return out
+
+    def admit(self, seq: int, arrival: Arrival) -> tuple[Admission, Pending | None]:
+        """An answer to request `seq` arrived: PendingTable.add (the pending request once
+        every expected CAV answered)."""
+        return self.table.add(seq, arrival)
+
+    def due(self, now_ns: int) -> list[Pending]:
+        """The open requests whose deadline passed, closed now."""
+        return self.table.due(now_ns)
+
+    def close(self, pending: Pending, closed_ns: int) -> tuple[FusionOutcome, bool]:
+        """Fuse a closed request; with adaptive budgets, learn from it. The outcome, and
+        whether the CAVs' own part of the wait alone filled the budget's target share."""
+        out = fuse_pending(pending, closed_ns, expected=self.expected)
+        budget = self.budgets.get(pending.mode)
+        if budget is None:
+            return out, False
+        before = budget.cpu_bound
+        budget.observe_outcome(out)
+        return out, budget.cpu_bound > before

@@ -1,0 +1,66 @@
+"""The ego's session: a request per mode, answers admitted until complete or due, fusion and
+the byte budget learned from how the answers came."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from gevbev_core.cooperative import Admission, Arrival, EgoSession, Responder, WireSize
+from gevbev_core.errors import ConfigError
+from tests.gevbev_core.cooperative.test_cooperative import _frame, view
+
+MS = 1_000_000
+
+
+def test_session_plans_admits_fuses_and_learns_the_budget() -> None:
+    session = EgoSession(
+        "ego", ["ego", "a", "b"], ["cpm_all", "share_all"], u_ego=0.5, deadline_ms=100.0,
+        stage_two=True, adaptive_budget=True, link_rate_mbit=6.0,
+    )  # fmt: skip
+    assert session.expected == ["a", "b"] and session.primary == "cpm_all"
+    planned = session.plan(view(np.random.default_rng(3)), now_ns=0)
+    (m1, cpm_all), (m2, share_all) = planned
+    assert (m1.value, m2.value) == ("cpm_all", "share_all")
+    assert cpm_all is not None and share_all is not None
+    assert cpm_all.stage_two and not share_all.stage_two  # stage two: the primary mode only
+    # each CAV's share of what 6 Mbit/s carry in 60 % of 100 ms
+    assert cpm_all.byte_budget == share_all.byte_budget == 22_500
+    frame = _frame(cpm_all.stamp_ns)
+
+    def arrival(cav: str, sent_ms: float, at_ms: float) -> Arrival:
+        response = Responder(cav).answer(cpm_all, frame)
+        return Arrival(
+            cav, int(at_ms * MS), response, WireSize(total=9_000), "", int(sent_ms * MS)
+        )
+
+    assert session.admit(cpm_all.seq, arrival("a", 5, 10)) == (Admission.ADDED, None)
+    admission, done = session.admit(cpm_all.seq, arrival("b", 5, 30))
+    assert admission is Admission.COMPLETE and done is not None
+    out, cpu_bound = session.close(done, 30 * MS)
+    assert out.result.stats.used == 2 and not cpu_bound
+    # 9 KB took the link 25 ms after 5 ms of answering: 9 KB x (60 - 5) / 25 ms fits
+    assert session.budgets["cpm_all"].budget() == 19_800
+    # share_all was never answered: due at its deadline, fused with nothing, its budget halved
+    assert session.due(99 * MS) == []
+    (late,) = session.due(100 * MS)
+    out, cpu_bound = session.close(late, 100 * MS)
+    assert sorted(out.result.stats.missing) == ["a", "b"] and not cpu_bound
+    assert session.budgets["share_all"].budget() == 11_250
+    # an answer after the close is late; live parameters reach the next request
+    assert session.admit(share_all.seq, arrival("a", 5, 120))[0] is Admission.LATE
+    session.set_u_ego(0.9)
+    session.set_deadline_ms(40.0)
+    again = session.plan(view(np.random.default_rng(3)), now_ns=200 * MS)[0][1]
+    assert again is not None and again.u_threshold == 0.9 and again.deadline_ns == 240 * MS
+
+
+def test_session_without_budgets_and_bad_modes() -> None:
+    session = EgoSession("ego", ["a"], ["cpm_road"], u_ego=0.5, deadline_ms=50.0, stage_two=False)
+    ((mode, request),) = session.plan(view(np.random.default_rng(1), road_cells=False), 0)
+    assert mode.value == "cpm_road" and request is None  # no HD map: nothing to ask
+    assert session.budgets == {}
+    with pytest.raises(ConfigError, match="modes must be among"):
+        EgoSession("ego", ["a"], ["cpm_everything"], u_ego=0.5, deadline_ms=50.0, stage_two=False)
+    with pytest.raises(ConfigError, match="modes must be among"):
+        EgoSession("ego", ["a"], [], u_ego=0.5, deadline_ms=50.0, stage_two=False)
