@@ -11,7 +11,9 @@ import numpy as np
 import torch
 from numpy.typing import NDArray
 
-from gevbev_core.model import Backbone, BackboneConfig, PointBatch
+from gevbev_core.model.config import BackboneConfig
+from gevbev_core.model.sparse.backbone import Backbone
+from gevbev_core.model.sparse.voxelize import PointBatch
 
 
 def ring_cloud(

@@ -40,7 +40,10 @@ from gevbev_core.data.sample import Sample, build_sample, count_points_in_boxes
 from gevbev_core.data.synth.generate import make_scenario, render_frame
 from gevbev_core.data.types import ScenarioFrame
 from gevbev_core.model.gevbev import ModelConfig
-from gevbev_core.model.targets import object_targets, road_targets
+try:
+    from gevbev_core.model.heads.targets import object_targets, road_targets
+except ImportError:  # v1's layout: model/ had no subpackages
+    from gevbev_core.model.targets import object_targets, road_targets
 from gevbev_core.train.data import as_ego
 
 a = json.loads(sys.argv[1])

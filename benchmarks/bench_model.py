@@ -55,7 +55,7 @@ def run(
     from gevbev_core.model.checkpoint import load_checkpoint
     from gevbev_core.model.gevbev import GevBEV, ModelConfig
     from gevbev_core.model.runtime import Perception
-    from gevbev_core.model.voxelize import PointBatch
+    from gevbev_core.model.sparse.voxelize import PointBatch
 
     torch.set_num_threads(threads)
     if ckpt is None:

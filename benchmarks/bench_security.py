@@ -37,7 +37,7 @@ def _messages() -> tuple[Any, Any, Any]:
         Strategy,
     )
     from gevbev_core.data.types import GridSpec
-    from gevbev_core.model.keypoints import Keypoints
+    from gevbev_core.model.heads.keypoints import Keypoints
     from gevbev_ros.bridge.cpm import request_to_msg, response_to_msg
 
     rng = np.random.default_rng(0)

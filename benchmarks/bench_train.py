@@ -98,7 +98,7 @@ for step in range(a["warmup"] + a["steps"]):
     if profile:  # frame_sample's stages one by one (this tree's API)
         from gevbev_core.data.augment import GeometricConfig, augment_geometric
         from gevbev_core.data.sample import build_sample
-        from gevbev_core.model.targets import object_targets, road_targets
+        from gevbev_core.model.heads.targets import object_targets, road_targets
         from gevbev_core.train.data import TrainSample, _scenario, as_ego
         batch = []
         for i in picks:

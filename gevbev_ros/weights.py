@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from gevbev_core.model.roi_head import RoiHead
+from gevbev_core.model.heads.roi import RoiHead
 from gevbev_core.model.runtime import Perception
 
 DEFAULT_WEIGHTS = Path(__file__).resolve().parent.parent / "gevbev_core" / "weights" / "gevbev.pt"

@@ -37,7 +37,7 @@ def main(argv: list[str] | None = None) -> int:
     from gevbev_core.eval.frame import frame_context
     from gevbev_core.eval.run import frame_list, predict_frame
     from gevbev_core.model.checkpoint import load_checkpoint
-    from gevbev_core.model.targets import raster_lookup
+    from gevbev_core.model.heads.targets import raster_lookup
     from gevbev_ros.weights import DEFAULT_WEIGHTS
 
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])

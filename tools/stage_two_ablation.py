@@ -50,9 +50,9 @@ def main(argv: list[str] | None = None) -> int:
     )
     from gevbev_core.metrics.detection import DetectionApMeter
     from gevbev_core.model.checkpoint import load_checkpoint
-    from gevbev_core.model.det_head import late_fusion
-    from gevbev_core.model.keypoints import Keypoints
-    from gevbev_core.model.roi_head import SCORE_MODES
+    from gevbev_core.model.heads.det import late_fusion
+    from gevbev_core.model.heads.keypoints import Keypoints
+    from gevbev_core.model.heads.roi import SCORE_MODES
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", type=Path, default=REPO / "data" / "synth" / "validate")

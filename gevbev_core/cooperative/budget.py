@@ -168,6 +168,10 @@ def narrowed(
     return replace(request, road_mask=masks[0], object_mask=masks[1]), left
 
 
+#: the default share of the deadline window by which the last answer should arrive
+TARGET_SHARE = 0.6
+
+
 class BudgetEstimator:
     """The ego's byte budget per response for one request mode; thread-safe.
 
@@ -180,7 +184,7 @@ class BudgetEstimator:
     def __init__(
         self,
         *,
-        target: float = 0.6,
+        target: float = TARGET_SHARE,
         step: float = 1.5,
         floor_bytes: int = 1024,
         start_bytes: int = 65536,
@@ -202,11 +206,10 @@ class BudgetEstimator:
     def for_link(cls, rate_bps: float, deadline_s: float, senders: int) -> BudgetEstimator:
         """An estimator whose first budget is each of `senders` CAVs' share of what a link of
         rate_bps (0: unknown, unlimited) carries in the target share of the deadline."""
-        est = cls()
-        if rate_bps > 0 and deadline_s > 0:
-            share = rate_bps / 8.0 * est.target * deadline_s / max(senders, 1)
-            est = cls(initial_bytes=max(int(share), 1))
-        return est
+        if rate_bps <= 0 or deadline_s <= 0:
+            return cls()
+        share = rate_bps / 8.0 * TARGET_SHARE * deadline_s / max(senders, 1)
+        return cls(initial_bytes=max(int(share), 1))
 
     def budget(self) -> int:
         """Bytes per response for the next request (0: unlimited, nothing learned yet)."""

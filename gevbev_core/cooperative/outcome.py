@@ -14,8 +14,8 @@ from gevbev_core.cpm.select import StageTwoShare
 from gevbev_core.data.types import F64
 
 if TYPE_CHECKING:
-    from gevbev_core.model.keypoints import Keypoints
-    from gevbev_core.model.roi_head import RefinedBoxes
+    from gevbev_core.model.heads.keypoints import Keypoints
+    from gevbev_core.model.heads.roi import RefinedBoxes
 
 __all__ = ["FusedBoxes", "FusionOutcome", "Refiner", "fuse_boxes", "fuse_pending"]
 
@@ -59,8 +59,8 @@ def fuse_boxes(
     and from the refined boxes (gevbev_core.boxes.ego).
     """
     from gevbev_core.boxes.ego import drop_ego, drop_ego_per_cav  # loads torch, as does:
-    from gevbev_core.model.det_head import late_fusion
-    from gevbev_core.model.keypoints import Keypoints
+    from gevbev_core.model.heads.det import late_fusion
+    from gevbev_core.model.heads.keypoints import Keypoints
 
     boxes = [s.boxes for s, _ in shares]
     scores = [s.scores for s, _ in shares]

@@ -12,7 +12,7 @@ from gevbev_core.cpm.select import StageTwoShare
 from gevbev_core.data.types import F64
 
 if TYPE_CHECKING:
-    from gevbev_core.model.keypoints import Keypoints
+    from gevbev_core.model.heads.keypoints import Keypoints
 
 __all__ = ["OwnShares"]
 

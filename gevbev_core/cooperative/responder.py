@@ -32,7 +32,7 @@ from gevbev_core.evidential.field import EvidenceField
 
 if TYPE_CHECKING:
     from gevbev_core.model.gevbev import Prediction
-    from gevbev_core.model.keypoints import Keypoints
+    from gevbev_core.model.heads.keypoints import Keypoints
 
 __all__ = ["Answer", "AnswerKind", "FrameEvidence", "Responder"]
 

@@ -9,7 +9,7 @@ import numpy as np
 
 from gevbev_core.cpm.encoding import ZLIB_LEVEL, decompress_exact
 from gevbev_core.errors import CpmDecodeError
-from gevbev_core.model.keypoints import Keypoints
+from gevbev_core.model.heads.keypoints import Keypoints
 
 __all__ = [
     "KEYPOINT_XYZ_STEP",

@@ -14,7 +14,7 @@ from gevbev_core.data.types import F32, F64, BevRaster, GridSpec
 
 if TYPE_CHECKING:
     from gevbev_core.evidential.field import EvidenceField
-    from gevbev_core.model.keypoints import Keypoints
+    from gevbev_core.model.heads.keypoints import Keypoints
 
 __all__ = [
     "CpmRequestData",

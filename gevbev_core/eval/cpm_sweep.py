@@ -42,7 +42,7 @@ from gevbev_core.eval.run import frame_list, iter_frames, predict_frame
 from gevbev_core.evidential.field import EvidenceField
 from gevbev_core.metrics.bev import BevIouMeter, positive_prediction
 from gevbev_core.model.gevbev import GevBEV, Prediction
-from gevbev_core.model.keypoints import stage_two_bytes
+from gevbev_core.model.heads.keypoints import stage_two_bytes
 
 __all__ = [
     "CPM_THRESHOLDS",

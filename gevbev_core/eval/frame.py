@@ -16,7 +16,7 @@ from gevbev_core.data.types import GridSpec, ScenarioFrame
 from gevbev_core.eval.fuse import CavDraw, LayerMap, draw_cav, fuse_draws
 from gevbev_core.eval.grids import eval_grid, object_gt, road_gt
 from gevbev_core.model.gevbev import Prediction
-from gevbev_core.model.keypoints import Keypoints
+from gevbev_core.model.heads.keypoints import Keypoints
 
 __all__ = ["FrameContext", "FrameMaps", "MapSet", "frame_context", "frame_maps"]
 

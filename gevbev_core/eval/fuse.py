@@ -11,7 +11,7 @@ from numpy.typing import NDArray
 from gevbev_core.evidential.dirichlet import entropy_uncertainty, probs_uncertainty
 from gevbev_core.evidential.field import EvidenceField, draw_in_frame
 from gevbev_core.metrics.bev import positive_prediction
-from gevbev_core.model.dist_head_fields import SoftmaxField
+from gevbev_core.model.heads.dist_fields import SoftmaxField
 
 __all__ = ["CavDraw", "LayerMap", "draw_cav", "fuse_draws", "layer_map"]
 

@@ -20,7 +20,7 @@ from gevbev_core.eval.frame import FrameMaps, frame_context
 from gevbev_core.eval.metrics import Metrics
 from gevbev_core.metrics.bootstrap import BOOTSTRAP_SAMPLES
 from gevbev_core.model.gevbev import GevBEV, Prediction
-from gevbev_core.model.voxelize import PointBatch
+from gevbev_core.model.sparse.voxelize import PointBatch
 from gevbev_core.train.data import as_ego
 
 __all__ = [

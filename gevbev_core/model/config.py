@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from gevbev_core.errors import ConfigError
-from gevbev_core.model.spconv_cpu import conv_output_shape
+from gevbev_core.model.sparse.conv import conv_output_shape
 
 __all__ = ["BackboneConfig", "VoxelGridConfig"]
 

@@ -15,15 +15,15 @@ from torch import Tensor, nn
 from gevbev_core.data.augment import FreeSpaceConfig
 from gevbev_core.errors import ConfigError
 from gevbev_core.evidential.field import EvidenceField
-from gevbev_core.model.backbone import Backbone, BackboneOutput
-from gevbev_core.model.compress import Sparse2D
 from gevbev_core.model.config import BackboneConfig
-from gevbev_core.model.det_head import DetectionHead, Detections, DetHeadConfig, DetOutput
-from gevbev_core.model.dist_head import DistHeadConfig, DistOutput, DistributionHead
-from gevbev_core.model.dist_head_fields import SoftmaxField
-from gevbev_core.model.keypoints import Keypoints, keypoint_rows
-from gevbev_core.model.roi_head import RoiHead, RoiHeadConfig
-from gevbev_core.model.voxelize import PointBatch
+from gevbev_core.model.heads.det import DetectionHead, Detections, DetHeadConfig, DetOutput
+from gevbev_core.model.heads.dist import DistHeadConfig, DistOutput, DistributionHead
+from gevbev_core.model.heads.dist_fields import SoftmaxField
+from gevbev_core.model.heads.keypoints import Keypoints, keypoint_rows
+from gevbev_core.model.heads.roi import RoiHead, RoiHeadConfig
+from gevbev_core.model.sparse.backbone import Backbone, BackboneOutput
+from gevbev_core.model.sparse.compress import Sparse2D
+from gevbev_core.model.sparse.voxelize import PointBatch
 
 __all__ = ["VARIANTS", "GevBEV", "ModelConfig", "ModelOutput", "Prediction", "TargetBatch"]
 

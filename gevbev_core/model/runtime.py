@@ -13,7 +13,7 @@ from gevbev_core.data.augment import free_space_points
 from gevbev_core.data.sample import CropRange
 from gevbev_core.data.types import PointCloud
 from gevbev_core.model.gevbev import GevBEV, Prediction
-from gevbev_core.model.voxelize import PointBatch
+from gevbev_core.model.sparse.voxelize import PointBatch
 
 __all__ = ["CloudStats", "Perception"]
 

@@ -16,8 +16,8 @@ from gevbev_core.data.sample import Sample, build_sample
 from gevbev_core.data.types import ScenarioFrame
 from gevbev_core.errors import DataFormatError
 from gevbev_core.model.gevbev import ModelConfig, TargetBatch
-from gevbev_core.model.targets import Targets, object_targets, road_targets
-from gevbev_core.model.voxelize import PointBatch
+from gevbev_core.model.heads.targets import Targets, object_targets, road_targets
+from gevbev_core.model.sparse.voxelize import PointBatch
 
 __all__ = [
     "Item",

@@ -18,9 +18,9 @@ from torch import Tensor, nn
 
 from gevbev_core.errors import ConfigError
 from gevbev_core.model.checkpoint import load_checkpoint, run_record
-from gevbev_core.model.compress import Sparse2D
-from gevbev_core.model.dist_head import DistOutput, DistributionHead
 from gevbev_core.model.gevbev import GevBEV
+from gevbev_core.model.heads.dist import DistOutput, DistributionHead
+from gevbev_core.model.sparse.compress import Sparse2D
 from gevbev_core.train.data import TrainSample, collate
 
 __all__ = ["HEADS_DEFAULTS", "HEAD_VARIANTS", "HeadsStage", "with_fresh_heads"]

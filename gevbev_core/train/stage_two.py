@@ -19,11 +19,11 @@ from gevbev_core.data.sample import CropRange, build_sample
 from gevbev_core.data.types import ScenarioFrame
 from gevbev_core.errors import ConfigError
 from gevbev_core.model.checkpoint import load_checkpoint
-from gevbev_core.model.det_head import late_fusion
 from gevbev_core.model.gevbev import GevBEV
-from gevbev_core.model.keypoints import keypoint_rows
-from gevbev_core.model.roi_head import RoiHeadConfig
-from gevbev_core.model.voxelize import PointBatch
+from gevbev_core.model.heads.det import late_fusion
+from gevbev_core.model.heads.keypoints import keypoint_rows
+from gevbev_core.model.heads.roi import RoiHeadConfig
+from gevbev_core.model.sparse.voxelize import PointBatch
 from gevbev_core.train.data import as_ego, find_scenarios
 
 __all__ = ["STAGE_TWO_DEFAULTS", "CavCache", "EgoSample", "StageTwo", "cache_frame"]
@@ -208,6 +208,7 @@ class StageTwo:
         for p in self.model.parameters():
             p.requires_grad_(p in set(head.parameters()))
         self.init, self.every = init, every
+        self.towns = len({sc.path for sc, _ in frames})
         self.init_record = {k: v for k, v in init_state.items() if k not in _WEIGHTS}
 
     def prepare(self) -> None:
@@ -245,7 +246,10 @@ class StageTwo:
         )
 
     def record(self) -> dict[str, Any]:
+        """What the checkpoint keeps of this stage; towns_seen: the scenarios cached (a
+        ListSource cannot know them)."""
         return {
+            "towns_seen": self.towns,
             "stage_two": {"every": self.every, "samples": len(self.samples)},
             "init": {**self.init_record, "path": str(self.init)},
         }

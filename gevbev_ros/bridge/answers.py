@@ -11,7 +11,7 @@ from gevbev_ros.bridge.security import block_bound, sign_to_wire
 from gevbev_ros.bridge.wire import wire_bytes
 
 if TYPE_CHECKING:
-    from gevbev_core.model.keypoints import Keypoints
+    from gevbev_core.model.heads.keypoints import Keypoints
 
 __all__ = ["ResponseEncoder"]
 

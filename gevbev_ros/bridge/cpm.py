@@ -32,7 +32,7 @@ from gevbev_core.cpm.select import (
     is_rigid,
 )
 from gevbev_core.errors import CpmDecodeError
-from gevbev_core.model.keypoints import Keypoints
+from gevbev_core.model.heads.keypoints import Keypoints
 from gevbev_ros.bridge.arrays import from_seq, to_seq
 from gevbev_ros.bridge.evidential import grid_from_msg, grid_to_msg
 from gevbev_ros.bridge.geometry import (

@@ -7,7 +7,7 @@ from typing import Any
 import numpy as np
 from sensor_msgs.msg import PointCloud2, PointField
 
-from gevbev_core.model.keypoints import Keypoints
+from gevbev_core.model.heads.keypoints import Keypoints
 from gevbev_ros.bridge.arrays import from_seq
 from gevbev_ros.bridge.pointcloud import CloudFormatError, float32_pointcloud2
 

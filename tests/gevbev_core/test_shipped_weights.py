@@ -15,11 +15,12 @@ from gevbev_core.eval.run import evaluate
 from gevbev_core.model.checkpoint import load_checkpoint
 
 WEIGHTS = Path(__file__).resolve().parents[2] / "gevbev_core" / "weights" / "gevbev.pt"
-# Fused IoU_all (%) on this scene with the shipped weights (stage one at step 2000 + stage
-# two): road 32.7, object 41.7; fused AP@0.7 stage one 1.8, stage two 17.8 (measured
-# 2026-12-13). The floors are 80 % of the IoUs. The targets (road 80, objects 75)
-# are NOT reached: docs/RESULTS.md.
-FLOORS = {"road": 26.0, "object": 33.0}
+# Fused IoU_all (%) on this scene with the shipped weights (the campaign's: stage one
+# fine-tuned on 168 streamed towns of both sensor models, stage two retrained on it): road
+# 62.7, object 44.2; fused AP@0.7 stage one 10.7, stage two 62.4 (measured 2026-12-24; the
+# previous weights: 61.7, 43.6, 7.7, 46.0). The floors are 90 % of the IoUs. The issue's
+# targets (road 75, objects 60) are NOT reached: docs/RESULTS.md.
+FLOORS = {"road": 56.4, "object": 39.8}
 
 
 @pytest.fixture(scope="module")
@@ -31,7 +32,7 @@ def scene(tmp_path_factory: pytest.TempPathFactory) -> Path:
         cavs=3,
         seed=777_001,
         beams=64,
-        lidar="material",  # the shipped weights were trained on the material sensor
+        lidar="carla",  # the default sensor model of OPV2V-format output
         split="test",
         points_format="bin",
         progress=False,

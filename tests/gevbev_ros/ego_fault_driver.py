@@ -23,7 +23,7 @@ from sensor_msgs.msg import PointCloud2
 from gevbev_core.cpm.select import StageTwoShare, make_response
 from gevbev_core.data.types import Boxes3D, GridSpec
 from gevbev_core.evidential.field import EvidenceField
-from gevbev_core.model.keypoints import Keypoints
+from gevbev_core.model.heads.keypoints import Keypoints
 from gevbev_ros.bridge.arrays import to_seq
 from gevbev_ros.bridge.boxes import to_box_array
 from gevbev_ros.bridge.cpm import request_from_msg, response_to_msg

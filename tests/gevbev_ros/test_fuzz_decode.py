@@ -209,7 +209,7 @@ def test_mutated_typed_messages(nodes: Nodes, kind: str) -> None:
     from nav_msgs.msg import OccupancyGrid
     from sensor_msgs.msg import PointCloud2
 
-    from gevbev_core.model.keypoints import Keypoints
+    from gevbev_core.model.heads.keypoints import Keypoints
     from gevbev_ros.bridge.keypoints import keypoints_to_pointcloud2
     from gevbev_ros.bridge.pointcloud import CloudFormatError, from_pointcloud2
 

@@ -6,7 +6,7 @@ import numpy as np
 from gevbev_msgs.msg import CpmResponse
 from rclpy.serialization import serialize_message
 
-from gevbev_core.model.keypoints import stage_two_bytes
+from gevbev_core.model.heads.keypoints import stage_two_bytes
 from gevbev_ros.bridge.arrays import to_seq
 from gevbev_ros.meter import CPM_RESPONSE, STAGE_TWO, format_table, measure, summarize
 

@@ -59,7 +59,7 @@ def test_cav_node_counts_bad_input_and_keeps_serving(spawn, tmp_path, checkpoint
 
 @pytest.fixture(scope="module")
 def stage_two_checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    from gevbev_core.model.roi_head import RoiHeadConfig
+    from gevbev_core.model.heads.roi import RoiHeadConfig
 
     torch.manual_seed(0)
     model = GevBEV(ModelConfig(roi_head=RoiHeadConfig()))

@@ -22,7 +22,7 @@ from gevbev_core.cpm.select import (
 from gevbev_core.data.types import GridSpec
 from gevbev_core.errors import ConfigError
 from gevbev_core.evidential.field import EvidenceField
-from gevbev_core.model.keypoints import Keypoints
+from gevbev_core.model.heads.keypoints import Keypoints
 from tests.gevbev_core.cooperative.test_cooperative import _frame
 from tests.gevbev_core.cpm.fields import rigid
 

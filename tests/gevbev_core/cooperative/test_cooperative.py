@@ -25,9 +25,9 @@ from gevbev_core.cpm.fusion import GridEvidence, fuse
 from gevbev_core.cpm.select import StageTwoShare, make_request, make_response
 from gevbev_core.data.types import Boxes3D, GridSpec
 from gevbev_core.errors import ConfigError
-from gevbev_core.model.det_head import late_fusion
-from gevbev_core.model.keypoints import Keypoints
-from gevbev_core.model.roi_head import RefinedBoxes
+from gevbev_core.model.heads.det import late_fusion
+from gevbev_core.model.heads.keypoints import Keypoints
+from gevbev_core.model.heads.roi import RefinedBoxes
 from tests.gevbev_core.cpm.fields import BoxField, rigid
 
 GRID = GridSpec(0.4, 20, 15, -4.0, -3.0)

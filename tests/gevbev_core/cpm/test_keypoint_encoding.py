@@ -16,7 +16,7 @@ from gevbev_core.cpm.keypoint_encoding import (
     keypoint_feature_error,
 )
 from gevbev_core.errors import CpmDecodeError
-from gevbev_core.model.keypoints import Keypoints, stage_two_bytes
+from gevbev_core.model.heads.keypoints import Keypoints, stage_two_bytes
 
 
 def _keypoints(q: int = 3000, c: int = 32, seed: int = 0) -> Keypoints:

@@ -15,8 +15,8 @@ from gevbev_core.data.synth import generate
 from gevbev_core.data.types import ScenarioFrame
 from gevbev_core.eval.grids import eval_grid, object_gt, road_gt
 from gevbev_core.evidential import EvidenceField
-from gevbev_core.model.det_head import Detections
 from gevbev_core.model.gevbev import GevBEV, ModelConfig, Prediction
+from gevbev_core.model.heads.det import Detections
 
 #: Evidence of the hand-made "perfect" fields: u = 2 / (E + 2) ~ 0.004.
 PERFECT_EVIDENCE = 500.0

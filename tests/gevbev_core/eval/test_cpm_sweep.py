@@ -40,9 +40,9 @@ from gevbev_core.eval.cpm_sweep import (
 from gevbev_core.eval.grids import sample_raster
 from gevbev_core.evidential import EvidenceField
 from gevbev_core.metrics.bev import BevIouMeter, positive_prediction
-from gevbev_core.model.det_head import Detections
-from gevbev_core.model.dist_head_fields import SoftmaxField
 from gevbev_core.model.gevbev import GevBEV, Prediction
+from gevbev_core.model.heads.det import Detections
+from gevbev_core.model.heads.dist_fields import SoftmaxField
 
 GRID = eval_grid(0.4)
 CELLS = GRID.cell_centers()

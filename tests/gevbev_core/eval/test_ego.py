@@ -14,8 +14,8 @@ from gevbev_core.eval.cpm_sweep import CpmSweepMeter
 from gevbev_core.eval.frame import frame_maps
 from gevbev_core.eval.grids import eval_grid, object_gt
 from gevbev_core.eval.metrics import Metrics
-from gevbev_core.model.det_head import Detections
 from gevbev_core.model.gevbev import Prediction
+from gevbev_core.model.heads.det import Detections
 
 from .conftest import gt_field, perfect_predictions
 

@@ -8,7 +8,7 @@ import pytest
 from gevbev_core.data.types import GridSpec
 from gevbev_core.eval.fuse import draw_cav, fuse_draws, layer_map
 from gevbev_core.evidential import EvidenceField
-from gevbev_core.model.dist_head_fields import SoftmaxField
+from gevbev_core.model.heads.dist_fields import SoftmaxField
 
 NU = 2.0
 

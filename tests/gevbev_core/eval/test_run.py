@@ -26,8 +26,8 @@ from gevbev_core.eval import (
 )
 from gevbev_core.eval.plots import plot_calibration, plot_frame, plot_loc_noise
 from gevbev_core.evidential import EvidenceField
-from gevbev_core.model.dist_head_fields import SoftmaxField
 from gevbev_core.model.gevbev import GevBEV, ModelConfig
+from gevbev_core.model.heads.dist_fields import SoftmaxField
 
 from .conftest import perfect_predictions
 
@@ -174,8 +174,8 @@ def test_bev_variant_through_the_pipeline(split: Path):
 
 
 def test_stage_two_is_evaluated_beside_its_stage_one_input(split: Path):
-    from gevbev_core.model.det_head import DetHeadConfig
-    from gevbev_core.model.roi_head import RoiHeadConfig
+    from gevbev_core.model.heads.det import DetHeadConfig
+    from gevbev_core.model.heads.roi import RoiHeadConfig
 
     torch.manual_seed(2)
     det = DetHeadConfig(score_threshold=0.0, pre_nms_max=40)  # untrained: boxes everywhere

@@ -6,7 +6,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from gevbev_core.model.spconv_cpu import SparseTensor
+from gevbev_core.model.sparse.conv import SparseTensor
 
 
 def random_sites(

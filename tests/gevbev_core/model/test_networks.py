@@ -14,7 +14,7 @@ from gevbev_core.errors import ConfigError
 from gevbev_core.model.checkpoint import load_checkpoint, save_checkpoint
 from gevbev_core.model.gevbev import GevBEV
 from gevbev_core.model.networks import NETWORKS, network_config
-from gevbev_core.model.voxelize import PointBatch
+from gevbev_core.model.sparse.voxelize import PointBatch
 
 
 def _cloud(n: int = 4000, seed: int = 0) -> PointBatch:

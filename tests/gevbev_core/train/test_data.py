@@ -13,7 +13,7 @@ from gevbev_core.data.sample import build_sample, count_points_in_boxes
 from gevbev_core.data.synth import make_scenario, render_frame
 from gevbev_core.data.types import Boxes3D, CavFrame, ScenarioFrame
 from gevbev_core.model.gevbev import ModelConfig
-from gevbev_core.model.targets import object_targets, road_targets
+from gevbev_core.model.heads.targets import object_targets, road_targets
 from gevbev_core.train.data import TrainSample, as_ego, frame_sample, list_items, load_item
 
 

@@ -43,6 +43,7 @@ def test_gevbev_train_stage_two(scene: Path, tmp_path: Path) -> None:
     model, state = load_checkpoint(out)
     assert model.roi_head is not None and state["stage"] == "two"
     assert state["stage_two"]["samples"] == 2  # one frame, two CAVs as the ego
+    assert state["towns_seen"] == 1
     summary = checkpoint_summary(state)
     assert summary["stage"] == "two" and summary["step"] == 2 and summary["init"]["step"] == 7
     before, after = stage_one.state_dict(), model.state_dict()

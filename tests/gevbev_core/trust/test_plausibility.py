@@ -13,7 +13,7 @@ from gevbev_core.cpm.select import (
     Strategy,
 )
 from gevbev_core.data.types import GridSpec
-from gevbev_core.model.keypoints import Keypoints
+from gevbev_core.model.heads.keypoints import Keypoints
 from gevbev_core.trust import PlausibilityLimits, Reason, check_response
 
 GRID = GridSpec.centered(50.0, 0.4)  # 250 x 250, ego frame

@@ -19,7 +19,7 @@ from gevbev_core.cpm.select import (
 from gevbev_core.data.types import GridSpec
 from gevbev_core.errors import CpmDecodeError
 from gevbev_core.evidential.field import EvidenceField
-from gevbev_core.model.keypoints import Keypoints
+from gevbev_core.model.heads.keypoints import Keypoints
 from gevbev_ros.bridge.arrays import to_seq
 from gevbev_ros.bridge.cpm import (
     keypoints_from_msg,

@@ -13,7 +13,7 @@ from sensor_msgs.msg import PointCloud2
 from gevbev_core.cpm.keypoint_encoding import KEYPOINT_XYZ_STEP, keypoint_feature_error
 from gevbev_core.cpm.select import CpmResponseData, StageTwoShare
 from gevbev_core.errors import CpmDecodeError
-from gevbev_core.model.keypoints import Keypoints
+from gevbev_core.model.heads.keypoints import Keypoints
 from gevbev_ros.bridge.arrays import to_seq
 from gevbev_ros.bridge.cpm import keypoints_from_msg, response_to_msg
 from gevbev_ros.bridge.keypoints import keypoints_from_pointcloud2, keypoints_to_pointcloud2

@@ -9,8 +9,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from gevbev_core.model.compress import Sparse2D
-from gevbev_core.model.spconv_cpu import SparseConv2d, SparseTensor
+from gevbev_core.model.sparse.compress import Sparse2D
+from gevbev_core.model.sparse.conv import SparseConv2d, SparseTensor
 
 __all__ = ["CoordinateExpansion", "batch_norm_any"]
 

@@ -15,12 +15,12 @@ from gevbev_core.data.types import GridSpec
 from gevbev_core.errors import ConfigError
 from gevbev_core.evidential.dirichlet import entropy_uncertainty
 from gevbev_core.evidential.field import EvidenceField
-from gevbev_core.model.compress import Sparse2D
-from gevbev_core.model.dist_head import DistHeadConfig, DistOutput, DistributionHead
-from gevbev_core.model.dist_head_draw import cell_rows, gauss_draw
-from gevbev_core.model.dist_head_fields import SoftmaxField
 from gevbev_core.model.gevbev import GevBEV, ModelConfig, bf16_native
-from gevbev_core.model.spconv_cpu import SparseConv2d, SparseTensor
+from gevbev_core.model.heads.dist import DistHeadConfig, DistOutput, DistributionHead
+from gevbev_core.model.heads.dist_draw import cell_rows, gauss_draw
+from gevbev_core.model.heads.dist_fields import SoftmaxField
+from gevbev_core.model.sparse.compress import Sparse2D
+from gevbev_core.model.sparse.conv import SparseConv2d, SparseTensor
 
 VARIANTS = ["gevbev", "evibev", "bev"]
 RES = 0.4

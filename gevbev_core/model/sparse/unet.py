@@ -8,7 +8,7 @@ import torch
 from torch import Tensor, nn
 
 from gevbev_core.model.config import BackboneConfig
-from gevbev_core.model.spconv_cpu import (
+from gevbev_core.model.sparse.conv import (
     SparseConv3d,
     SparseInverseConv3d,
     SparseTensor,

@@ -11,10 +11,10 @@ import torch
 
 from gevbev_core.boxes.ops import boxes_iou_bev
 from gevbev_core.errors import ConfigError
-from gevbev_core.model.det_head import DetHeadConfig
 from gevbev_core.model.gevbev import ModelConfig
-from gevbev_core.model.keypoints import Keypoints, keypoint_rows
-from gevbev_core.model.roi_head import (
+from gevbev_core.model.heads.det import DetHeadConfig
+from gevbev_core.model.heads.keypoints import Keypoints, keypoint_rows
+from gevbev_core.model.heads.roi import (
     RoiHead,
     RoiHeadConfig,
     decode_residuals,
@@ -147,7 +147,7 @@ def test_keypoint_rows_real_points_inside_enlarged_boxes_and_capped() -> None:
 
 def test_keypoint_rows_equal_the_brute_force_test_for_many_boxes() -> None:
     from gevbev_core.boxes.ops import points_in_any_box
-    from gevbev_core.model.keypoints import enlarge_boxes
+    from gevbev_core.model.heads.keypoints import enlarge_boxes
 
     rng = np.random.default_rng(8)
     boxes = random_boxes(rng, 12)
@@ -354,7 +354,7 @@ def test_training_makes_refined_boxes_better_than_the_rois() -> None:
 
 def test_model_config_round_trip_and_predict_gives_keypoints() -> None:
     from gevbev_core.model.gevbev import GevBEV
-    from gevbev_core.model.voxelize import PointBatch
+    from gevbev_core.model.sparse.voxelize import PointBatch
 
     cfg = ModelConfig(
         det_head=DetHeadConfig(score_threshold=0.0),  # untrained: every anchor proposes

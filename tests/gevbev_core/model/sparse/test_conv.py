@@ -9,7 +9,7 @@ import pytest
 import torch
 from torch import Tensor
 
-from gevbev_core.model.spconv_cpu import (
+from gevbev_core.model.sparse.conv import (
     SparseConv2d,
     SparseConv3d,
     SparseInverseConv2d,

@@ -11,7 +11,7 @@ from numpy.typing import NDArray
 from torch import Tensor, nn
 
 from gevbev_core.model.config import VoxelGridConfig
-from gevbev_core.model.spconv_cpu import SparseTensor
+from gevbev_core.model.sparse.conv import SparseTensor
 
 __all__ = [
     "POINT_FEATURE_DIM",

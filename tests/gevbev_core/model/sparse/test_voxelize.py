@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from gevbev_core.model.config import VoxelGridConfig
-from gevbev_core.model.voxelize import (
+from gevbev_core.model.sparse.voxelize import (
     PointBatch,
     VoxelEncoder,
     point_features,

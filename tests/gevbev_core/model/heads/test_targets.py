@@ -11,7 +11,7 @@ from gevbev_core.data.augment import GeometricTransform
 from gevbev_core.data.sample import Sample, count_points_in_boxes
 from gevbev_core.data.types import BevRaster, Boxes3D, GridSpec
 from gevbev_core.errors import ConfigError
-from gevbev_core.model.targets import (
+from gevbev_core.model.heads.targets import (
     IGNORE,
     ObjectTargetConfig,
     RoadTargetConfig,

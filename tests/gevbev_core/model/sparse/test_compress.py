@@ -8,14 +8,14 @@ import torch
 import torch.nn.functional as F
 
 from gevbev_core.data.types import GridSpec
-from gevbev_core.model.compress import (
+from gevbev_core.model.config import VoxelGridConfig
+from gevbev_core.model.sparse.compress import (
     HeightCompression,
     Sparse2D,
     bev_grid,
     cells_to_metric,
     metric_to_cells,
 )
-from gevbev_core.model.config import VoxelGridConfig
 from tests.gevbev_core.model.reference import random_sites, to_dense
 
 

@@ -17,10 +17,10 @@ from torch import Tensor, nn
 from gevbev_core.boxes.ops import boxes_iou_bev, decode_boxes, encode_boxes, nms_bev
 from gevbev_core.data.types import Boxes3D
 from gevbev_core.errors import ConfigError
-from gevbev_core.model.compress import Sparse2D
-from gevbev_core.model.det_anchors import LABEL_POS, assign_anchors, make_anchors
-from gevbev_core.model.spconv_cpu import SubMConv2d
-from gevbev_core.model.unet import ConvBnAct
+from gevbev_core.model.heads.anchors import LABEL_POS, assign_anchors, make_anchors
+from gevbev_core.model.sparse.compress import Sparse2D
+from gevbev_core.model.sparse.conv import SubMConv2d
+from gevbev_core.model.sparse.unet import ConvBnAct
 
 __all__ = [
     "DetHeadConfig",

@@ -14,8 +14,7 @@ from shapely.geometry import Polygon
 from gevbev_core.boxes.ops import boxes_iou_bev, decode_boxes
 from gevbev_core.data.types import GridSpec
 from gevbev_core.errors import ConfigError
-from gevbev_core.model.compress import Sparse2D
-from gevbev_core.model.det_anchors import (
+from gevbev_core.model.heads.anchors import (
     LABEL_IGNORE,
     LABEL_NEG,
     LABEL_POS,
@@ -23,13 +22,14 @@ from gevbev_core.model.det_anchors import (
     count_points_in_boxes,
     make_anchors,
 )
-from gevbev_core.model.det_head import (
+from gevbev_core.model.heads.det import (
     DetectionHead,
     DetHeadConfig,
     DetOutput,
     late_fusion,
 )
-from gevbev_core.model.spconv_cpu import SparseTensor
+from gevbev_core.model.sparse.compress import Sparse2D
+from gevbev_core.model.sparse.conv import SparseTensor
 
 RES = 0.8
 STEPS = 20  # optimizer steps of the tiny training case

@@ -15,10 +15,10 @@ from torch import Tensor, nn
 from gevbev_core.errors import ConfigError
 from gevbev_core.evidential.field import EvidenceField
 from gevbev_core.evidential.loss import ANNEALING_EPOCHS, cross_entropy_loss, edl_mse_loss
-from gevbev_core.model.compress import Sparse2D, cells_to_metric
-from gevbev_core.model.dist_head_draw import cell_rows, gauss_draw
-from gevbev_core.model.dist_head_expand import CoordinateExpansion, batch_norm_any
-from gevbev_core.model.dist_head_fields import SoftmaxField, evidence_fields, softmax_fields
+from gevbev_core.model.heads.dist_draw import cell_rows, gauss_draw
+from gevbev_core.model.heads.dist_expand import CoordinateExpansion, batch_norm_any
+from gevbev_core.model.heads.dist_fields import SoftmaxField, evidence_fields, softmax_fields
+from gevbev_core.model.sparse.compress import Sparse2D, cells_to_metric
 
 __all__ = [
     "CoordinateExpansion",

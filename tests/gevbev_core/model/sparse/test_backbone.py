@@ -6,7 +6,9 @@ import numpy as np
 import pytest
 import torch
 
-from gevbev_core.model import Backbone, BackboneConfig, PointBatch
+from gevbev_core.model.config import BackboneConfig
+from gevbev_core.model.sparse.backbone import Backbone
+from gevbev_core.model.sparse.voxelize import PointBatch
 
 
 def _scene(seed: int, n: int = 1500) -> tuple[np.ndarray, np.ndarray]:

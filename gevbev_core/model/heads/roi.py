@@ -17,7 +17,7 @@ from torch import Tensor, nn
 
 from gevbev_core.boxes.ops import boxes_iou_bev, nms_bev, points_in_boxes
 from gevbev_core.errors import ConfigError
-from gevbev_core.model.keypoints import Keypoints, enlarge_boxes
+from gevbev_core.model.heads.keypoints import Keypoints, enlarge_boxes
 
 __all__ = [
     "RefinedBoxes",

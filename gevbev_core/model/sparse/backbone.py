@@ -7,11 +7,11 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
-from gevbev_core.model.compress import HeightCompression, Sparse2D, bev_grid
 from gevbev_core.model.config import BackboneConfig
-from gevbev_core.model.spconv_cpu import SparseTensor
-from gevbev_core.model.unet import SparseUNet, UNetFeatures, lookup_sites
-from gevbev_core.model.voxelize import (
+from gevbev_core.model.sparse.compress import HeightCompression, Sparse2D, bev_grid
+from gevbev_core.model.sparse.conv import SparseTensor
+from gevbev_core.model.sparse.unet import SparseUNet, UNetFeatures, lookup_sites
+from gevbev_core.model.sparse.voxelize import (
     POINT_FEATURE_DIM,
     PointBatch,
     VoxelEncoder,

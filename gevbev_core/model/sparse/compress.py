@@ -10,8 +10,8 @@ from torch import Tensor, nn
 
 from gevbev_core.data.types import GridSpec
 from gevbev_core.model.config import VoxelGridConfig
-from gevbev_core.model.spconv_cpu import SparseConv3d, SparseTensor
-from gevbev_core.model.unet import ConvBnAct
+from gevbev_core.model.sparse.conv import SparseConv3d, SparseTensor
+from gevbev_core.model.sparse.unet import ConvBnAct
 
 __all__ = [
     "HeightCompression",
