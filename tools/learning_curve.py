@@ -7,10 +7,10 @@ Usage:
 
 `add` evaluates CKPT with `gevbev eval` on every DIR (validate splits only: the test split is
 for final tables; a DIR whose scenarios do not say split=validate is refused) and appends one
-point: the checkpoint's record (steps, samples seen in all, counting what its init had seen,
-distinct towns, CPU-hours of its own run) and per data set fused road / object IoU_all,
-AP@0.5 (global, and stage one alone: stage-one fine-tuning leaves the RoI head as it was) and
-the calibration offsets. A point of the same label is replaced. `plot` draws every metric
+point: the checkpoint's record (steps, samples seen in all: its own and those of every run it
+was built on, distinct towns, CPU-hours of its own run) and per data set fused road / object
+IoU_all, AP@0.5 (global, and stage one alone: stage-one fine-tuning leaves the RoI head as it
+was) and the calibration offsets. A point of the same label is replaced. `plot` draws every metric
 against the samples seen, one line per data set.
 """
 
@@ -45,11 +45,14 @@ def _record(ckpt: Path) -> dict[str, Any]:
 
     summary = checkpoint_summary(read_checkpoint(ckpt))
     init = summary.get("init") or {}
-    own = summary.get("samples_seen") or 0
+    total, link = 0, summary
+    while link:  # this run's samples and those of every run it was built on
+        total += link.get("samples_seen") or 0
+        link = link.get("init") or {}
     return {
         "checkpoint": str(ckpt),
         "step": summary.get("step"),
-        "samples_seen_total": own + (init.get("samples_seen") or 0),
+        "samples_seen_total": total,
         "towns_seen": summary.get("towns_seen"),
         "cpu_hours_own": summary.get("cpu_hours"),
         "data": summary.get("data"),
