@@ -113,7 +113,8 @@ def _stage(args: argparse.Namespace, ranks: Any) -> tuple[Any, Any, dict[str, An
     config = stage.model.config
     if args.stream is not None:
         lidar = tuple(args.stream.split(","))
-        stream = StreamConfig(seed=seed, lidar=lidar, workers=args.workers)
+        beams = tuple(int(b) for b in args.stream_beams.split(","))
+        stream = StreamConfig(seed=seed, lidar=lidar, beams=beams, workers=args.workers)
         return stage, StreamSource(config, stream, **shard), defaults
     return (
         stage,
@@ -151,6 +152,12 @@ def add_train(p: argparse.ArgumentParser) -> None:
         default=None,
         choices=("carla", "material", "carla,material"),
         help="train on fresh synthetic towns of these sensors instead of --data",
+    )
+    p.add_argument(
+        "--stream-beams",
+        default="64",
+        choices=("64", "32", "64,32"),
+        help="--stream: the LiDARs' beam counts, one drawn per town (default 64)",
     )
     p.add_argument("--variant", default="gevbev", choices=VARIANTS)
     p.add_argument("--out", type=Path, required=True, help="checkpoint file (.pt)")

@@ -160,3 +160,20 @@ def test_ctrl_c_stops_the_trainer_and_its_workers() -> None:
     while any(_alive(p) for p in pids) and time.monotonic() < deadline:
         time.sleep(0.1)
     assert not any(_alive(p) for p in pids)
+
+
+def test_gevbev_train_streams_the_beam_counts_it_is_given() -> None:
+    import argparse
+
+    from gevbev_core.train.loop import Ranks
+    from gevbev_ros.cli_model import _stage, add_train
+
+    parser = argparse.ArgumentParser()
+    add_train(parser)
+    for given, beams in ((["--stream-beams", "64,32"], (64, 32)), ([], (64,))):
+        args = parser.parse_args(["--stream", "carla,material", "--out", "x.pt", *given])
+        _, source, _ = _stage(args, Ranks())
+        assert isinstance(source, StreamSource) and source.config.beams == beams
+        assert source.config.lidar == ("carla", "material")
+    with pytest.raises(SystemExit):
+        parser.parse_args(["--stream", "carla", "--out", "x.pt", "--stream-beams", "16"])
