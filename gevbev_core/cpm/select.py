@@ -107,12 +107,17 @@ def requested_in_frame(
 ) -> tuple[tuple[NDArray[np.intp], F64], tuple[NDArray[np.intp], F64]]:
     """Per layer (road, object) the requested cells intp[K] and their centres float64[K, 2]
     moved into the coop's frame (t_coop_from_ego float64[4, 4], see planar)."""
-    rot, shift = planar(t_coop_from_ego)
     out = []
     for mask in (request.road_mask, request.object_mask):
         cells = np.flatnonzero(mask)
-        out.append((cells, _cell_centers(request.grid, cells) @ rot.T + shift))
+        out.append((cells, _centres_in_frame(request.grid, cells, t_coop_from_ego)))
     return out[0], out[1]
+
+
+def _centres_in_frame(grid: GridSpec, cells: NDArray[np.intp], t_coop_from_ego: F64) -> F64:
+    """float64[K, 2]: the centres of the ego grid's `cells` in the coop's frame."""
+    rot, shift = planar(t_coop_from_ego)
+    return _cell_centers(grid, cells) @ rot.T + shift
 
 
 def make_request(u_ego: F32, cared: BoolA | None, u_threshold: float) -> BoolA:
@@ -331,10 +336,9 @@ def _answer_fields(
     from gevbev_core.evidential.field import draw_observed_shared
 
     _check(0.0 < u_coop <= 1.0, f"answer_layer: u_coop {u_coop} not in (0, 1]")
-    rot, shift = planar(t_coop_from_ego)
 
     def moved(cells: NDArray[np.intp]) -> F32:
-        return (_cell_centers(request.grid, cells) @ rot.T + shift).astype(np.float32)
+        return _centres_in_frame(request.grid, cells, t_coop_from_ego).astype(np.float32)
 
     road, obj = request.road_mask, request.object_mask
     both, road_only, obj_only = (np.flatnonzero(m) for m in (road & obj, road & ~obj, obj & ~road))
