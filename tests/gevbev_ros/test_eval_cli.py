@@ -12,7 +12,7 @@ import torch
 
 from gevbev_core.data.synth import generate
 from gevbev_core.eval import evaluate
-from gevbev_core.model.checkpoint import load_checkpoint
+from gevbev_core.model.checkpoint import checkpoint_summary, load_checkpoint, read_checkpoint
 from gevbev_ros.weights import DEFAULT_WEIGHTS
 
 
@@ -35,10 +35,16 @@ def test_cli_json_equals_the_in_process_result(tiny_split: Path, tmp_path: Path)
     run = subprocess.run(cmd, check=False, capture_output=True, text=True, timeout=600)
     assert run.returncode == 0, run.stderr[-3000:]
     assert "split validate" in run.stdout and "OpenCOOD" in run.stdout
-    # How the shipped model was trained (stage one's 2000 steps of 2 samples).
+    # How the shipped model was trained: its record, and the chain of runs it was built on.
+    rec = checkpoint_summary(read_checkpoint(DEFAULT_WEIGHTS))
+    assert rec["stage"] == "two" and rec["towns_seen"] and rec["init"]["stage"] == "one"
     assert (
-        f"checkpoint {DEFAULT_WEIGHTS}: stage n/a, variant gevbev, step 2000, samples_seen 4000"
-        in run.stdout
+        f"checkpoint {DEFAULT_WEIGHTS}: stage two, variant gevbev, step {rec['step']}, "
+        f"samples_seen {rec['samples_seen']}, towns_seen {rec['towns_seen']}, "
+        f"cpu_hours {rec['cpu_hours']}; built on (stage one, variant gevbev, "
+        f"step {rec['init']['step']}, samples_seen {rec['init']['samples_seen']}, "
+        f"towns_seen {rec['init']['towns_seen']}, cpu_hours {rec['init']['cpu_hours']}; "
+        "built on (stage n/a, variant gevbev, step 2000, samples_seen 4000" in run.stdout
     )
     cli = json.loads(out.read_text())
     model, _ = load_checkpoint(DEFAULT_WEIGHTS)
