@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Regenerates bags/sample: one synthetic scenario (town 2021_08_18_18_21_30 of seed 2026), 3 CAVs,
-# 32-beam LiDAR of the material sensor model (what the shipped weights were trained on), 8
+# 32-beam LiDAR of the material sensor model (the previous weights were trained on it), 8
 # frames at 10 Hz (0.8 s: the size limit of ~15 MB allows no more), points cropped to the
 # +-50 m perception range, MCAP with zstd chunks. The town is drawn from the train seed block
 # (`--split train`): the sample bag was made before each split had its own block, when --split
