@@ -30,6 +30,9 @@ def _cmd_train(args: argparse.Namespace) -> int:
     if (args.data is None) == (args.stream is None):
         print("gevbev train: give one of --data DIR and --stream SENSORS", file=sys.stderr)
         return 2
+    if args.stream_beams is not None and args.stream is None:
+        print("gevbev train: --stream-beams needs --stream", file=sys.stderr)
+        return 2
     if args.stream is not None and args.stage == "two":
         print(
             "gevbev train: --stage two trains on --data (its cache), not --stream", file=sys.stderr
@@ -113,7 +116,7 @@ def _stage(args: argparse.Namespace, ranks: Any) -> tuple[Any, Any, dict[str, An
     config = stage.model.config
     if args.stream is not None:
         lidar = tuple(args.stream.split(","))
-        beams = tuple(int(b) for b in args.stream_beams.split(","))
+        beams = tuple(int(b) for b in (args.stream_beams or "64").split(","))
         stream = StreamConfig(seed=seed, lidar=lidar, beams=beams, workers=args.workers)
         return stage, StreamSource(config, stream, **shard), defaults
     return (
@@ -155,7 +158,7 @@ def add_train(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--stream-beams",
-        default="64",
+        default=None,
         choices=("64", "32", "64,32"),
         help="--stream: the LiDARs' beam counts, one drawn per town (default 64)",
     )

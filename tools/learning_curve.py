@@ -7,8 +7,9 @@ Usage:
 
 `add` evaluates CKPT with `gevbev eval` on every DIR (validate splits only: the test split is
 for final tables; a DIR whose scenarios do not say split=validate is refused) and appends one
-point: the checkpoint's record (steps, samples seen in all: its own and those of every run it
-was built on, distinct towns, CPU-hours of its own run) and per data set fused road / object
+point: the checkpoint's record (steps, stage one's samples seen in all: in this run and every
+run it was built on; a stage-two or heads run trains on stage one's output and adds none;
+distinct towns, CPU-hours of its own run) and per data set fused road / object
 IoU_all, AP@0.5 (global, and stage one alone: stage-one fine-tuning leaves the RoI head as it
 was) and the calibration offsets. A point of the same label is replaced. `plot` draws every metric
 against the samples seen, one line per data set.
@@ -46,8 +47,9 @@ def _record(ckpt: Path) -> dict[str, Any]:
     summary = checkpoint_summary(read_checkpoint(ckpt))
     init = summary.get("init") or {}
     total, link = 0, summary
-    while link:  # this run's samples and those of every run it was built on
-        total += link.get("samples_seen") or 0
+    while link:  # stage one's samples, of this run and of every run it was built on
+        if link.get("stage") not in ("two", "heads"):
+            total += link.get("samples_seen") or 0
         link = link.get("init") or {}
     return {
         "checkpoint": str(ckpt),
@@ -124,7 +126,7 @@ def plot(args: argparse.Namespace) -> int:
             ax.annotate(p["label"], (p["samples_seen_total"], ax.get_ylim()[0]), fontsize=6,
                         rotation=90, va="bottom", ha="right", alpha=0.6)  # fmt: skip
         ax.set_title(title, fontsize=9)
-        ax.set_xlabel("samples seen (all stages of training)")
+        ax.set_xlabel("samples seen by stage one (all runs)")
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=8)
     fig.suptitle("learning curve on the validate splits (docs/results/learning_curve.json)")

@@ -1,7 +1,7 @@
 """The GevBEV network by concept.
 
 sparse/   voxelization, CPU-correct sparse convolution, the sparse U-Net, height compression
-          (the backbone; sparse/__init__ re-exports it)
+          (the backbone: sparse/backbone.py)
 heads/    detection (anchors, decode, NMS, late fusion), the evidential distribution heads
           and their fields, training targets, stage-two keypoints and the RoI head
 gevbev.py the assembled model (variants), config.py and networks.py its configurations,

@@ -58,7 +58,7 @@ class DetHeadConfig:
     - anchor_yaws_deg: one anchor per yaw at every active P4 cell (0 and 90 deg).
     - pos_iou / neg_iou: BEV IoU above which an anchor is positive / below which negative.
     - best_anchor_min_iou: each used GT box's best anchor is positive when its IoU is at least
-      this (None: off, as the GevBEV reference); see det_anchors.assign_anchors.
+      this (None: off, as the GevBEV reference); see anchors.assign_anchors.
     - num_negatives: negatives sampled per sample (512).
     - min_gt_points: GT boxes with fewer points inside are not trained on (4: "<= 3 dropped").
     - smooth_l1_beta: transition of the smooth-L1 losses (1/9, SECOND / CIA-SSD's sigma 3).
@@ -365,7 +365,7 @@ class DetectionHead(nn.Module):
         *,
         generator: torch.Generator | None = None,
     ) -> DetTargets:
-        """Assign the anchors of every sample (see det_anchors.assign_anchors).
+        """Assign the anchors of every sample (see anchors.assign_anchors).
 
         gt_boxes[b]: float[G_b, 7] GT boxes of sample b in its sensor frame; gt_num_points[b]:
         int[G_b] LiDAR points inside each (count_points_in_boxes): boxes with fewer than

@@ -31,7 +31,7 @@ class CoordinateExpansion(nn.Module):
     (conv, activation, norm). Gaps between laser rings close within the total growth.
 
     forward(p2: Sparse2D) -> Sparse2D with `channels` features, rows sorted by (b, y, x), same
-    grid and stride. executor "sparse" runs the convs on index pairs (spconv_cpu); "dense"
+    grid and stride. executor "sparse" runs the convs on index pairs (sparse.conv); "dense"
     runs the same weights as masked dense conv2d on the [B, C, H, W] grid (zeros off the active
     set, the output sites from a max-pool of the occupancy): the same sites and, up to float
     summation order, the same features; much faster once the expansion fills most of the grid
