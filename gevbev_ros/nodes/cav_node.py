@@ -25,22 +25,19 @@ import numpy as np
 
 from gevbev_core.cooperative import AnswerKind, AnswerTimes, FrameEvidence, Responder
 from gevbev_core.cooperative.poses import PoseBook
-from gevbev_core.data.types import Boxes3D, GridSpec
+from gevbev_core.data.types import GridSpec
 from gevbev_core.errors import CpmDecodeError
 from gevbev_core.trust import Gate
 from gevbev_ros.bridge.answers import ResponseEncoder
-from gevbev_ros.bridge.boxes import box_markers, to_box_array
 from gevbev_ros.bridge.cpm import request_from_msg
-from gevbev_ros.bridge.evidential import prediction_messages
 from gevbev_ros.bridge.geometry import matrix_from_pose, ns_from_time
-from gevbev_ros.bridge.keypoints import keypoints_to_pointcloud2
 from gevbev_ros.bridge.msgtypes import cpm_qos, default_qos
 from gevbev_ros.bridge.pointcloud import CloudFormatError, from_pointcloud2
 from gevbev_ros.bridge.security import REQUEST_DEPTH, receive, subscribe_draining
-from gevbev_ros.bridge.wire import wire_bytes
 from gevbev_ros.diagnostics import Health, Reporter, log_matches
 from gevbev_ros.newest import NewestOnly
 from gevbev_ros.node_params import CavNodeParams
+from gevbev_ros.outputs import CavOutputs
 from gevbev_ros.params import Counters, declare, watch_live
 from gevbev_ros.spin import run_node
 from gevbev_ros.weights import load_perception
@@ -57,10 +54,8 @@ class CavNode:
 
     def __init__(self, node: Any, params: CavNodeParams) -> None:
         from geometry_msgs.msg import PoseStamped
-        from gevbev_msgs.msg import BoxArray, CpmRequest, CpmResponse, EvidentialMap
-        from nav_msgs.msg import OccupancyGrid
+        from gevbev_msgs.msg import CpmRequest, CpmResponse
         from sensor_msgs.msg import PointCloud2
-        from visualization_msgs.msg import MarkerArray
 
         if not params.cav_id:
             raise ValueError("cav_node: parameter cav_id is required (e.g. -p cav_id:=641)")
@@ -89,18 +84,13 @@ class CavNode:
         self.poses = PoseBook(keep=4 * params.keep_frames)
         self.processing_ms: list[float] = []
         self.answer_times = AnswerTimes()
-        rel = default_qos("gevbev_msgs/msg/EvidentialMap", "")
-        pub = node.create_publisher
-        self.pub_map = pub(EvidentialMap, "~/output/evidential_map", rel)
-        self.pub_props = pub(BoxArray, "~/output/proposals", rel)
+        self.out = CavOutputs(
+            node, cav_id=params.cav_id, grid=self.grid, frame_id=self.frame_id,
+            with_cells=params.publish_cells, viewer=params.publish_viewer_layers,
+        )  # fmt: skip
         cpm = cpm_qos(params.cpm_reliability, params.cpm_lifespan_ms)
-        self.pub_resp = pub(CpmResponse, "~/output/cpm_response", cpm)
-        self.pub_kpts = pub(PointCloud2, "~/output/keypoints", rel)
-        self.pub_viewer = [
-            pub(OccupancyGrid, f"~/output/viewer/{name}", 1)
-            for name in ("road_confidence", "road_uncertainty")
-        ]
-        self.pub_boxes = pub(MarkerArray, "~/output/viewer/boxes", 1)
+        self.pub_resp = node.create_publisher(CpmResponse, "~/output/cpm_response", cpm)
+        rel = default_qos("gevbev_msgs/msg/EvidentialMap", "")
         cloud_qos = default_qos("sensor_msgs/msg/PointCloud2", "")
         node.create_subscription(
             PointCloud2, "~/input/points", self.on_cloud, cloud_qos,
@@ -208,31 +198,8 @@ class CavNode:
         frame = FrameEvidence.of_prediction(stamp_ns, pose, pred, kp, self.grid)
         elapsed = time.monotonic() - started
         self.processing_ms.append(1000 * elapsed)
-        self.publish_outputs(stamp_ns, pose, pred, elapsed)
+        self.out.publish(stamp_ns, pose, pred, elapsed)
         self.publish_answers(self.responder.add_frame(frame))
-
-    def publish_outputs(self, stamp_ns: int, pose: np.ndarray, pred: Any, elapsed: float) -> None:
-        p = self.params
-        # The stage-two share before the map: the ego's ego_node requests on the map and
-        # late-fuses its boxes with these once the answers are in.
-        if pred.keypoints is not None and self.pub_kpts.get_subscription_count():
-            self.pub_kpts.publish(wire_bytes(keypoints_to_pointcloud2(pred.keypoints, stamp_ns)))
-        boxes = Boxes3D(pred.detections.boxes, self.frame_id)
-        self.pub_props.publish(wire_bytes(to_box_array(boxes, stamp_ns, pred.detections.scores)))
-        viewer = p.publish_viewer_layers and any(
-            q.get_subscription_count() for q in self.pub_viewer
-        )
-        msg, grids = prediction_messages(
-            pred, p.cav_id, stamp_ns, t_map_from_sensor=pose, grid=self.grid,
-            frame_id=self.frame_id, processing_time=elapsed, with_cells=p.publish_cells,
-            viewer=viewer,
-        )  # fmt: skip
-        if msg is not None:
-            self.pub_map.publish(wire_bytes(msg))
-        for pub, grid in zip(self.pub_viewer, grids, strict=False):
-            pub.publish(grid)
-        if p.publish_viewer_layers and self.pub_boxes.get_subscription_count():
-            self.pub_boxes.publish(box_markers(boxes, stamp_ns, "detections", (1, 0.2, 0.2, 0.6)))
 
     # ------------------------------------------------------------------ CPM responses
     def publish_answers(self, answers: list[Any]) -> None:

@@ -27,13 +27,13 @@ from typing import Any
 import numpy as np
 
 from gevbev_core.cooperative import Admission, Arrival, EgoSession, OwnShares, fuse_boxes
-from gevbev_core.data.types import Boxes3D, GridSpec
+from gevbev_core.data.types import GridSpec
 from gevbev_core.trust import Gate
-from gevbev_ros.bridge.boxes import box_markers, from_box_array, to_box_array
+from gevbev_ros.bridge.boxes import from_box_array
 from gevbev_ros.bridge.cpm import decode_response, request_to_msg, wire_size
-from gevbev_ros.bridge.evidential import ego_view_from_msg, fused_map_to_msg
+from gevbev_ros.bridge.evidential import ego_view_from_msg
 from gevbev_ros.bridge.geometry import ns_from_time
-from gevbev_ros.bridge.grid import fused_layer_grids, occupancy_grid_to_raster
+from gevbev_ros.bridge.grid import occupancy_grid_to_raster
 from gevbev_ros.bridge.keypoints import keypoints_from_pointcloud2
 from gevbev_ros.bridge.msgtypes import cpm_qos, default_qos, received_ns, sent_ns
 from gevbev_ros.bridge.security import RESPONSE_DEPTH, receive, sign_to_wire, subscribe_draining
@@ -41,6 +41,7 @@ from gevbev_ros.bridge.stats import fusion_stats_to_msg
 from gevbev_ros.bridge.wire import wire_bytes
 from gevbev_ros.diagnostics import Health, Reporter
 from gevbev_ros.node_params import EgoNodeParams
+from gevbev_ros.outputs import EgoOutputs
 from gevbev_ros.params import Counters, declare, watch_live
 from gevbev_ros.spin import run_node
 from gevbev_ros.weights import load_roi_head
@@ -58,10 +59,9 @@ WARN_ON = (
 
 class EgoNode:
     def __init__(self, node: Any, params: EgoNodeParams) -> None:
-        from gevbev_msgs.msg import BoxArray, CpmRequest, CpmResponse, EvidentialMap, FusionStats
+        from gevbev_msgs.msg import BoxArray, CpmRequest, CpmResponse, EvidentialMap
         from nav_msgs.msg import OccupancyGrid
         from sensor_msgs.msg import PointCloud2
-        from visualization_msgs.msg import MarkerArray
 
         if not params.ego_id:
             raise ValueError("ego_node: parameter ego_id is required (e.g. -p ego_id:=641)")
@@ -86,21 +86,10 @@ class EgoNode:
         self.latencies: list[float] = []
         self.worker = ThreadPoolExecutor(1, thread_name_prefix="fusion")
         self.response_class = CpmResponse
-        rel = default_qos("gevbev_msgs/msg/CpmRequest", "")
-        pub = node.create_publisher
         cpm = cpm_qos(params.cpm_reliability, params.deadline_ms)
-        self.pub_request = pub(CpmRequest, "~/output/cpm_request", cpm)
-        self.pub_fused = pub(EvidentialMap, "~/output/fused_map", rel)
-        self.pub_by_mode = {
-            m: pub(EvidentialMap, f"~/output/by_mode/{m}/fused_map", rel) for m in params.modes
-        }
-        self.pub_boxes = pub(BoxArray, "~/output/fused_boxes", rel)
-        self.pub_stats = pub(FusionStats, "~/output/stats", rel)
-        self.pub_viewer = [
-            pub(OccupancyGrid, f"~/output/viewer/{name}", 1)
-            for name in ("road_confidence", "road_uncertainty")
-        ]
-        self.pub_markers = pub(MarkerArray, "~/output/viewer/boxes", 1)
+        self.pub_request = node.create_publisher(CpmRequest, "~/output/cpm_request", cpm)
+        self.out = EgoOutputs(node, params.modes, grid=self.grid, frame_id=self.frame_id)
+        rel = default_qos("gevbev_msgs/msg/CpmRequest", "")
         sub = node.create_subscription
         sub(EvidentialMap, "~/input/evidential_map", self.on_map, rel)
         latched = default_qos("nav_msgs/msg/OccupancyGrid", "/gt/road")
@@ -226,24 +215,8 @@ class EgoNode:
 
     def fuse(self, pending: Any, closed_ns: int) -> None:
         out, cpu_bound = self.session.close(pending, closed_ns)
-        request, primary = pending.request, pending.mode == self.session.primary
-        by_mode = self.pub_by_mode[pending.mode]
-        targets = [self.pub_fused] * primary + [by_mode] * (by_mode.get_subscription_count() > 0)
-        if targets:
-            data = wire_bytes(
-                fused_map_to_msg(
-                    out.result, stamp_ns=request.stamp_ns, frame_id=self.frame_id,
-                    t_map_from_ego=request.t_map_from_ego, grid=self.grid, nu=pending.ego.nu,
-                )
-            )  # fmt: skip
-            for pub in targets:
-                pub.publish(data)
-        if primary and any(p.get_subscription_count() for p in self.pub_viewer):
-            grids = fused_layer_grids(
-                out.result.road, grid=self.grid, frame_id=self.frame_id, stamp_ns=request.stamp_ns
-            )
-            for pub, grid in zip(self.pub_viewer, grids, strict=True):
-                pub.publish(grid)
+        primary = pending.mode == self.session.primary
+        self.out.publish_map(out.result, pending, primary)
         latency_ms = (self.now_ns() - pending.opened_ns) / 1e6
         # the fused map is out: boxes, logs and stats do not delay it
         self.counters.add("budget_cpu_bound", int(cpu_bound))
@@ -253,7 +226,7 @@ class EgoNode:
         for name, n in out.counts().items():
             self.counters.add(name, n)
         self.latencies.append(latency_ms)
-        self.pub_stats.publish(
+        self.out.stats.publish(
             wire_bytes(
                 fusion_stats_to_msg(
                     out, boxes, latency_ms, self.frame_id, self.gate.rejected.total()
@@ -283,10 +256,7 @@ class EgoNode:
         for line in fused.problems:
             self.counters.add("bad_keypoints")
             self.log.error(line)
-        boxes = Boxes3D(fused.boxes, self.frame_id)
-        self.pub_boxes.publish(wire_bytes(to_box_array(boxes, stamp, fused.scores)))
-        if self.pub_markers.get_subscription_count():
-            self.pub_markers.publish(box_markers(boxes, stamp, "fused", (0.1, 0.9, 0.2, 0.6)))
+        self.out.publish_boxes(fused, stamp)
         return fused
 
     # ------------------------------------------------------------------ diagnostics
