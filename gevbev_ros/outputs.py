@@ -17,6 +17,7 @@ from gevbev_ros.bridge.evidential import fused_map_to_msg, prediction_messages
 from gevbev_ros.bridge.grid import fused_layer_grids
 from gevbev_ros.bridge.keypoints import keypoints_to_pointcloud2
 from gevbev_ros.bridge.msgtypes import default_qos
+from gevbev_ros.bridge.stats import fusion_stats_to_msg
 from gevbev_ros.bridge.wire import wire_bytes
 
 __all__ = ["CavOutputs", "EgoOutputs"]
@@ -119,6 +120,13 @@ class EgoOutputs:
             )
             for pub, grid in zip(self.grids, grids, strict=True):
                 pub.publish(grid)
+
+    def publish_stats(self, out: Any, boxes: Any, latency_ms: float, rejected: int) -> None:
+        """FusionStats of one closed request (its FusionOutcome `out`, the FusedBoxes or None,
+        `rejected` CPMs refused by the security gate so far)."""
+        self.stats.publish(
+            wire_bytes(fusion_stats_to_msg(out, boxes, latency_ms, self.frame_id, rejected))
+        )
 
     def publish_boxes(self, fused: Any, stamp_ns: int) -> None:
         """The late-fused, refined boxes (FusedBoxes) and their viewer markers."""

@@ -37,8 +37,6 @@ from gevbev_ros.bridge.grid import occupancy_grid_to_raster
 from gevbev_ros.bridge.keypoints import keypoints_from_pointcloud2
 from gevbev_ros.bridge.msgtypes import cpm_qos, default_qos, received_ns, sent_ns
 from gevbev_ros.bridge.security import RESPONSE_DEPTH, receive, sign_to_wire, subscribe_draining
-from gevbev_ros.bridge.stats import fusion_stats_to_msg
-from gevbev_ros.bridge.wire import wire_bytes
 from gevbev_ros.diagnostics import Health, Reporter
 from gevbev_ros.node_params import EgoNodeParams
 from gevbev_ros.outputs import EgoOutputs
@@ -226,13 +224,7 @@ class EgoNode:
         for name, n in out.counts().items():
             self.counters.add(name, n)
         self.latencies.append(latency_ms)
-        self.out.stats.publish(
-            wire_bytes(
-                fusion_stats_to_msg(
-                    out, boxes, latency_ms, self.frame_id, self.gate.rejected.total()
-                )
-            )
-        )
+        self.out.publish_stats(out, boxes, latency_ms, self.gate.rejected.total())
 
     def publish_boxes(self, out: Any) -> Any:
         """Late-fused boxes of the ego's own share and the fused answers' shares, refined by
