@@ -116,8 +116,10 @@ def _stage(args: argparse.Namespace, ranks: Any) -> tuple[Any, Any, dict[str, An
     config = stage.model.config
     if args.stream is not None:
         lidar = tuple(args.stream.split(","))
-        beams = tuple(int(b) for b in (args.stream_beams or "64").split(","))
-        stream = StreamConfig(seed=seed, lidar=lidar, beams=beams, workers=args.workers)
+        beams = tuple(int(b) for b in args.stream_beams.split(",")) if args.stream_beams else None
+        stream = StreamConfig(
+            seed=seed, lidar=lidar, beams=beams or StreamConfig.beams, workers=args.workers
+        )
         return stage, StreamSource(config, stream, **shard), defaults
     return (
         stage,

@@ -166,7 +166,7 @@ def test_gevbev_train_streams_the_beam_counts_it_is_given() -> None:
     import argparse
 
     from gevbev_core.train.loop import Ranks
-    from gevbev_ros.cli_model import _stage, add_train
+    from gevbev_ros.cli_model import _cmd_train, _stage, add_train
 
     parser = argparse.ArgumentParser()
     add_train(parser)
@@ -177,7 +177,5 @@ def test_gevbev_train_streams_the_beam_counts_it_is_given() -> None:
         assert source.config.lidar == ("carla", "material")
     with pytest.raises(SystemExit):
         parser.parse_args(["--stream", "carla", "--out", "x.pt", "--stream-beams", "16"])
-    from gevbev_ros.cli_model import _cmd_train
-
     args = parser.parse_args(["--data", "d", "--out", "x.pt", "--stream-beams", "32"])
     assert _cmd_train(args) == 2  # refused: the beams of a stream that is not there
