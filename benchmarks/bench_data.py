@@ -40,10 +40,12 @@ from gevbev_core.data.sample import Sample, build_sample, count_points_in_boxes
 from gevbev_core.data.synth.generate import make_scenario, render_frame
 from gevbev_core.data.types import ScenarioFrame
 from gevbev_core.model.gevbev import ModelConfig
-try:
-    from gevbev_core.model.heads.targets import object_targets, road_targets
-except ImportError:  # v1's layout: model/ had no subpackages
-    from gevbev_core.model.targets import object_targets, road_targets
+import importlib, importlib.util
+# v1's layout had no model/heads/: the targets module by the layout present, not by catching
+# an ImportError (which would hide a real one)
+_heads = importlib.util.find_spec("gevbev_core.model.heads") is not None
+_targets = importlib.import_module("gevbev_core.model." + ("heads." if _heads else "") + "targets")
+object_targets, road_targets = _targets.object_targets, _targets.road_targets
 from gevbev_core.train.data import as_ego
 
 a = json.loads(sys.argv[1])
