@@ -8,11 +8,10 @@ Usage:
 `add` evaluates CKPT with `gevbev eval` on every DIR (validate splits only: the test split is
 for final tables; a DIR whose scenarios do not say split=validate is refused) and appends one
 point: the checkpoint's record (steps, stage one's samples seen in all: in this run and every
-run it was built on; a stage-two or heads run trains on stage one's output and adds none;
-distinct towns, CPU-hours of its own run) and per data set fused road / object
-IoU_all, AP@0.5 (global, and stage one alone: stage-one fine-tuning leaves the RoI head as it
-was) and the calibration offsets. A point of the same label is replaced. `plot` draws every metric
-against the samples seen, one line per data set.
+run it was built on, where a stage-two or heads run adds none; distinct towns, CPU-hours of
+its own run) and per data set fused road / object IoU_all, AP@0.5 (global, and stage one
+alone) and the calibration offsets. A point of the same label is replaced. `plot` draws every
+metric against the samples seen, one line per data set.
 """
 
 from __future__ import annotations
