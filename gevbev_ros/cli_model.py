@@ -30,6 +30,9 @@ def _cmd_train(args: argparse.Namespace) -> int:
     if (args.data is None) == (args.stream is None):
         print("gevbev train: give one of --data DIR and --stream SENSORS", file=sys.stderr)
         return 2
+    if args.fresh_heads and (args.stage != "one" or args.init is None):
+        print("gevbev train: --fresh-heads is for --stage one with --init CKPT", file=sys.stderr)
+        return 2
     if args.stream_beams is not None and args.stream is None:
         print("gevbev train: --stream-beams needs --stream", file=sys.stderr)
         return 2
@@ -51,6 +54,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
             "device": args.device,
             "checkpoint_minutes": args.checkpoint_minutes,
             "stop_after_minutes": args.stop_after_minutes,
+            "stop_after_steps": args.stop_after_steps,
             "log_every": args.log_every,
         }.items()
         if v is not None
@@ -104,7 +108,9 @@ def _stage(args: argparse.Namespace, ranks: Any) -> tuple[Any, Any, dict[str, An
         from gevbev_core.train.stage_one import StageOne
 
         torch.manual_seed(seed)  # the initial weights
-        if args.init is not None:  # fine-tuning: the checkpoint's network and variant
+        if args.fresh_heads:
+            stage, defaults = StageOne.with_fresh_heads(args.init, args.variant, seed), {}
+        elif args.init is not None:  # fine-tuning: the checkpoint's network and variant
             stage, defaults = StageOne.continue_from(args.init), {}
             if stage.model.config.variant != args.variant:
                 raise ConfigError(
@@ -165,6 +171,12 @@ def add_train(p: argparse.ArgumentParser) -> None:
         help="--stream: the LiDARs' beam counts, one drawn per town (default 64)",
     )
     p.add_argument("--variant", default="gevbev", choices=VARIANTS)
+    p.add_argument(
+        "--fresh-heads",
+        action="store_true",
+        help="stage one: --init's backbone and detector with new, untrained --variant map heads, "
+        "all trained (the ablation at equal budget; gevbev-nofs drops free-space points)",
+    )
     p.add_argument("--out", type=Path, required=True, help="checkpoint file (.pt)")
     p.add_argument("--epochs", type=float, default=10, help="--data: epochs, unless --steps")
     p.add_argument("--steps", type=int, default=None, help="optimizer steps of the whole run")
@@ -184,6 +196,12 @@ def add_train(p: argparse.ArgumentParser) -> None:
     p.add_argument("--device", default="auto", help="auto | cpu | cuda")
     p.add_argument("--log-every", type=int, default=None, help="steps between progress lines")
     p.add_argument("--checkpoint-minutes", type=float, default=None, help="default 10")
+    p.add_argument(
+        "--stop-after-steps",
+        type=int,
+        default=None,
+        help="checkpoint and stop after this many steps of this invocation (resume later)",
+    )
     p.add_argument(
         "--stop-after-minutes",
         type=float,

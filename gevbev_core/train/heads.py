@@ -16,9 +16,10 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from gevbev_core.data.augment import FreeSpaceConfig
 from gevbev_core.errors import ConfigError
 from gevbev_core.model.checkpoint import load_checkpoint, run_record
-from gevbev_core.model.gevbev import GevBEV
+from gevbev_core.model.gevbev import VARIANTS, GevBEV
 from gevbev_core.model.heads.dist import DistOutput, DistributionHead
 from gevbev_core.model.sparse.compress import Sparse2D
 from gevbev_core.train.data import TrainSample, collate
@@ -31,18 +32,25 @@ HEADS_DEFAULTS: dict[str, Any] = {"steps": 600, "milestones": (0.6, 0.9), "log_e
 HEAD_VARIANTS = ("gevbev", "evibev", "bev")
 
 
-def with_fresh_heads(init: Path, variant: str, seed: int) -> tuple[GevBEV, dict[str, Any]]:
-    """The model of checkpoint `init` with new, untrained `variant` heads (torch seed `seed`)
-    and init's raw checkpoint dictionary."""
-    if variant not in HEAD_VARIANTS:
-        raise ConfigError(f"train heads: variant must be one of {HEAD_VARIANTS}, got {variant!r}")
+def with_fresh_heads(
+    init: Path, variant: str, seed: int, *, frozen_rest: bool = True
+) -> tuple[GevBEV, dict[str, Any]]:
+    """The model of checkpoint `init` with new, untrained `variant` road and object heads
+    (torch seed `seed`) and init's raw checkpoint dictionary. frozen_rest (the heads stage):
+    the rest stays as trained, so the variant must keep init's input (free-space points);
+    otherwise (stage one trains everything) any variant, gevbev-nofs included."""
+    allowed = HEAD_VARIANTS if frozen_rest else VARIANTS
+    if variant not in allowed:
+        raise ConfigError(f"fresh heads: variant must be one of {allowed}, got {variant!r}")
     trained, state = load_checkpoint(init)
-    if trained.config.free_space is None:
+    if frozen_rest and trained.config.free_space is None:
         raise ConfigError(
             f"{init}: was trained without free-space points (gevbev-nofs); its backbone "
             "cannot serve these heads, which are trained with them"
         )
-    config = dataclasses.replace(trained.config, variant=variant)  # type: ignore[arg-type]
+    config = dataclasses.replace(
+        trained.config, variant=variant, free_space=trained.config.free_space or FreeSpaceConfig()
+    )  # gevbev-nofs drops free space in ModelConfig; the others use init's or the default
     torch.manual_seed(seed)
     model = GevBEV(config)
     kept = {

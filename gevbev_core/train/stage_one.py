@@ -1,6 +1,8 @@
 """Stage one: the whole model (backbone, road and object heads, detection head) trained on
 single-CAV samples, for the one training loop (gevbev_core/train/loop.py); from fresh weights
-or from a trained checkpoint's (continue_from: fine-tuning, e.g. on another sensor model)."""
+or from a trained checkpoint's (continue_from: fine-tuning, e.g. on another sensor model;
+with_fresh_heads: its backbone and detector with new map heads of any variant, the start of
+the ablation at equal budget)."""
 
 from __future__ import annotations
 
@@ -24,10 +26,16 @@ class StageOne:
     name = "one"
     setup_seconds = 0.0
 
-    def __init__(self, model: GevBEV, init: tuple[Path, dict[str, Any]] | None = None) -> None:
+    def __init__(
+        self,
+        model: GevBEV,
+        init: tuple[Path, dict[str, Any]] | None = None,
+        fresh_heads: str | None = None,
+    ) -> None:
         self.model = model
         self.module: nn.Module = model
         self.init = init  # (path, record) of the checkpoint it started from
+        self.fresh_heads = fresh_heads  # the variant of new map heads put on init's model
 
     @staticmethod
     def continue_from(path: Path) -> StageOne:
@@ -36,6 +44,16 @@ class StageOne:
         gradient: retrain it with --stage two on the result)."""
         model, state = load_checkpoint(path)
         return StageOne(model, (path, run_record(state)))
+
+    @staticmethod
+    def with_fresh_heads(path: Path, variant: str, seed: int) -> StageOne:
+        """Stage one starting from checkpoint `path`'s backbone, detection head and RoI head,
+        with new, untrained `variant` road and object heads (gevbev-nofs: no free-space
+        points from here on); everything is trained."""
+        from gevbev_core.train.heads import with_fresh_heads
+
+        model, state = with_fresh_heads(path, variant, seed, frozen_rest=False)
+        return StageOne(model, (path, run_record(state)), fresh_heads=variant)
 
     def prepare(self) -> None:
         self.model.train()
@@ -65,4 +83,7 @@ class StageOne:
     def record(self) -> dict[str, Any]:
         if self.init is None:
             return {}
-        return {"init": {**self.init[1], "path": str(self.init[0])}}
+        init = {**self.init[1], "path": str(self.init[0])}
+        if self.fresh_heads is not None:
+            init["fresh_heads"] = self.fresh_heads
+        return {"init": init}

@@ -130,6 +130,60 @@ def test_stage_one_continues_from_a_checkpoint_and_records_it(scene: Path, tmp_p
     assert checkpoint_summary(state)["init"]["step"] == 1
 
 
+@pytest.mark.parametrize("variant", ["gevbev-nofs", "evibev"])
+def test_stage_one_with_fresh_heads_keeps_the_rest_and_trains_all(
+    scene: Path, tmp_path: Path, variant: str
+) -> None:
+    first = tmp_path / "first.pt"
+    _train(scene, first, TrainConfig(steps=1, **TINY))
+    start = load_checkpoint(first)[0].state_dict()
+    stage = StageOne.with_fresh_heads(first, variant, seed=0)
+    config = stage.model.config
+    assert config.variant == variant and config.road_head.variant == {"gevbev-nofs": "gevbev"}.get(
+        variant, variant
+    )
+    assert (config.free_space is None) == (variant == "gevbev-nofs")
+    heads = ("road_head.", "object_head.")
+    now = stage.model.state_dict()
+    for key, value in now.items():
+        if not key.startswith(heads):  # backbone and detector: init's weights
+            torch.testing.assert_close(value, start[key], rtol=0, atol=0, msg=key)
+    assert any(
+        now[k].shape != start[k].shape or not torch.equal(now[k], start[k])
+        for k in now
+        if k.startswith(heads) and k in start
+    )  # the heads are new
+    source = FolderSource(scene, config, seed=4, workers=0)
+    out = tmp_path / "ablation.pt"
+    run(stage, source, out, TrainConfig(steps=1, **TINY), log=lambda _: None)
+    tuned, state = load_checkpoint(out)
+    assert tuned.config.variant == variant
+    assert state["init"]["fresh_heads"] == variant and state["init"]["path"] == str(first)
+    first_layer = "backbone.voxel_encoder.mlp.0.weight"
+    assert not torch.equal(tuned.state_dict()[first_layer], start[first_layer])  # all trained
+
+
+def test_gevbev_train_fresh_heads_needs_stage_one_from_a_checkpoint(
+    scene: Path, tmp_path: Path
+) -> None:
+    import argparse
+
+    from gevbev_core.train.loop import Ranks
+    from gevbev_ros.cli_model import _cmd_train, _stage, add_train
+
+    first = tmp_path / "first.pt"
+    _train(scene, first, TrainConfig(steps=1, **TINY))
+    parser = argparse.ArgumentParser()
+    add_train(parser)
+    common = ["--data", str(scene), "--out", str(tmp_path / "x.pt"), "--fresh-heads"]
+    assert _cmd_train(parser.parse_args(common)) == 2  # no --init
+    assert _cmd_train(parser.parse_args([*common, "--init", str(first), "--stage", "two"])) == 2
+    args = parser.parse_args([*common, "--init", str(first), "--variant", "bev"])
+    stage, _, _ = _stage(args, Ranks())
+    assert isinstance(stage, StageOne) and stage.fresh_heads == "bev"
+    assert stage.model.config.variant == "bev"
+
+
 def test_cuda_asked_for_without_a_gpu_says_so() -> None:
     if torch.cuda.is_available():
         pytest.skip("this machine has CUDA")
