@@ -49,7 +49,9 @@ def with_fresh_heads(
             "cannot serve these heads, which are trained with them"
         )
     config = dataclasses.replace(
-        trained.config, variant=variant, free_space=trained.config.free_space or FreeSpaceConfig()
+        trained.config,
+        variant=variant,  # type: ignore[arg-type]
+        free_space=trained.config.free_space or FreeSpaceConfig(),
     )  # gevbev-nofs drops free space in ModelConfig; the others use init's or the default
     torch.manual_seed(seed)
     model = GevBEV(config)
