@@ -1,7 +1,8 @@
 """The nodes' output topics: their publishers and what goes out on them, one class per node.
 
 CavOutputs (cav_node): the evidential map, the stage-one proposals, the keypoints for the
-ego's own ego_node, and the viewer twins (OccupancyGrid layers, MarkerArray boxes).
+ego's own ego_node, the CPM responses, and the viewer twins (OccupancyGrid layers,
+MarkerArray boxes).
 EgoOutputs (ego_node): the fused map (the primary mode's, and per mode when subscribed), the
 fused boxes, FusionStats and the viewer twins. Viewer twins and per-mode maps are built only
 when somebody subscribes. Topic names are private (docs/dataflow.md).
@@ -9,8 +10,10 @@ when somebody subscribes. Topic names are private (docs/dataflow.md).
 
 from __future__ import annotations
 
+import time
 from typing import Any
 
+from gevbev_core.cooperative import AnswerKind, AnswerTimes
 from gevbev_core.data.types import Boxes3D, GridSpec
 from gevbev_ros.bridge.boxes import box_markers, to_box_array
 from gevbev_ros.bridge.evidential import fused_map_to_msg, prediction_messages
@@ -47,9 +50,9 @@ class CavOutputs:
 
     def __init__(
         self, node: Any, *, cav_id: str, grid: GridSpec, frame_id: str, with_cells: bool,
-        viewer: bool,
+        viewer: bool, cpm: Any, log: Any,
     ) -> None:  # fmt: skip
-        from gevbev_msgs.msg import BoxArray, EvidentialMap
+        from gevbev_msgs.msg import BoxArray, CpmResponse, EvidentialMap
         from sensor_msgs.msg import PointCloud2
 
         self.cav_id, self.grid, self.frame_id = cav_id, grid, frame_id
@@ -59,7 +62,9 @@ class CavOutputs:
         self.map = pub(EvidentialMap, "~/output/evidential_map", rel)
         self.proposals = pub(BoxArray, "~/output/proposals", rel)
         self.keypoints = pub(PointCloud2, "~/output/keypoints", rel)
+        self.responses = pub(CpmResponse, "~/output/cpm_response", cpm)  # cpm: its QoS
         self.grids, self.markers = _viewer(node)
+        self.log, self.answer_times = log, AnswerTimes()
 
     def publish(self, stamp_ns: int, pose: Any, pred: Any, elapsed: float) -> None:
         """One processed frame (pred: a Prediction, pose: float64[4, 4] map <- LiDAR). The
@@ -80,6 +85,30 @@ class CavOutputs:
             pub.publish(grid)
         if self.viewer and self.markers.get_subscription_count():
             self.markers.publish(box_markers(boxes, stamp_ns, "detections", (1, 0.2, 0.2, 0.6)))
+
+    def publish_answers(self, answers: list[Any], encoder: Any, counters: Any) -> None:
+        """Publish the responses among the Responder's `answers` (wired by the
+        ResponseEncoder `encoder`, timed in answer_times); count every answer in `counters`
+        by what became of it."""
+        for a in answers:
+            if a.kind not in (AnswerKind.ANSWERED, AnswerKind.OLDER_FRAME):
+                counters.add(a.kind.value)
+                continue
+            if a.kind is AnswerKind.OLDER_FRAME:
+                counters.add(a.kind.value)
+            if a.response is not None and a.response.omitted.any:
+                counters.add("responses_cut_to_budget")
+            t = time.monotonic()
+            try:
+                data = encoder.wire(a.request, a.response)
+                t_msg = time.monotonic()
+                self.responses.publish(data)
+            except Exception as exc:
+                counters.add("failed_responses")
+                self.log.error(f"response to {a.request.ego_id}/{a.request.seq}: {exc}")
+                continue
+            self.answer_times.record(a, t_msg - t, time.monotonic() - t_msg, len(data))
+            counters.add("responses")
 
 
 class EgoOutputs:

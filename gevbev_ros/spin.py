@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+import json
 import sys
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from typing import Any, TypeVar
 
-__all__ = ["run_node", "until_shutdown"]
+__all__ = ["report_on_exit", "run_node", "until_shutdown"]
 
 T = TypeVar("T")
 
@@ -29,6 +30,21 @@ def until_shutdown(node: Any) -> Iterator[None]:
     except Exception:
         if node.context.ok():
             raise
+
+
+def report_on_exit(label: str) -> Callable[[Any], None]:
+    """run_node's on_exit for a wrapper with final() -> dict (and optionally close() and
+    summary(publish)): close it, log its last summary without publishing (the context may be
+    shut down), print "<label> final: <JSON of final()>" (what the demo and tests read)."""
+
+    def done(wrapper: Any) -> None:
+        if hasattr(wrapper, "close"):
+            wrapper.close()
+        if hasattr(wrapper, "summary"):
+            wrapper.summary(publish=False)
+        print(f"{label} final: {json.dumps(wrapper.final())}", flush=True)
+
+    return done
 
 
 def run_node(

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 from gevbev_core.model.heads.roi import RoiHead
@@ -30,7 +31,17 @@ def load_roi_head(checkpoint: str) -> RoiHead | None:
 
 
 def load_perception(
-    checkpoint: str, device: str = "cpu", threads: int = 0, head_precision: str = "fp32"
+    checkpoint: str,
+    device: str = "cpu",
+    threads: int = 0,
+    head_precision: str = "fp32",
+    *,
+    max_keypoints: int = 0,
 ) -> Perception:
-    """Perception from `checkpoint`, or the shipped weights when empty; clear error if absent."""
-    return Perception.from_checkpoint(_path(checkpoint), device, threads, head_precision)
+    """Perception from `checkpoint`, or the shipped weights when empty; clear error if absent.
+    max_keypoints > 0: the stage-two keypoint cap of the RoI head (if any), else its own."""
+    perception = Perception.from_checkpoint(_path(checkpoint), device, threads, head_precision)
+    head = perception.model.roi_head
+    if head is not None and max_keypoints > 0:
+        head.config = dataclasses.replace(head.config, max_keypoints=max_keypoints)
+    return perception

@@ -12,7 +12,7 @@ from typing import Any, Literal
 import numpy as np
 from gevbev_msgs.msg import CellEvidence, CpmRequest, CpmResponse
 
-from gevbev_core.cooperative.pending import WireSize
+from gevbev_core.cooperative.pending import Arrival, WireSize
 from gevbev_core.cpm.encoding import (
     MaskEncoding,
     decode_compact,
@@ -42,6 +42,7 @@ from gevbev_ros.bridge.geometry import (
     pose_from_matrix,
     time_from_ns,
 )
+from gevbev_ros.bridge.msgtypes import sent_ns
 
 Encoding = Literal["float32", "compact"]
 LAYERS = ("road", "object")
@@ -264,6 +265,23 @@ def decode_response(
         return response_from_msg(msg, request, keypoint_channels=keypoint_channels), ""
     except (CpmDecodeError, ValueError) as exc:
         return None, str(exc)
+
+
+def arrival_from_msg(
+    msg: Any,
+    request: CpmRequestData | None,
+    received: int,
+    arrival_ns: int,
+    info: dict[str, int] | None,
+    *,
+    keypoint_channels: int | None = None,
+) -> Arrival:
+    """The Arrival of CpmResponse `msg` (received as `received` bytes at `arrival_ns`, DDS
+    message info `info`) for `request` (None: unknown or closed, not decoded): decoded once,
+    here; its wire size; when the sender published it (info's source timestamp)."""
+    response, problem = decode_response(msg, request, keypoint_channels=keypoint_channels)
+    size = wire_size(msg, received)
+    return Arrival(msg.sender_id, arrival_ns, response, size, problem, sent_ns(info))
 
 
 def share_from_msg(msg: Any, keypoint_channels: int | None = None) -> StageTwoShare:

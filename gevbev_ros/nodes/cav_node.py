@@ -14,8 +14,6 @@ waiting one (counted as a drop). A bad message is logged and counted; the node g
 
 from __future__ import annotations
 
-import dataclasses
-import json
 import sys
 import time
 from collections.abc import Sequence
@@ -23,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from gevbev_core.cooperative import AnswerKind, AnswerTimes, FrameEvidence, Responder
+from gevbev_core.cooperative import FrameEvidence, Responder
 from gevbev_core.cooperative.poses import PoseBook
 from gevbev_core.data.types import GridSpec
 from gevbev_core.errors import CpmDecodeError
@@ -39,7 +37,7 @@ from gevbev_ros.newest import NewestOnly
 from gevbev_ros.node_params import CavNodeParams
 from gevbev_ros.outputs import CavOutputs
 from gevbev_ros.params import Counters, declare, watch_live
-from gevbev_ros.spin import run_node
+from gevbev_ros.spin import report_on_exit, run_node
 from gevbev_ros.weights import load_perception
 
 #: counters whose growth makes /diagnostics WARN
@@ -54,7 +52,7 @@ class CavNode:
 
     def __init__(self, node: Any, params: CavNodeParams) -> None:
         from geometry_msgs.msg import PoseStamped
-        from gevbev_msgs.msg import CpmRequest, CpmResponse
+        from gevbev_msgs.msg import CpmRequest
         from sensor_msgs.msg import PointCloud2
 
         if not params.cav_id:
@@ -62,11 +60,9 @@ class CavNode:
         self.node, self.params, self.log = node, params, node.get_logger()
         self.gate = Gate.open(params.security, params.keys_dir, params.cav_id)
         self.perception = load_perception(
-            params.checkpoint, params.device, params.threads, params.head_precision
-        )
-        head = self.perception.model.roi_head
-        if head is not None and params.max_keypoints > 0:
-            head.config = dataclasses.replace(head.config, max_keypoints=params.max_keypoints)
+            params.checkpoint, params.device, params.threads, params.head_precision,
+            max_keypoints=params.max_keypoints,
+        )  # fmt: skip
         self.grid = GridSpec.centered(params.grid_extent, params.grid_resolution)
         self.frame_id = f"cav_{params.cav_id}/lidar"
         self.request_class = CpmRequest
@@ -83,13 +79,11 @@ class CavNode:
         self.health = Reporter(node, health, f"gevbev/cav_node/{params.cav_id}", params.cav_id)
         self.poses = PoseBook(keep=4 * params.keep_frames)
         self.processing_ms: list[float] = []
-        self.answer_times = AnswerTimes()
         self.out = CavOutputs(
             node, cav_id=params.cav_id, grid=self.grid, frame_id=self.frame_id,
             with_cells=params.publish_cells, viewer=params.publish_viewer_layers,
+            cpm=cpm_qos(params.cpm_reliability, params.cpm_lifespan_ms), log=self.log,
         )  # fmt: skip
-        cpm = cpm_qos(params.cpm_reliability, params.cpm_lifespan_ms)
-        self.pub_resp = node.create_publisher(CpmResponse, "~/output/cpm_response", cpm)
         rel = default_qos("gevbev_msgs/msg/EvidentialMap", "")
         cloud_qos = default_qos("sensor_msgs/msg/PointCloud2", "")
         node.create_subscription(
@@ -153,7 +147,7 @@ class CavNode:
             self.log.error(f"CpmRequest from {msg.ego_id!r} seq {msg.seq}: {exc}")
             return
         self.counters.add("requests")
-        self.publish_answers(self.responder.submit(request))
+        self.out.publish_answers(self.responder.submit(request), self.encoder, self.counters)
 
     def own_request(self, ego_id: str, key: tuple[object, ...]) -> bool:
         """Our own request (we are the ego's cav_node): nothing to check or decode."""
@@ -199,30 +193,7 @@ class CavNode:
         elapsed = time.monotonic() - started
         self.processing_ms.append(1000 * elapsed)
         self.out.publish(stamp_ns, pose, pred, elapsed)
-        self.publish_answers(self.responder.add_frame(frame))
-
-    # ------------------------------------------------------------------ CPM responses
-    def publish_answers(self, answers: list[Any]) -> None:
-        """Publish the responses among `answers`; count the rest by what became of them."""
-        for a in answers:
-            if a.kind not in (AnswerKind.ANSWERED, AnswerKind.OLDER_FRAME):
-                self.counters.add(a.kind.value)
-                continue
-            if a.kind is AnswerKind.OLDER_FRAME:
-                self.counters.add(a.kind.value)
-            if a.response is not None and a.response.omitted.any:
-                self.counters.add("responses_cut_to_budget")
-            t = time.monotonic()
-            try:
-                data = self.encoder.wire(a.request, a.response)
-                t_msg = time.monotonic()
-                self.pub_resp.publish(data)
-            except Exception as exc:
-                self.counters.add("failed_responses")
-                self.log.error(f"response to {a.request.ego_id}/{a.request.seq}: {exc}")
-                continue
-            self.answer_times.record(a, t_msg - t, time.monotonic() - t_msg, len(data))
-            self.counters.add("responses")
+        self.out.publish_answers(self.responder.add_frame(frame), self.encoder, self.counters)
 
     # ------------------------------------------------------------------ diagnostics
     def summary(self, publish: bool = True) -> None:
@@ -244,9 +215,9 @@ class CavNode:
             "cav_id": self.params.cav_id,
             "counters": dict(self.counters.values),
             "processing_ms": self.processing_ms,
-            "published_responses": self.answer_times.published,
-            "answer_ms": self.answer_times.total_ms,
-            "answer_stages_ms": self.answer_times.stages_ms,
+            "published_responses": self.out.answer_times.published,
+            "answer_ms": self.out.answer_times.total_ms,
+            "answer_stages_ms": self.out.answer_times.stages_ms,
             "security": self.gate.summary(),
         }
 
@@ -255,14 +226,10 @@ class CavNode:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    def done(cav: CavNode) -> None:
-        cav.close()
-        cav.summary(publish=False)  # the context may already be shut down (Ctrl-C)
-        print(f"cav_node final: {json.dumps(cav.final())}", flush=True)
+    def build(node: Any) -> CavNode:
+        return CavNode(node, declare(node, CavNodeParams))
 
-    return run_node(
-        "cav_node", lambda n: CavNode(n, declare(n, CavNodeParams)), argv, on_exit=done
-    )
+    return run_node("cav_node", build, argv, on_exit=report_on_exit("cav_node"))
 
 
 if __name__ == "__main__":

@@ -18,7 +18,6 @@ docs/dataflow.md):
 
 from __future__ import annotations
 
-import json
 import sys
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -26,22 +25,22 @@ from typing import Any
 
 import numpy as np
 
-from gevbev_core.cooperative import Admission, Arrival, EgoSession, OwnShares, fuse_boxes
+from gevbev_core.cooperative import Admission, EgoSession, OwnShares, fuse_boxes
 from gevbev_core.data.types import GridSpec
 from gevbev_core.trust import Gate
 from gevbev_ros.bridge.boxes import from_box_array
-from gevbev_ros.bridge.cpm import decode_response, request_to_msg, wire_size
+from gevbev_ros.bridge.cpm import arrival_from_msg, request_to_msg
 from gevbev_ros.bridge.evidential import ego_view_from_msg
 from gevbev_ros.bridge.geometry import ns_from_time
 from gevbev_ros.bridge.grid import occupancy_grid_to_raster
 from gevbev_ros.bridge.keypoints import keypoints_from_pointcloud2
-from gevbev_ros.bridge.msgtypes import cpm_qos, default_qos, received_ns, sent_ns
+from gevbev_ros.bridge.msgtypes import cpm_qos, default_qos, received_ns
 from gevbev_ros.bridge.security import RESPONSE_DEPTH, receive, sign_to_wire, subscribe_draining
 from gevbev_ros.diagnostics import Health, Reporter
 from gevbev_ros.node_params import EgoNodeParams
 from gevbev_ros.outputs import EgoOutputs
 from gevbev_ros.params import Counters, declare, watch_live
-from gevbev_ros.spin import run_node
+from gevbev_ros.spin import report_on_exit, run_node
 from gevbev_ros.weights import load_roi_head
 
 #: how long late box fusion waits for the ego's own proposals, which come on their own topic
@@ -179,16 +178,16 @@ class EgoNode:
         request = table.request(seq)
         channels = self.roi_head.config.keypoint_channels if self.roi_head else None
         # decoded now, while the other answers are on their way
-        response, problem = decode_response(msg, request, keypoint_channels=channels)
+        arrival = arrival_from_msg(
+            msg, request, len(raw), arrival_ns, info, keypoint_channels=channels
+        )
         reason = None
-        if response is not None and request is not None:
-            reason = self.gate.plausible(response, request)
+        if arrival.response is not None and request is not None:
+            reason = self.gate.plausible(arrival.response, request)
         if reason is not None:
             self.counters.add(f"rejected_{reason.value}")
             self.log.warning(f"response from {msg.sender_id!r} to seq {seq}: {reason.value}")
             return
-        size = wire_size(msg, len(raw))
-        arrival = Arrival(msg.sender_id, arrival_ns, response, size, problem, sent_ns(info))
         admission, done = self.session.admit(seq, arrival)
         if admission in (Admission.LATE, Admission.UNKNOWN):
             closed = table.closed_at(seq)
@@ -272,14 +271,10 @@ class EgoNode:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    def done(ego: EgoNode) -> None:
-        ego.close()
-        ego.summary(publish=False)  # the context may already be shut down (Ctrl-C)
-        print(f"ego_node final: {json.dumps(ego.final())}", flush=True)
+    def build(node: Any) -> EgoNode:
+        return EgoNode(node, declare(node, EgoNodeParams))
 
-    return run_node(
-        "ego_node", lambda n: EgoNode(n, declare(n, EgoNodeParams)), argv, on_exit=done
-    )
+    return run_node("ego_node", build, argv, on_exit=report_on_exit("ego_node"))
 
 
 if __name__ == "__main__":

@@ -19,7 +19,6 @@ Topics are private (the demo remaps them):
 
 from __future__ import annotations
 
-import json
 import sys
 import time
 from collections import OrderedDict
@@ -30,7 +29,7 @@ import numpy as np
 
 from gevbev_ros.node_params import GtMonitorParams
 from gevbev_ros.params import Counters
-from gevbev_ros.spin import run_node
+from gevbev_ros.spin import report_on_exit, run_node
 
 
 class GtMonitor:
@@ -228,12 +227,10 @@ class GtMonitor:
 def main(argv: Sequence[str] | None = None) -> int:
     from gevbev_ros.params import declare
 
-    def done(monitor: GtMonitor) -> None:  # the context may be shut down: print, not log
-        print(f"gt_monitor final: {json.dumps(monitor.final())}", flush=True)
+    def build(node: Any) -> GtMonitor:
+        return GtMonitor(node, declare(node, GtMonitorParams))
 
-    return run_node(
-        "gt_monitor", lambda n: GtMonitor(n, declare(n, GtMonitorParams)), argv, on_exit=done
-    )
+    return run_node("gt_monitor", build, argv, on_exit=report_on_exit("gt_monitor"))
 
 
 if __name__ == "__main__":
