@@ -124,8 +124,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--lr", type=float, default=3e-4)
     p.add_argument("--annealing", type=float, default=0.5)
     p.add_argument("--threads", type=int, default=2)
-    p.add_argument("--probe-steps", type=int, default=14)
-    p.add_argument("--probe-skip", type=int, default=4)
+    p.add_argument("--probe-steps", type=int, default=40)
+    p.add_argument("--probe-skip", type=int, default=20)
     args = p.parse_args(argv)
     variants = args.variants.split(",")
     if unknown := sorted(set(variants) - set(VARIANTS)):

@@ -5,6 +5,7 @@ Usage: python tools/results_tables.py eval EVAL_JSON
        python tools/results_tables.py noise LOC_NOISE_JSON
        python tools/results_tables.py threshold EVAL_JSON ...   (one per score threshold)
        python tools/results_tables.py stage-two STAGE_TWO_ABLATION_JSON
+       python tools/results_tables.py ablation ABLATION_JSON   (tools/equal_budget_ablation.py)
 
 Prints the table to stdout (numbers as the JSON holds them, rounded for reading), so that
 the tables in RESULTS are the measured figures and nothing typed by hand.
@@ -204,9 +205,46 @@ def _md(rows: list[tuple[str, ...]]) -> str:
     return "\n".join(out)
 
 
+#: the paper's module columns of Table ablation: point-based Gaussian, evidential loss, free space
+MODULES = {
+    "bev": "- / - / x",
+    "evibev": "- / x / x",
+    "gevbev-nofs": "x / x / -",
+    "gevbev": "x / x / x",
+}
+
+
+def ablation_table(doc: dict[str, Any]) -> str:
+    """The ablation at equal budget: per variant its run, fused IoU and calibration on each
+    validate set (cells "set 1 / set 2 ..."), the paper's OPV2V figures beside them."""
+    runs, paper = doc["runs"], doc["paper"]
+    sets = list(next(iter(runs.values()))["val"])
+    keys = ("road_all", "road_obs", "object_all", "object_obs", "road_cal", "object_cal")
+    head = (
+        "| model | G.s. / L_edl / Ag. | steps | CPU-min | "
+        + " | ".join(f"{k.replace('_', ' ')}" for k in keys)
+        + " | paper: road all / obs | paper: object all / obs | paper: calibration road / object |"
+    )
+    lines = [head, "|" + "---|" * (4 + len(keys) + 3)]
+    for name, r in runs.items():
+        cells = []
+        for k in keys:
+            digits = 3 if k.endswith("cal") else 1
+            cells.append(" / ".join(_f(r["val"][v]["fused"][k], digits) for v in sets))
+        pp = paper[name]
+        lines.append(
+            f"| {name} | {MODULES[name]} | {r['steps']} | {r['cpu_minutes']:.1f} | "
+            + " | ".join(cells)
+            + f" | {_f(pp['road_all'])} / {_f(pp['road_obs'])} | {_f(pp['object_all'])} / "
+            f"{_f(pp['object_obs'])} | {_f(pp['road_cal'], 3)} / {_f(pp['object_cal'], 3)} |"
+        )
+    frames = " / ".join(str(next(iter(runs.values()))["val"][v]["frames"]) for v in sets)
+    return "\n".join(lines) + f"\n\ncells: {' / '.join(sets)} validate ({frames} frames), fused"
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("kind", choices=("eval", "cpm", "noise", "threshold", "stage-two"))
+    p.add_argument("kind", choices=("eval", "cpm", "noise", "threshold", "stage-two", "ablation"))
     p.add_argument("json", type=Path, nargs="+")
     p.add_argument("--u-ego", type=float, default=0.5)
     args = p.parse_args(argv)
@@ -219,6 +257,8 @@ def main(argv: list[str] | None = None) -> int:
         print(noise_table(docs[0]))
     elif args.kind == "threshold":
         print(threshold_table(docs))
+    elif args.kind == "ablation":
+        print(ablation_table(docs[0]))
     else:
         print(stage_two_table(docs[0]))
     return 0

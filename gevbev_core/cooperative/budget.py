@@ -9,7 +9,9 @@ published -> received), and scales the budget so that the link's part fits what 
 part leaves of a target share of the deadline window (a multiplicative controller, bounded
 per step); an incomplete request (an answer missing or late) halves it, and so does one whose
 CAVs' part alone filled the target share (counted, `cpu_bound`): a smaller budget is a
-shorter answer, since the CAV draws only what its budget can carry (Responder). Without
+shorter answer, since the CAV draws only what its budget can carry (Responder). An answer
+that comes after the close still teaches: the budget drops to what would have fit it
+(observe_late), so one late request is enough to learn the link. Without
 source timestamps (or with one outside [request published, received]: clock skew) the whole
 wait counts as link time. Before the first observation the budget is 0 (unlimited) or the
 link's nominal share (for_link).
@@ -246,6 +248,25 @@ class BudgetEstimator:
                 if sent < base:  # the CAVs had less to say: grow slowly past what they sent
                     new = min(new, max(base, self.step * sent))
             self._budget = max(int(new), self.floor_bytes)
+            return self._budget
+
+    def observe_late(
+        self, *, opened_ns: int, deadline_ns: int, sent_ns: int, arrival_ns: int, wire_bytes: int
+    ) -> int:
+        """Learn from an answer that came after its request closed (the close, incomplete,
+        halved the budget already): it shows what the link carried in what time, so the
+        budget drops to what would have fit it, as observe() sizes a complete request. Only
+        down: several late answers of one request each lower it to their fit. Unchanged
+        when the CAV's part alone filled the target share (fewer bytes would not have made
+        it) or nothing is known of the budget. The new budget."""
+        with self._lock:
+            window = deadline_ns - opened_ns
+            s = sent_ns if opened_ns <= sent_ns <= arrival_ns else opened_ns
+            room = self.target * window - (s - opened_ns)
+            if room <= 0 or wire_bytes <= 0 or not self._budget:
+                return self._budget
+            fit = wire_bytes * room / max(arrival_ns - s, 1)
+            self._budget = max(min(self._budget, int(fit)), self.floor_bytes)
             return self._budget
 
     def observe_outcome(self, out: FusionOutcome) -> int | None:

@@ -11,7 +11,7 @@ from enum import Enum
 from gevbev_core.cooperative.planner import EgoView
 from gevbev_core.cpm.select import CpmRequestData, CpmResponseData
 
-__all__ = ["Admission", "Arrival", "Pending", "PendingTable", "WireSize"]
+__all__ = ["Admission", "Arrival", "Closed", "Pending", "PendingTable", "WireSize"]
 
 
 @dataclass(frozen=True)
@@ -55,6 +55,17 @@ class Pending:
         return {a.sender_id for a in self.arrivals}
 
 
+@dataclass(frozen=True)
+class Closed:
+    """A closed request as the table remembers it: when it closed, its mode, when it was
+    opened and its deadline (ns; None: none), so that a late answer can still be learnt from."""
+
+    at_ns: int
+    mode: str
+    opened_ns: int
+    deadline_ns: int | None
+
+
 class Admission(Enum):
     """What PendingTable.add did with an answer."""
 
@@ -76,7 +87,7 @@ class PendingTable:
         self.expected = frozenset(expected)
         self.keep_closed = keep_closed
         self._open: dict[int, Pending] = {}
-        self._closed: OrderedDict[int, int] = OrderedDict()  # seq -> closed at (ns)
+        self._closed: OrderedDict[int, Closed] = OrderedDict()
         self._lock = threading.Lock()
 
     def open(self, pending: Pending) -> None:
@@ -91,6 +102,11 @@ class PendingTable:
 
     def closed_at(self, seq: int) -> int | None:
         """When request `seq` was closed (ns), if it was ours and is closed."""
+        closed = self.closed(seq)
+        return None if closed is None else closed.at_ns
+
+    def closed(self, seq: int) -> Closed | None:
+        """The closed request `seq`, if it was ours and is closed (the last keep_closed)."""
         with self._lock:
             return self._closed.get(seq)
 
@@ -128,7 +144,7 @@ class PendingTable:
 
     def _close(self, seq: int, now_ns: int) -> Pending:
         p = self._open.pop(seq)
-        self._closed[seq] = now_ns
+        self._closed[seq] = Closed(now_ns, p.mode, p.opened_ns, p.request.deadline_ns)
         while len(self._closed) > self.keep_closed:
             self._closed.popitem(last=False)
         return p

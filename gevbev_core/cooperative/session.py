@@ -81,8 +81,20 @@ class EgoSession:
 
     def admit(self, seq: int, arrival: Arrival) -> tuple[Admission, Pending | None]:
         """An answer to request `seq` arrived: PendingTable.add (the pending request once
-        every expected CAV answered)."""
-        return self.table.add(seq, arrival)
+        every expected CAV answered). A late one still teaches its mode's byte budget
+        (BudgetEstimator.observe_late)."""
+        admission, done = self.table.add(seq, arrival)
+        closed = self.table.closed(seq) if admission is Admission.LATE else None
+        budget = self.budgets.get(closed.mode) if closed is not None else None
+        if closed is not None and budget is not None and closed.deadline_ns is not None:
+            budget.observe_late(
+                opened_ns=closed.opened_ns,
+                deadline_ns=closed.deadline_ns,
+                sent_ns=arrival.sent_ns,
+                arrival_ns=arrival.arrival_ns,
+                wire_bytes=arrival.wire.total,
+            )
+        return admission, done
 
     def due(self, now_ns: int) -> list[Pending]:
         """The open requests whose deadline passed, closed now."""

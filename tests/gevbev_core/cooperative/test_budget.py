@@ -28,6 +28,7 @@ from tests.gevbev_core.cpm.fields import rigid
 
 GRID = GridSpec(0.4, 24, 20, -4.8, -4.0)  # small: the greedy reference encodes per cell
 N = GRID.num_cells
+MS = 1_000_000
 
 
 def _request(budget: int = 0, stage_two: bool = True) -> CpmRequestData:
@@ -226,6 +227,44 @@ def test_budget_estimator_leaves_the_cavs_answer_time_out_of_the_link_time() -> 
     ahead.observe(opened_ns=0, deadline_ns=100, arrivals=[(90, 50, 8_000)], complete=True)
     plain.observe(opened_ns=0, deadline_ns=100, arrivals=[(0, 50, 8_000)], complete=True)
     assert ahead.budget() == plain.budget() and ahead.cpu_bound == 0
+
+
+def test_a_late_answer_teaches_the_budget_what_the_link_carried() -> None:
+    # The link carries a third of its nominal 6 Mbit/s (protocol overhead), two CAVs answer
+    # 45 ms after the request: the nominal first budget (22.5 KB) is late. Halving alone
+    # (answers after the close unseen) needs two more late requests; the late answers' own
+    # timing puts the second budget where it fits.
+    def link_ms(size: int) -> float:
+        return 3 * 2 * size * 8 / 6e6 * 1e3
+
+    for learn_late, misses in ((False, 2), (True, 1)):
+        est, missed = BudgetEstimator.for_link(6e6, 0.1, 2), 0
+        for frame in range(6):
+            opened, size = frame * 200 * MS, est.budget()
+            sent, arrival = opened + 45 * MS, opened + int((45 + link_ms(size)) * MS)
+            late = arrival > opened + 100 * MS
+            missed += late
+            both = [(sent, arrival, size)] * 2
+            est.observe(
+                opened_ns=opened, deadline_ns=opened + 100 * MS, arrivals=[] if late else both,
+                complete=not late,
+            )  # fmt: skip
+            if late and learn_late:
+                for _ in range(2):
+                    est.observe_late(
+                        opened_ns=opened, deadline_ns=opened + 100 * MS, sent_ns=sent,
+                        arrival_ns=arrival, wire_bytes=size,
+                    )  # fmt: skip
+        assert missed == misses, learn_late
+    # 22.5 KB in 180 ms after 45 ms of answering: 22.5 KB x (60 - 45) / 180 ms = 1,875 bytes
+    est = BudgetEstimator.for_link(6e6, 0.1, 2)
+    late = {"opened_ns": 0, "deadline_ns": 100 * MS, "sent_ns": 45 * MS, "wire_bytes": 22_500}
+    assert est.observe_late(arrival_ns=225 * MS, **late) == 1_875
+    assert est.observe_late(arrival_ns=60 * MS, **late) == 1_875  # only down
+    # the CAV alone took the target share: bytes would not have helped, unchanged
+    slow = BudgetEstimator(initial_bytes=8_000)
+    assert slow.observe_late(**{**late, "sent_ns": 70 * MS}, arrival_ns=120 * MS) == 8_000
+    assert BudgetEstimator().observe_late(arrival_ns=225 * MS, **late) == 0  # unlimited stays
 
 
 def test_budget_estimator_starts_from_a_known_link_rate() -> None:

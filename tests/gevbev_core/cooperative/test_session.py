@@ -47,8 +47,12 @@ def test_session_plans_admits_fuses_and_learns_the_budget() -> None:
     out, cpu_bound = session.close(late, 100 * MS)
     assert sorted(out.result.stats.missing) == ["a", "b"] and not cpu_bound
     assert session.budgets["share_all"].budget() == 11_250
-    # an answer after the close is late; live parameters reach the next request
+    # an answer after the close is late, and still teaches: 9 KB took 115 ms after 5 ms of
+    # answering, so what fits is 9 KB x (60 - 5) / 115 ms, below the halved budget
     assert session.admit(share_all.seq, arrival("a", 5, 120))[0] is Admission.LATE
+    assert session.budgets["share_all"].budget() == 4_304
+    assert session.budgets["cpm_all"].budget() == 19_800  # the other mode's: its own
+    # live parameters reach the next request
     session.set_u_ego(0.9)
     session.set_deadline_ms(40.0)
     again = session.plan(view(np.random.default_rng(3)), now_ns=200 * MS)[0][1]
