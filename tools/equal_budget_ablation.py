@@ -1,7 +1,7 @@
 """The paper's ablation (GevBEV, EviBEV, BEV, GevBEV-) at equal CPU budget, on validate.
 
 Usage: python tools/equal_budget_ablation.py --init campaign/finetune_mix.pt
-           --cpu-minutes 24 --out data/ckpt/ablation
+           --cpu-minutes 30 --out data/ckpt/ablation
            --val data/carla64/validate data/material64/validate --every 8
            --json docs/results/ablation_equal_budget.json [--plot PNG]
 
@@ -9,10 +9,14 @@ Every variant starts from the same checkpoint (`--init`: its backbone, detector 
 head) with new, untrained map heads of its own (`gevbev train --fresh-heads`; GevBEV- also
 drops the free-space points), and the whole model is trained on the same stream of fresh
 towns (same seed, same order) for the same CPU time. Equal CPU time, not equal steps: a
-probe of `--probe-steps` steps per variant measures its CPU seconds per step (trainer and
-stream worker, as the checkpoint counts them; the first `--probe-skip` steps, which start
-the stream, are left out), and each run gets the steps that fill `--cpu-minutes`. Each
-checkpoint records the CPU time it really used (in the JSON beside the target). Then
+probe of `--probe-steps` steps per variant measures its CPU seconds per step (the trainer's
+CPU time and the stream worker's generation time, as the checkpoint counts them; the first
+`--probe-skip` steps, which start the stream, are left out), and each run gets the steps
+that fill `--cpu-minutes`. Each
+checkpoint records the CPU time it really used (in the JSON beside the target): it differs
+where a variant's cost per step changes as it trains (the Gaussian heads' spreads widen) or
+other work shared the machine during a probe or a run (torch's threads spin while they wait
+for a core, so CPU time grows with contention). Then
 `gevbev eval` on every validate set (every `--every`-th frame). Resumable: a finished probe,
 run or evaluation on disk is reused.
 """
@@ -239,9 +243,11 @@ def _plot(record: dict[str, Any], path: Path) -> None:
         ax.set_xticks([i + width * len(splits) / 2 for i in range(len(names))], names)
         ax.set_title(title, fontsize=9)
     axes[0].legend(fontsize=7)
+    used = [r["cpu_minutes"] for r in runs.values()]
     fig.suptitle(
-        f"Ablation at equal budget ({record['cpu_minutes_budget']:g} CPU-min each from "
-        f"{Path(record['init']).name}), validate"
+        f"Ablation on validate: fresh map heads on {Path(record['init']).name}, "
+        f"{record['cpu_minutes_budget']:g} CPU-min planned each ({min(used):.0f}-{max(used):.0f} "
+        "used)"
     )
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
