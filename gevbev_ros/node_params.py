@@ -128,8 +128,8 @@ class EgoNodeParams(EgoCarParams, SecurityParams):
     link_rate_mbit: float = param(
         0.0,
         "the radio's nominal data rate (Mbit/s), shared by the answering CAVs: with "
-        "adaptive_budget the first request's budget is what it carries in the budget's share "
-        "of the deadline (0: unknown, the first request is unlimited)",
+        "adaptive_budget the first request's budget is a cautious share of what it carries "
+        "by the deadline (BudgetEstimator.for_link; 0: unknown, the first request is unlimited)",
         lo=0.0,
         hi=100000.0,
     )

@@ -11,10 +11,10 @@ per step); an incomplete request (an answer missing or late) halves it, and so d
 CAVs' part alone filled the target share (counted, `cpu_bound`): a smaller budget is a
 shorter answer, since the CAV draws only what its budget can carry (Responder). An answer
 that comes after the close still teaches: the budget drops to what would have fit it
-(observe_late), so one late request is enough to learn the link. Without
-source timestamps (or with one outside [request published, received]: clock skew) the whole
-wait counts as link time. Before the first observation the budget is 0 (unlimited) or the
-link's nominal share (for_link).
+(observe_late), so one late request is enough to learn the link. Without source timestamps
+(or with one outside [request published, received]: clock skew) the whole wait counts as link
+time. Before the first observation the budget is 0 (unlimited) or a cautious share of the
+link's nominal rate (for_link).
 
 The CAV (fit_to_budget) answers the most useful requested cells first. Every requested cell
 has ego uncertainty >= the request's threshold (a bitmask says no more), so the CAV ranks
@@ -172,6 +172,12 @@ def narrowed(
 
 #: the default share of the deadline window by which the last answer should arrive
 TARGET_SHARE = 0.6
+#: What the first budget assumes before anything was measured: the CAVs' answers take half of
+#: the target share, and the link carries a third of its nominal rate in CPM bytes (DDS
+#: headers, fragments, repairs, discovery: bytes on the link were 2-5x the CPM bytes in the
+#: link study). Chosen on a validate-seed drive (docs/RESULTS.md, "Radio link").
+FIRST_ANSWER_SHARE = 0.5
+FIRST_LINK_EFFICIENCY = 1 / 3
 
 
 class BudgetEstimator:
@@ -207,10 +213,12 @@ class BudgetEstimator:
     @classmethod
     def for_link(cls, rate_bps: float, deadline_s: float, senders: int) -> BudgetEstimator:
         """An estimator whose first budget is each of `senders` CAVs' share of what a link of
-        rate_bps (0: unknown, unlimited) carries in the target share of the deadline."""
+        rate_bps (0: unknown, unlimited) carries in the target share of the deadline that the
+        answers leave, at the assumed efficiency (FIRST_ANSWER_SHARE, FIRST_LINK_EFFICIENCY)."""
         if rate_bps <= 0 or deadline_s <= 0:
             return cls()
-        share = rate_bps / 8.0 * TARGET_SHARE * deadline_s / max(senders, 1)
+        window = TARGET_SHARE * (1.0 - FIRST_ANSWER_SHARE) * deadline_s
+        share = rate_bps / 8.0 * FIRST_LINK_EFFICIENCY * window / max(senders, 1)
         return cls(initial_bytes=max(int(share), 1))
 
     def budget(self) -> int:

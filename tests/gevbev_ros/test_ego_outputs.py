@@ -183,10 +183,11 @@ def test_default_deadline_drops_a_late_cav_and_counts_it(spawn, tmp_path) -> Non
 def test_adaptive_budget_starts_from_the_link_rate_and_learns_from_the_answers(
     spawn, tmp_path
 ) -> None:
-    # 10 kbit/s over 5 s, two CAVs: each may send its half of 60 % of 6,250 bytes
+    # 60 kbit/s over 5 s, two CAVs: each may send its half of what a third of the rate
+    # carries in half of 60 % of the window (BudgetEstimator.for_link): 1,875 bytes
     got, counters, _ = _run(
         spawn, tmp_path, "fusion", 2, deadline_ms=5000.0, adaptive_budget=True,
-        link_rate_mbit=0.01,
+        link_rate_mbit=0.06,
     )  # fmt: skip
     budgets = [int(r.byte_budget) for r in got["got_request"]]
     sent = [len(serialize_message(m)) for m in got["sent_A"][:1] + got["sent_B"][:1]]

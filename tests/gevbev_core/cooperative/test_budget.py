@@ -231,14 +231,14 @@ def test_budget_estimator_leaves_the_cavs_answer_time_out_of_the_link_time() -> 
 
 def test_a_late_answer_teaches_the_budget_what_the_link_carried() -> None:
     # The link carries a third of its nominal 6 Mbit/s (protocol overhead), two CAVs answer
-    # 45 ms after the request: the nominal first budget (22.5 KB) is late. Halving alone
+    # 45 ms after the request: a first budget of 22.5 KB is late. Halving alone
     # (answers after the close unseen) needs two more late requests; the late answers' own
     # timing puts the second budget where it fits.
     def link_ms(size: int) -> float:
         return 3 * 2 * size * 8 / 6e6 * 1e3
 
     for learn_late, misses in ((False, 2), (True, 1)):
-        est, missed = BudgetEstimator.for_link(6e6, 0.1, 2), 0
+        est, missed = BudgetEstimator(initial_bytes=22_500), 0
         for frame in range(6):
             opened, size = frame * 200 * MS, est.budget()
             sent, arrival = opened + 45 * MS, opened + int((45 + link_ms(size)) * MS)
@@ -257,7 +257,7 @@ def test_a_late_answer_teaches_the_budget_what_the_link_carried() -> None:
                     )  # fmt: skip
         assert missed == misses, learn_late
     # 22.5 KB in 180 ms after 45 ms of answering: 22.5 KB x (60 - 45) / 180 ms = 1,875 bytes
-    est = BudgetEstimator.for_link(6e6, 0.1, 2)
+    est = BudgetEstimator(initial_bytes=22_500)
     late = {"opened_ns": 0, "deadline_ns": 100 * MS, "sent_ns": 45 * MS, "wire_bytes": 22_500}
     assert est.observe_late(arrival_ns=225 * MS, **late) == 1_875
     assert est.observe_late(arrival_ns=60 * MS, **late) == 1_875  # only down
@@ -268,9 +268,10 @@ def test_a_late_answer_teaches_the_budget_what_the_link_carried() -> None:
 
 
 def test_budget_estimator_starts_from_a_known_link_rate() -> None:
-    # 6 Mbit/s, 100 ms, two CAVs: each may send its half of 60 % of what 100 ms carry
+    # 6 Mbit/s, 100 ms, two CAVs: each may send its half of what a third of the rate carries
+    # in the half of 60 % of 100 ms that the answers are assumed to leave
     est = BudgetEstimator.for_link(6e6, 0.1, 2)
-    assert est.budget() == 22_500
+    assert est.budget() == 3_750
     assert BudgetEstimator.for_link(0.0, 0.1, 2).budget() == 0  # unknown rate: unlimited
     assert BudgetEstimator(initial_bytes=10).budget() == est.floor_bytes
     with pytest.raises(ConfigError, match="initial_bytes"):

@@ -24,8 +24,8 @@ def test_session_plans_admits_fuses_and_learns_the_budget() -> None:
     assert (m1.value, m2.value) == ("cpm_all", "share_all")
     assert cpm_all is not None and share_all is not None
     assert cpm_all.stage_two and not share_all.stage_two  # stage two: the primary mode only
-    # each CAV's share of what 6 Mbit/s carry in 60 % of 100 ms
-    assert cpm_all.byte_budget == share_all.byte_budget == 22_500
+    # each CAV's share of what a third of 6 Mbit/s carries in half of 60 % of 100 ms
+    assert cpm_all.byte_budget == share_all.byte_budget == 3_750
     frame = _frame(cpm_all.stamp_ns)
 
     def arrival(cav: str, sent_ms: float, at_ms: float) -> Arrival:
@@ -39,19 +39,20 @@ def test_session_plans_admits_fuses_and_learns_the_budget() -> None:
     assert admission is Admission.COMPLETE and done is not None
     out, cpu_bound = session.close(done, 30 * MS)
     assert out.result.stats.used == 2 and not cpu_bound
-    # 9 KB took the link 25 ms after 5 ms of answering: 9 KB x (60 - 5) / 25 ms fits
-    assert session.budgets["cpm_all"].budget() == 19_800
+    # 9 KB took the link 25 ms after 5 ms of answering: 9 KB x (60 - 5) / 25 ms would fit,
+    # the step bounds the growth to 1.5x
+    assert session.budgets["cpm_all"].budget() == 5_625
     # share_all was never answered: due at its deadline, fused with nothing, its budget halved
     assert session.due(99 * MS) == []
     (late,) = session.due(100 * MS)
     out, cpu_bound = session.close(late, 100 * MS)
     assert sorted(out.result.stats.missing) == ["a", "b"] and not cpu_bound
-    assert session.budgets["share_all"].budget() == 11_250
-    # an answer after the close is late, and still teaches: 9 KB took 115 ms after 5 ms of
-    # answering, so what fits is 9 KB x (60 - 5) / 115 ms, below the halved budget
-    assert session.admit(share_all.seq, arrival("a", 5, 120))[0] is Admission.LATE
-    assert session.budgets["share_all"].budget() == 4_304
-    assert session.budgets["cpm_all"].budget() == 19_800  # the other mode's: its own
+    assert session.budgets["share_all"].budget() == 1_875
+    # an answer after the close is late, and still teaches: 9 KB took 395 ms after 5 ms of
+    # answering, so what fits is 9 KB x (60 - 5) / 395 ms, below the halved budget
+    assert session.admit(share_all.seq, arrival("a", 5, 400))[0] is Admission.LATE
+    assert session.budgets["share_all"].budget() == 1_253
+    assert session.budgets["cpm_all"].budget() == 5_625  # the other mode's: its own
     # live parameters reach the next request
     session.set_u_ego(0.9)
     session.set_deadline_ms(40.0)
