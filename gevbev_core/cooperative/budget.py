@@ -180,6 +180,12 @@ FIRST_ANSWER_SHARE = 0.5
 FIRST_LINK_EFFICIENCY = 1 / 3
 
 
+def _published_ns(opened_ns: int, sent_ns: int, arrival_ns: int) -> int:
+    """When an answer was published: its source stamp, or the request's opening where the stamp
+    is unknown (0) or impossible (outside [opened, arrival]: clock skew)."""
+    return sent_ns if opened_ns <= sent_ns <= arrival_ns else opened_ns
+
+
 class BudgetEstimator:
     """The ego's byte budget per response for one request mode; thread-safe.
 
@@ -236,12 +242,11 @@ class BudgetEstimator:
     ) -> int:
         """Learn from one closed request: arrivals (sent ns, arrival ns, wire bytes) of the
         decoded answers it held when it closed (fused, or stamped past the deadline; one that
-        came after the close is not among them), sent 0 when unknown; complete: every
-        expected CAV's answer was fused. The new budget."""
+        came after the close is not among them: observe_late takes it), sent 0 when unknown;
+        complete: every expected CAV's answer was fused. The new budget."""
         with self._lock:
             window = deadline_ns - opened_ns
-            # when each answer was published; unknown or impossible (skew): at the request
-            spans = [(s if opened_ns <= s <= t else opened_ns, t, b) for s, t, b in arrivals]
+            spans = [(_published_ns(opened_ns, s, t), t, b) for s, t, b in arrivals]
             answering = max((s - opened_ns for s, _, _ in spans), default=0)
             sent = max((b for _, _, b in spans), default=0)
             base = self._budget or sent or self.start_bytes
@@ -269,7 +274,7 @@ class BudgetEstimator:
         it) or nothing is known of the budget. The new budget."""
         with self._lock:
             window = deadline_ns - opened_ns
-            s = sent_ns if opened_ns <= sent_ns <= arrival_ns else opened_ns
+            s = _published_ns(opened_ns, sent_ns, arrival_ns)
             room = self.target * window - (s - opened_ns)
             if room <= 0 or wire_bytes <= 0 or not self._budget:
                 return self._budget
