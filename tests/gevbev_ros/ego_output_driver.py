@@ -10,7 +10,7 @@ them in its own frame: the ego car 0, A cars 0 and 1, B cars 0 and 2.
 Scenario "fusion": A and B answer at once (A in COMPACT, B in float32 cell evidence).
 Scenario "late": A answers at once; B answers only after the fused map of that request has
 come out (so after the deadline, whatever it is); then no more maps come, and the driver waits
-for the ego's /diagnostics to say ERROR. The ego's diagnostics are recorded in both.
+for the ego's /diagnostics to say ERROR after the last frame. The ego's diagnostics are recorded in both.
 
 Usage: ego_output_driver.py REPORT_JSON SCENARIO EGO_ID A_ID B_ID FRAMES TIMEOUT_S
 """
@@ -229,9 +229,16 @@ def main() -> None:
             ),
             f"the stats and boxes of frame {k}",
         )
+    frames_done_ns = time.time_ns()
     rclpy.spin_once(node, timeout_sec=0.5)  # B's last late answer reaches the ego
     if scenario == "late":
-        spin_until(lambda: any(d[0] == 2 for d in diagnostics), "an ERROR on /diagnostics")
+        # an ERROR from after the last frame: an earlier one (the ego waited past its input
+        # timeout for the first map on a loaded machine) would end the wait before the WARN
+        # of the last late answers came
+        spin_until(
+            lambda: any(d[0] == 2 and d[3] > frames_done_ns for d in diagnostics),
+            "an ERROR on /diagnostics after the last frame",
+        )
     report: dict[str, object] = {f"sent_{k}": [b.hex() for b in v] for k, v in sent.items()}
     for kind, msgs in got.items():
         report[f"got_{kind}"] = [serialize_message(m).hex() for m in msgs]
