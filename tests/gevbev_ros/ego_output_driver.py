@@ -10,7 +10,8 @@ them in its own frame: the ego car 0, A cars 0 and 1, B cars 0 and 2.
 Scenario "fusion": A and B answer at once (A in COMPACT, B in float32 cell evidence).
 Scenario "late": A answers at once; B answers only after the fused map of that request has
 come out (so after the deadline, whatever it is); then no more maps come, and the driver waits
-for the ego's /diagnostics to say ERROR after the last frame. The ego's diagnostics are recorded in both.
+for the ego's /diagnostics to say ERROR after the last frame. The ego's diagnostics are
+recorded in both.
 
 Usage: ego_output_driver.py REPORT_JSON SCENARIO EGO_ID A_ID B_ID FRAMES TIMEOUT_S
 """
