@@ -46,11 +46,12 @@ def _subscribed(pubs: list[Any]) -> bool:
 class CavOutputs:
     """cav_node's publishers. cav_id, grid: the CAV's map grid in its LiDAR frame `frame_id`;
     with_cells: add the observed-cell raster to the map message; viewer: publish the viewer
-    twins (when subscribed)."""
+    twins (when subscribed); cpm: the responses' QoS, wired by the ResponseEncoder `encoder`;
+    what became of each answer is counted in `counters`."""
 
     def __init__(
         self, node: Any, *, cav_id: str, grid: GridSpec, frame_id: str, with_cells: bool,
-        viewer: bool, cpm: Any, log: Any,
+        viewer: bool, cpm: Any, encoder: Any, counters: Any, log: Any,
     ) -> None:  # fmt: skip
         from gevbev_msgs.msg import BoxArray, CpmResponse, EvidentialMap
         from sensor_msgs.msg import PointCloud2
@@ -62,9 +63,10 @@ class CavOutputs:
         self.map = pub(EvidentialMap, "~/output/evidential_map", rel)
         self.proposals = pub(BoxArray, "~/output/proposals", rel)
         self.keypoints = pub(PointCloud2, "~/output/keypoints", rel)
-        self.responses = pub(CpmResponse, "~/output/cpm_response", cpm)  # cpm: its QoS
+        self.responses = pub(CpmResponse, "~/output/cpm_response", cpm)
         self.grids, self.markers = _viewer(node)
-        self.log, self.answer_times = log, AnswerTimes()
+        self.encoder, self.counters, self.log = encoder, counters, log
+        self.answer_times = AnswerTimes()
 
     def publish(self, stamp_ns: int, pose: Any, pred: Any, elapsed: float) -> None:
         """One processed frame (pred: a Prediction, pose: float64[4, 4] map <- LiDAR). The
@@ -86,10 +88,10 @@ class CavOutputs:
         if self.viewer and self.markers.get_subscription_count():
             self.markers.publish(box_markers(boxes, stamp_ns, "detections", (1, 0.2, 0.2, 0.6)))
 
-    def publish_answers(self, answers: list[Any], encoder: Any, counters: Any) -> None:
-        """Publish the responses among the Responder's `answers` (wired by the
-        ResponseEncoder `encoder`, timed in answer_times); count every answer in `counters`
-        by what became of it."""
+    def publish_answers(self, answers: list[Any]) -> None:
+        """Publish the responses among the Responder's `answers` (timed in answer_times);
+        count every answer by what became of it."""
+        counters, encoder = self.counters, self.encoder
         for a in answers:
             if a.kind not in (AnswerKind.ANSWERED, AnswerKind.OLDER_FRAME):
                 counters.add(a.kind.value)

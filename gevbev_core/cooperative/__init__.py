@@ -2,6 +2,7 @@
 
 from gevbev_core.cooperative.budget import BudgetEstimator, fit_to_budget
 from gevbev_core.cooperative.outcome import (
+    BoxFusion,
     FusedBoxes,
     FusionOutcome,
     Refiner,
@@ -18,14 +19,16 @@ from gevbev_core.cooperative.responder import (
     FrameEvidence,
     Responder,
 )
-from gevbev_core.cooperative.session import EgoSession
+from gevbev_core.cooperative.session import Admitted, EgoSession
 
 __all__ = [
     "Admission",
+    "Admitted",
     "Answer",
     "AnswerKind",
     "AnswerTimes",
     "Arrival",
+    "BoxFusion",
     "BudgetEstimator",
     "EgoSession",
     "EgoView",

@@ -17,7 +17,7 @@ if TYPE_CHECKING:
     from gevbev_core.model.heads.keypoints import Keypoints
     from gevbev_core.model.heads.roi import RefinedBoxes
 
-__all__ = ["FusedBoxes", "FusionOutcome", "Refiner", "fuse_boxes", "fuse_pending"]
+__all__ = ["BoxFusion", "FusedBoxes", "FusionOutcome", "Refiner", "fuse_boxes", "fuse_pending"]
 
 #: Stage two: (fused boxes float64[K, 7], scores float64[K], keypoints in their frame) ->
 #: refined boxes (RoiHead.refine).
@@ -159,6 +159,26 @@ class FusionOutcome:
             if r is not None and r.share is not None:
                 shares.append((r.share, t_ego_inv @ r.t_map_from_sender))
         return shares
+
+
+@dataclass(frozen=True)
+class BoxFusion:
+    """The ego's late box fusion (fuse_boxes): its frame, stage two's refiner (None: the
+    stage-one boxes) with the keypoint width it reads, its own car float64[7] (ego frame) to
+    drop."""
+
+    frame_id: str
+    refine: Refiner | None = None
+    channels: int | None = None
+    ego: F64 | None = None
+
+    def of(self, out: FusionOutcome, own: StageTwoShare | None) -> FusedBoxes | None:
+        """The boxes of closed request `out` from the ego's own share (None: none came) and
+        the fused answers' shares; None when there is no share at all."""
+        shares = out.box_shares(own)
+        if not shares:
+            return None
+        return fuse_boxes(shares, self.frame_id, self.refine, channels=self.channels, ego=self.ego)
 
 
 def fuse_pending(

@@ -100,11 +100,6 @@ class PendingTable:
             p = self._open.get(seq)
             return None if p is None else p.request
 
-    def closed_at(self, seq: int) -> int | None:
-        """When request `seq` was closed (ns), if it was ours and is closed."""
-        closed = self.closed(seq)
-        return None if closed is None else closed.at_ns
-
     def closed(self, seq: int) -> Closed | None:
         """The closed request `seq`, if it was ours and is closed (the last keep_closed)."""
         with self._lock:

@@ -5,16 +5,45 @@ map (RequestPlanner), keep it open until every expected CAV answered or its dead
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from enum import Enum
 
 from gevbev_core.cooperative.budget import BudgetEstimator
 from gevbev_core.cooperative.outcome import FusionOutcome, fuse_pending
 from gevbev_core.cooperative.pending import Admission, Arrival, Pending, PendingTable
 from gevbev_core.cooperative.planner import EgoView, RequestMode, RequestPlanner
-from gevbev_core.cpm.select import CpmRequestData
+from gevbev_core.cpm.select import CpmRequestData, CpmResponseData
 from gevbev_core.errors import ConfigError
 
-__all__ = ["EgoSession"]
+__all__ = ["Admitted", "EgoSession"]
+
+#: a plausibility check of a decoded answer against its request: why it is refused, or None
+Check = Callable[[CpmResponseData, CpmRequestData], Enum | None]
+
+
+@dataclass(frozen=True)
+class Admitted:
+    """What EgoSession.admit did with an answer: the table's admission (None: refused by the
+    check, `refused` names why), the request to fuse now when the answer completed it, and
+    when the answer's request had closed (ns; LATE only)."""
+
+    admission: Admission | None
+    done: Pending | None = None
+    refused: str | None = None
+    closed_ns: int | None = None
+
+    def verdict(self, arrival_ns: int) -> tuple[str, str] | None:
+        """(counter, why) for an answer that is not kept, arrived at arrival_ns: refused,
+        late ("12 ms after its request") or unmatched; None when kept."""
+        if self.refused is not None:
+            return f"rejected_{self.refused}", self.refused
+        if self.admission is Admission.LATE and self.closed_ns is not None:
+            after = (arrival_ns - self.closed_ns) / 1e6
+            return "responses_late", f"{after:.0f} ms after its request"
+        if self.admission in (Admission.LATE, Admission.UNKNOWN):
+            return "responses_unmatched", "without its request"
+        return None
 
 
 class EgoSession:
@@ -79,10 +108,20 @@ class EgoSession:
             out.append((mode, request))
         return out
 
-    def admit(self, seq: int, arrival: Arrival) -> tuple[Admission, Pending | None]:
-        """An answer to request `seq` arrived: PendingTable.add (the pending request once
-        every expected CAV answered). A late one still teaches its mode's byte budget
+    def request(self, seq: int) -> CpmRequestData | None:
+        """The open request `seq` (what its answers are decoded against), or None."""
+        return self.table.request(seq)
+
+    def admit(self, seq: int, arrival: Arrival, check: Check | None = None) -> Admitted:
+        """An answer to request `seq` arrived: refused when `check` finds its decoded response
+        implausible for the open request, else PendingTable.add (the pending request to fuse
+        once every expected CAV answered). A late one still teaches its mode's byte budget
         (BudgetEstimator.observe_late)."""
+        request = self.table.request(seq)
+        if check is not None and arrival.response is not None and request is not None:
+            reason = check(arrival.response, request)
+            if reason is not None:
+                return Admitted(None, refused=str(reason.value))
         admission, done = self.table.add(seq, arrival)
         closed = self.table.closed(seq) if admission is Admission.LATE else None
         budget = self.budgets.get(closed.mode) if closed is not None else None
@@ -94,7 +133,7 @@ class EgoSession:
                 arrival_ns=arrival.arrival_ns,
                 wire_bytes=arrival.wire.total,
             )
-        return admission, done
+        return Admitted(admission, done, closed_ns=None if closed is None else closed.at_ns)
 
     def due(self, now_ns: int) -> list[Pending]:
         """The open requests whose deadline passed, closed now."""

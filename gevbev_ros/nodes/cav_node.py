@@ -24,15 +24,15 @@ import numpy as np
 from gevbev_core.cooperative import FrameEvidence, Responder
 from gevbev_core.cooperative.poses import PoseBook
 from gevbev_core.data.types import GridSpec
-from gevbev_core.errors import CpmDecodeError
 from gevbev_core.trust import Gate
 from gevbev_ros.bridge.answers import ResponseEncoder
 from gevbev_ros.bridge.cpm import request_from_msg
 from gevbev_ros.bridge.geometry import matrix_from_pose, ns_from_time
 from gevbev_ros.bridge.msgtypes import cpm_qos, default_qos
-from gevbev_ros.bridge.pointcloud import CloudFormatError, from_pointcloud2
+from gevbev_ros.bridge.pointcloud import from_pointcloud2
 from gevbev_ros.bridge.security import REQUEST_DEPTH, receive, subscribe_draining
 from gevbev_ros.diagnostics import Health, Reporter, log_matches
+from gevbev_ros.inputs import Decoder
 from gevbev_ros.newest import NewestOnly
 from gevbev_ros.node_params import CavNodeParams
 from gevbev_ros.outputs import CavOutputs
@@ -75,6 +75,7 @@ class CavNode:
             size_of=self.encoder.size,
         )  # fmt: skip
         self.counters = Counters()
+        self.decoded = Decoder(self.counters, self.log)
         health = Health(["points"], WARN_ON, stale_s=params.input_timeout)
         self.health = Reporter(node, health, f"gevbev/cav_node/{params.cav_id}", params.cav_id)
         self.poses = PoseBook(keep=4 * params.keep_frames)
@@ -82,7 +83,8 @@ class CavNode:
         self.out = CavOutputs(
             node, cav_id=params.cav_id, grid=self.grid, frame_id=self.frame_id,
             with_cells=params.publish_cells, viewer=params.publish_viewer_layers,
-            cpm=cpm_qos(params.cpm_reliability, params.cpm_lifespan_ms), log=self.log,
+            cpm=cpm_qos(params.cpm_reliability, params.cpm_lifespan_ms), encoder=self.encoder,
+            counters=self.counters, log=self.log,
         )  # fmt: skip
         rel = default_qos("gevbev_msgs/msg/EvidentialMap", "")
         cloud_qos = default_qos("sensor_msgs/msg/PointCloud2", "")
@@ -126,13 +128,10 @@ class CavNode:
             self.counters.add("dropped_stale")
 
     def on_pose(self, msg: Any) -> None:
-        try:
-            self.poses.add(ns_from_time(msg.header.stamp), matrix_from_pose(msg.pose))
-        except ValueError as exc:
-            self.counters.add("bad_pose")
-            self.log.error(f"pose: {exc}")
-            return
-        self.counters.add("poses")
+        pose = self.decoded(matrix_from_pose, msg.pose, "bad_pose", "pose")
+        if pose is not None:
+            self.poses.add(ns_from_time(msg.header.stamp), pose)
+            self.counters.add("poses")
 
     def on_request(self, raw: bytes, _info: Any) -> None:
         msg = receive(
@@ -140,14 +139,11 @@ class CavNode:
         )
         if msg is None:
             return
-        try:
-            request = request_from_msg(msg)
-        except (CpmDecodeError, ValueError) as exc:
-            self.counters.add("bad_request")
-            self.log.error(f"CpmRequest from {msg.ego_id!r} seq {msg.seq}: {exc}")
-            return
-        self.counters.add("requests")
-        self.out.publish_answers(self.responder.submit(request), self.encoder, self.counters)
+        what = f"CpmRequest from {msg.ego_id!r} seq {msg.seq}"
+        request = self.decoded(request_from_msg, msg, "bad_request", what)
+        if request is not None:
+            self.counters.add("requests")
+            self.out.publish_answers(self.responder.submit(request))
 
     def own_request(self, ego_id: str, key: tuple[object, ...]) -> bool:
         """Our own request (we are the ego's cav_node): nothing to check or decode."""
@@ -160,11 +156,11 @@ class CavNode:
 
     def process(self, job: tuple[int, Any]) -> None:
         (stamp_ns, msg), started = job, time.monotonic()
-        try:
-            cloud = from_pointcloud2(msg, self.params.intensity_scale)
-        except CloudFormatError as exc:
-            self.counters.add("bad_cloud")
-            self.log.error(f"cloud {stamp_ns}: {exc}")
+        cloud = self.decoded(
+            lambda m: from_pointcloud2(m, self.params.intensity_scale), msg, "bad_cloud",
+            f"cloud {stamp_ns}",
+        )  # fmt: skip
+        if cloud is None:
             return
         if cloud.frame_id != self.frame_id:
             self.counters.add("foreign_frame")
@@ -193,7 +189,7 @@ class CavNode:
         elapsed = time.monotonic() - started
         self.processing_ms.append(1000 * elapsed)
         self.out.publish(stamp_ns, pose, pred, elapsed)
-        self.out.publish_answers(self.responder.add_frame(frame), self.encoder, self.counters)
+        self.out.publish_answers(self.responder.add_frame(frame))
 
     # ------------------------------------------------------------------ diagnostics
     def summary(self, publish: bool = True) -> None:

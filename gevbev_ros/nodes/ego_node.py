@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from gevbev_core.cooperative import Admission, EgoSession, OwnShares, fuse_boxes
+from gevbev_core.cooperative import BoxFusion, EgoSession, OwnShares
 from gevbev_core.data.types import GridSpec
 from gevbev_core.trust import Gate
 from gevbev_ros.bridge.boxes import from_box_array
@@ -37,6 +37,7 @@ from gevbev_ros.bridge.keypoints import keypoints_from_pointcloud2
 from gevbev_ros.bridge.msgtypes import cpm_qos, default_qos, received_ns
 from gevbev_ros.bridge.security import RESPONSE_DEPTH, receive, sign_to_wire, subscribe_draining
 from gevbev_ros.diagnostics import Health, Reporter
+from gevbev_ros.inputs import Decoder
 from gevbev_ros.node_params import EgoNodeParams
 from gevbev_ros.outputs import EgoOutputs
 from gevbev_ros.params import Counters, declare, watch_live
@@ -66,16 +67,21 @@ class EgoNode:
         self.gate = Gate.open(params.security, params.keys_dir, params.ego_id)
         self.grid = GridSpec.centered(params.grid_extent, params.grid_resolution)
         self.frame_id = f"cav_{params.ego_id}/lidar"
-        self.ego_box = params.ego_box()  # the ego's own car: dropped from the fused boxes
-        self.roi_head = load_roi_head(params.checkpoint) if params.stage_two else None
-        if params.stage_two and self.roi_head is None:
+        self.roi_head = head = load_roi_head(params.checkpoint) if params.stage_two else None
+        if params.stage_two and head is None:
             self.log.warning("stage_two: the checkpoint has no RoI head; boxes stay stage one")
+        self.channels = head.config.keypoint_channels if head else None
+        # the ego's own car is dropped from the fused boxes
+        self.boxes = BoxFusion(
+            self.frame_id, head.refine if head else None, self.channels, params.ego_box()
+        )
         self.session = EgoSession(
             params.ego_id, params.cavs, params.modes, u_ego=params.u_ego,
             deadline_ms=params.deadline_ms, stage_two=self.roi_head is not None,
             adaptive_budget=params.adaptive_budget, link_rate_mbit=params.link_rate_mbit,
         )  # fmt: skip
         self.counters = Counters()
+        self.decoded = Decoder(self.counters, self.log)
         health = Health(["evidential_map"], WARN_ON, stale_s=params.input_timeout)
         self.health = Reporter(node, health, f"gevbev/ego_node/{params.ego_id}", params.ego_id)
         self.hd_map: Any = None
@@ -117,43 +123,34 @@ class EgoNode:
 
     # ------------------------------------------------------------------ inputs
     def on_hd_map(self, msg: Any) -> None:
-        try:
-            self.hd_map = occupancy_grid_to_raster(msg)
-        except ValueError as exc:
-            self.counters.add("bad_hd_map")
-            self.log.error(f"hd_map: {exc}")
-            return
-        self.counters.add("hd_maps")
+        raster = self.decoded(occupancy_grid_to_raster, msg, "bad_hd_map", "hd_map")
+        if raster is not None:
+            self.hd_map = raster
+            self.counters.add("hd_maps")
 
     def on_proposals(self, msg: Any) -> None:
-        try:
-            boxes, scores = from_box_array(msg)
-        except ValueError as exc:
-            self.counters.add("bad_proposals")
-            self.log.error(f"own proposals: {exc}")
-            return
-        self.counters.add("own_proposals")
-        self.own.add_proposals(ns_from_time(msg.header.stamp), boxes.data, scores)
+        got = self.decoded(from_box_array, msg, "bad_proposals", "own proposals")
+        if got is not None:
+            self.counters.add("own_proposals")
+            self.own.add_proposals(ns_from_time(msg.header.stamp), got[0].data, got[1])
 
     def on_keypoints(self, msg: Any) -> None:
-        try:
-            keypoints = keypoints_from_pointcloud2(msg)
-        except ValueError as exc:  # CloudFormatError is one
-            self.counters.add("bad_keypoints")
-            self.log.error(f"own keypoints: {exc}")
-            return
-        self.counters.add("own_keypoints")
-        self.own.add_keypoints(ns_from_time(msg.header.stamp), keypoints)
+        keypoints = self.decoded(keypoints_from_pointcloud2, msg, "bad_keypoints", "own keypoints")
+        if keypoints is not None:
+            self.counters.add("own_keypoints")
+            self.own.add_keypoints(ns_from_time(msg.header.stamp), keypoints)
 
     def on_map(self, msg: Any) -> None:
         """The ego's own map: one request per mode."""
         self.health.heard("evidential_map")
-        try:
-            view, frame_id = ego_view_from_msg(msg, self.grid, self.hd_map)
-        except Exception as exc:
-            self.counters.add("failed_maps")
-            self.log.error(f"ego map {msg.header.stamp.sec}.{msg.header.stamp.nanosec}: {exc}")
+        stamp = msg.header.stamp
+        got = self.decoded(
+            lambda m: ego_view_from_msg(m, self.grid, self.hd_map), msg, "failed_maps",
+            f"ego map {stamp.sec}.{stamp.nanosec}", errors=(Exception,),
+        )  # fmt: skip
+        if got is None:
             return
+        view, frame_id = got
         self.counters.add("maps")
         for mode, request in self.session.plan(view, self.now_ns()):
             if request is None:
@@ -174,28 +171,19 @@ class EgoNode:
         )
         if msg is None:
             return
-        seq, table = int(msg.request_seq), self.session.table
-        request = table.request(seq)
-        channels = self.roi_head.config.keypoint_channels if self.roi_head else None
+        seq = int(msg.request_seq)
         # decoded now, while the other answers are on their way
         arrival = arrival_from_msg(
-            msg, request, len(raw), arrival_ns, info, keypoint_channels=channels
-        )
-        reason = None
-        if arrival.response is not None and request is not None:
-            reason = self.gate.plausible(arrival.response, request)
-        if reason is not None:
-            self.counters.add(f"rejected_{reason.value}")
-            self.log.warning(f"response from {msg.sender_id!r} to seq {seq}: {reason.value}")
-            return
-        admission, done = self.session.admit(seq, arrival)
-        if admission in (Admission.LATE, Admission.UNKNOWN):
-            closed = table.closed_at(seq)
-            self.counters.add("responses_late" if closed else "responses_unmatched")
-            after = f"{(arrival_ns - closed) / 1e6:.0f} ms after" if closed else "without"
-            self.log.warning(f"response from {msg.sender_id!r} to seq {seq}: {after} its request")
-        if done is not None:  # every expected CAV answered: fuse now, not at the next tick
-            self.worker.submit(self.finish, done, arrival_ns)
+            msg, self.session.request(seq), len(raw), arrival_ns, info,
+            keypoint_channels=self.channels,
+        )  # fmt: skip
+        admitted = self.session.admit(seq, arrival, check=self.gate.plausible)
+        verdict = admitted.verdict(arrival_ns)
+        if verdict is not None:  # refused, late or unmatched
+            self.counters.add(verdict[0])
+            self.log.warning(f"response from {msg.sender_id!r} to seq {seq}: {verdict[1]}")
+        if admitted.done is not None:  # every expected CAV answered: fuse now, not at a tick
+            self.worker.submit(self.finish, admitted.done, arrival_ns)
 
     def check_deadlines(self) -> None:
         now = self.now_ns()
@@ -228,26 +216,21 @@ class EgoNode:
     def publish_boxes(self, out: Any) -> Any:
         """Late-fused boxes of the ego's own share and the fused answers' shares, refined by
         stage two; the FusedBoxes, or None (nothing to fuse, or it failed: counted)."""
-        stamp, head = out.pending.request.stamp_ns, self.roi_head
+        stamp = out.pending.request.stamp_ns
         own = self.own.share(stamp, wait_s=OWN_SHARE_WAIT_S)  # the map is out already
-        if head is not None and not self.own.has_keypoints(stamp):
+        if self.roi_head is not None and not self.own.has_keypoints(stamp):
             self.counters.add("ego_keypoints_missing")
-        shares = out.box_shares(own)
-        if not shares:
-            return None
         try:  # the boxes are their own output: a failure here keeps the stats
-            fused = fuse_boxes(
-                shares, self.frame_id, head.refine if head else None,
-                channels=head.config.keypoint_channels if head else None, ego=self.ego_box,
-            )  # fmt: skip
+            fused = self.boxes.of(out, own)
         except Exception as exc:
             self.counters.add("failed_box_fusions")
             self.log.error(f"boxes of request {out.pending.request.seq}: {exc}")
             return None
-        for line in fused.problems:
-            self.counters.add("bad_keypoints")
-            self.log.error(line)
-        self.out.publish_boxes(fused, stamp)
+        if fused is not None:
+            for line in fused.problems:
+                self.counters.add("bad_keypoints")
+                self.log.error(line)
+            self.out.publish_boxes(fused, stamp)
         return fused
 
     # ------------------------------------------------------------------ diagnostics

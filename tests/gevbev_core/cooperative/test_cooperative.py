@@ -92,7 +92,8 @@ def test_pending_table_closes_when_complete_or_due_and_tells_late_from_stray() -
     assert state is Admission.COMPLETE and done is first and len(done.arrivals) == 2
     assert table.due(49) == [] and table.due(50) == [second]
     assert table.add(2, Arrival("a", 70, None)) == (Admission.LATE, None)
-    assert table.closed_at(2) == 50
+    closed = table.closed(2)
+    assert closed is not None and closed.at_ns == 50
     assert table.add(99, Arrival("a", 70, None)) == (Admission.UNKNOWN, None)
     assert len(table) == 0
 
