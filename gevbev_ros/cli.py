@@ -10,6 +10,7 @@ from typing import Any
 
 from gevbev_ros.cli_keys import add_keys
 from gevbev_ros.cli_model import COMMANDS as MODEL_COMMANDS
+from gevbev_ros.link.profile import HEARTBEAT_MS
 
 Handler = Callable[[argparse.Namespace], int]
 
@@ -203,6 +204,7 @@ def _demo_on_link(args: argparse.Namespace, config: Any) -> int:
     link = LinkDemoConfig(
         spec,
         packet_bytes=args.packet_bytes,
+        heartbeat_ms=args.heartbeat_ms,
         modes=tuple(args.modes),
         reliability=args.cpm_reliability,
         adaptive=args.adaptive_budget,
@@ -275,6 +277,13 @@ def _add_demo(p: argparse.ArgumentParser) -> None:
         help="with --link: the largest DDS datagram (Fast DDS maxMessageSize); default 1,400 "
         "(a V2X radio's payload: a lost packet costs a packet); 65500: the DDS default, whose "
         "64 KB datagrams IP cuts into ~44 packets, any one lost losing the datagram",
+    )
+    p.add_argument(
+        "--heartbeat-ms",
+        type=int,
+        default=HEARTBEAT_MS,
+        help=f"with --link: reliable writers' heartbeat period (default {HEARTBEAT_MS}; Fast "
+        "DDS' own is 3 s): how soon a receiver hears of a lost fragment and asks for it again",
     )
     p.add_argument(
         "--cpm-reliability",

@@ -18,11 +18,12 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-__all__ = ["PACKET_DEFAULT", "PACKET_RADIO", "VehicleProfile"]
+__all__ = ["HEARTBEAT_MS", "PACKET_DEFAULT", "PACKET_RADIO", "VehicleProfile"]
 
 PACKET_DEFAULT = 65500
 PACKET_RADIO = 1400
 SOCKET_BUFFER = 4 * 1024 * 1024  # net.core.rmem_max on this machine kind
+HEARTBEAT_MS = 50  # reliable writers' heartbeat period
 
 
 @dataclass(frozen=True)
@@ -31,7 +32,7 @@ class VehicleProfile:
 
     address: str
     packet_bytes: int = PACKET_DEFAULT
-    heartbeat_ms: int = 50
+    heartbeat_ms: int = HEARTBEAT_MS
 
     def __post_init__(self) -> None:
         if not 512 <= self.packet_bytes <= PACKET_DEFAULT:

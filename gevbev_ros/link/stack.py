@@ -41,7 +41,7 @@ from gevbev_ros.demo import (
     wait_ready,
 )
 from gevbev_ros.link.netns import Link, LinkSpec
-from gevbev_ros.link.profile import PACKET_RADIO, VehicleProfile
+from gevbev_ros.link.profile import HEARTBEAT_MS, PACKET_RADIO, VehicleProfile
 from gevbev_ros.procs import Child, ProcessGroup
 from gevbev_ros.rosenv import random_domain_id, ros_environment
 from gevbev_ros.topics import CPM_REQUEST, vehicle_namespace
@@ -51,14 +51,16 @@ __all__ = ["LinkDemoConfig", "pass_summary", "run_link_demo"]
 
 @dataclass(frozen=True)
 class LinkDemoConfig:
-    """The radio link of a demo: its spec, the DDS datagram size, the request modes run (one
-    pass each), the CPM QoS reliability (reliable | best_effort) and whether the ego asks for
-    rate-adaptive answers (a byte budget per response). Faults (tests): cut = (CAV, k, m):
-    its radio goes down before frame k and up again before frame m; restart = (CAV, k): its
-    cav_node is killed before frame k and started again (frame k waits until it is up)."""
+    """The radio link of a demo: its spec, the DDS datagram size and reliable writers'
+    heartbeat period (VehicleProfile), the request modes run (one pass each), the CPM QoS
+    reliability (reliable | best_effort) and whether the ego asks for rate-adaptive answers (a
+    byte budget per response). Faults (tests): cut = (CAV, k, m): its radio goes down before
+    frame k and up again before frame m; restart = (CAV, k): its cav_node is killed before
+    frame k and started again (frame k waits until it is up)."""
 
     spec: LinkSpec
     packet_bytes: int = PACKET_RADIO
+    heartbeat_ms: int = HEARTBEAT_MS
     modes: tuple[str, ...] = MODES
     reliability: str = "reliable"
     adaptive: bool = False
@@ -91,6 +93,7 @@ def run_link_demo(config: DemoConfig, link: LinkDemoConfig) -> dict[str, Any]:
             "loss": link.spec.loss,
             "queue_ms": link.spec.queue_ms,
             "packet_bytes": link.packet_bytes,
+            "heartbeat_ms": link.heartbeat_ms,
             "reliability": link.reliability,
             "adaptive": link.adaptive,
         },
@@ -122,7 +125,7 @@ def run_pass(
         where: dict[str, Where] = {}
         for cav in cavs:
             radio = net.radios[cav]
-            profile = VehicleProfile(radio.address, link.packet_bytes)
+            profile = VehicleProfile(radio.address, link.packet_bytes, link.heartbeat_ms)
             env = dict(base)
             env["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(profile.write(Path(tmp) / f"{cav}.xml"))
             env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "SUBNET"
