@@ -220,6 +220,7 @@ def run_pass(
         records, mode, frames=frames, expected=len(coops), tx_bytes=tx, scores=scores
     )
     finals = [node_final(n.lines) for n in nodes if n is not killed]
+    _add_answers(out["per_frame"], finals, ego)
     answer = [t for f in finals for t in f.get("answer_ms", [])]
     out["answer_ms"] = {  # a CAV's request received -> response published (CPU, not link)
         "p50": float(np.percentile(answer, 50)) if answer else None,
@@ -237,6 +238,22 @@ def run_pass(
     out["domain_id"] = domain
     out["dropped_packets"] = net.dropped()
     return out
+
+
+def _add_answers(per_frame: list[dict[str, Any]], finals: list[dict[str, Any]], ego: str) -> None:
+    """Each frame's `answers`: per CAV that published an answer to the ego's request of that
+    frame, its request -> published time (ms, CPU not link) and its wire bytes (the CAVs'
+    final reports), so a missed deadline can be told apart: a slow answer or a slow link."""
+    by_seq: dict[int, dict[str, dict[str, float]]] = {}
+    for f in finals:
+        for (ego_id, seq, size), ms in zip(f.get("published_responses", []),
+                                           f.get("answer_ms", []), strict=False):  # fmt: skip
+            if ego_id == ego:
+                by_seq.setdefault(int(seq), {})[f["cav_id"]] = {
+                    "answer_ms": round(float(ms), 2), "bytes": int(size),
+                }  # fmt: skip
+    for frame in per_frame:
+        frame["answers"] = by_seq.get(frame["request_seq"], {})
 
 
 def pass_summary(
@@ -311,6 +328,7 @@ def pass_summary(
         "per_frame": [
             {
                 "stamp_ns": s["stamp_ns"],
+                "request_seq": s["extra"]["request_seq"],
                 "senders": s["extra"]["senders"],
                 "missing": s["extra"]["missing"],
                 "latency_ms": s["extra"]["latency_ms"],

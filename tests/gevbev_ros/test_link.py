@@ -181,6 +181,10 @@ def test_demo_through_a_lossy_27_mbit_link(
         assert all(v is not None for v in p["iou_all"].values())
         # the CPMs crossed the link: its counters saw at least the metered CPM bytes
         assert p["bytes_on_link"] >= p["cpm_bytes"] > 0, (mode, p)
+        for f in p["per_frame"]:  # each fused answer: the sender's CPU time and its bytes
+            assert set(f["senders"]) <= set(f["answers"]), f
+            assert all(a["answer_ms"] > 0 and a["bytes"] > 0 for a in f["answers"].values()), f
+    assert r["link"]["heartbeat_ms"] == 50
     assert "radio link 27 Mbit/s, loss 5 %" in done.stdout
     print(f"link demo: {time.monotonic() - started:.0f} s")
 
