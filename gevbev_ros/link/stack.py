@@ -242,15 +242,19 @@ def run_pass(
 
 def _add_answers(per_frame: list[dict[str, Any]], finals: list[dict[str, Any]], ego: str) -> None:
     """Each frame's `answers`: per CAV that published an answer to the ego's request of that
-    frame, its request -> published time (ms, CPU not link) and its wire bytes (the CAVs'
-    final reports), so a missed deadline can be told apart: a slow answer or a slow link."""
-    by_seq: dict[int, dict[str, dict[str, float]]] = {}
+    frame, its request -> published time (ms, CPU not link), that time by stage (AnswerTimes)
+    and its wire bytes (the CAVs' final reports), so a missed deadline can be told apart: a
+    slow answer or a slow link."""
+    by_seq: dict[int, dict[str, dict[str, Any]]] = {}
     for f in finals:
-        for (ego_id, seq, size), ms in zip(f.get("published_responses", []),
-                                           f.get("answer_ms", []), strict=False):  # fmt: skip
+        stages = f.get("answer_stages_ms", {})
+        for i, ((ego_id, seq, size), ms) in enumerate(
+            zip(f.get("published_responses", []), f.get("answer_ms", []), strict=False)
+        ):
             if ego_id == ego:
                 by_seq.setdefault(int(seq), {})[f["cav_id"]] = {
                     "answer_ms": round(float(ms), 2), "bytes": int(size),
+                    "stages_ms": {k: round(float(v[i]), 2) for k, v in stages.items()},
                 }  # fmt: skip
     for frame in per_frame:
         frame["answers"] = by_seq.get(frame["request_seq"], {})
