@@ -15,6 +15,7 @@ from typing import Any
 
 from gevbev_core.cooperative import AnswerKind, AnswerTimes
 from gevbev_core.data.types import Boxes3D, GridSpec
+from gevbev_core.evidential.field import EvidenceField, rasterize_shared
 from gevbev_ros.bridge.boxes import box_markers, to_box_array
 from gevbev_ros.bridge.evidential import fused_map_to_msg, prediction_messages
 from gevbev_ros.bridge.grid import fused_layer_grids
@@ -68,10 +69,23 @@ class CavOutputs:
         self.encoder, self.counters, self.log = encoder, counters, log
         self.answer_times = AnswerTimes()
 
-    def publish(self, stamp_ns: int, pose: Any, pred: Any, elapsed: float) -> None:
-        """One processed frame (pred: a Prediction, pose: float64[4, 4] map <- LiDAR). The
-        stage-two share goes out before the map: the ego's ego_node requests on the map and
-        late-fuses its boxes with these once the answers are in."""
+    def rasters(self, pred: Any) -> Any:
+        """Both layers of Prediction `pred` rasterized on the map grid (rasterize_shared) when
+        the map message carries its cells or a viewer is subscribed; else None (also for a
+        model without evidence fields). Made once: the map, the viewer and the answers' own-map
+        ranking (FrameEvidence.own_rasters) share them."""
+        wanted = self.with_cells or (self.viewer and _subscribed(self.grids))
+        if not wanted or not all(isinstance(f, EvidenceField) for f in (pred.road, pred.object)):
+            return None
+        return rasterize_shared([pred.road, pred.object], self.grid)
+
+    def publish(
+        self, stamp_ns: int, pose: Any, pred: Any, elapsed: float, rasters: Any = None
+    ) -> None:
+        """One processed frame (pred: a Prediction, pose: float64[4, 4] map <- LiDAR,
+        rasters: what rasters(pred) gave). The stage-two share goes out before the map: the
+        ego's ego_node requests on the map and late-fuses its boxes with these once the
+        answers are in."""
         if pred.keypoints is not None and self.keypoints.get_subscription_count():
             self.keypoints.publish(wire_bytes(keypoints_to_pointcloud2(pred.keypoints, stamp_ns)))
         boxes = Boxes3D(pred.detections.boxes, self.frame_id)
@@ -79,7 +93,7 @@ class CavOutputs:
         msg, grids = prediction_messages(
             pred, self.cav_id, stamp_ns, t_map_from_sensor=pose, grid=self.grid,
             frame_id=self.frame_id, processing_time=elapsed, with_cells=self.with_cells,
-            viewer=self.viewer and _subscribed(self.grids),
+            viewer=self.viewer and _subscribed(self.grids), rasters=rasters,
         )  # fmt: skip
         if msg is not None:
             self.map.publish(wire_bytes(msg))

@@ -5,13 +5,14 @@ from __future__ import annotations
 import threading
 import time
 from collections import OrderedDict
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from enum import Enum
 from functools import cached_property
 from typing import TYPE_CHECKING
 
 import numpy as np
+from numpy.typing import NDArray
 
 from gevbev_core.cooperative.budget import (
     CELLS_PER_BYTE,
@@ -43,7 +44,9 @@ class FrameEvidence:
     frame; None for a model without evidence, which cannot answer), its pose
     t_map_from_sensor float64[4, 4], its stage-two share (proposals, keypoints) and the grid
     of its own map (own_grid, sensor frame; None: unknown), on which a budgeted answer ranks
-    the requested cells before drawing the best of them (own_certainty)."""
+    the requested cells before drawing the best of them (own_certainty); own_rasters: the
+    road and object fields rasterized on own_grid (rasterize_shared), when the caller made
+    them already (for its map message), so that ranking costs no second rasterization."""
 
     stamp_ns: int
     t_map_from_sensor: F64
@@ -51,6 +54,7 @@ class FrameEvidence:
     object: EvidenceSource | None
     share: StageTwoShare | None = None
     own_grid: GridSpec | None = None
+    own_rasters: Sequence[tuple[NDArray[np.uint32], F32]] | None = None
 
     @cached_property
     def own_certainty(self) -> tuple[F32, F32] | None:
@@ -63,8 +67,11 @@ class FrameEvidence:
             return None
         from gevbev_core.evidential.field import rasterize_shared
 
+        rasters = self.own_rasters
+        if rasters is None:
+            rasters = rasterize_shared([road, obj], grid)
         out = []
-        for idx, ev in rasterize_shared([road, obj], grid):
+        for idx, ev in rasters:
             image = np.full(grid.num_cells, -1.0, np.float32)
             image[idx] = ev.sum(axis=1)
             out.append(image)
@@ -77,11 +84,14 @@ class FrameEvidence:
         prediction: Prediction,
         keypoints: Keypoints | None,
         own_grid: GridSpec | None = None,
+        *,
+        own_rasters: Sequence[tuple[NDArray[np.uint32], F32]] | None = None,
     ) -> FrameEvidence:
         """A frame's evidence from the model's Prediction: its evidence fields prepared for
         queries now (their search structures, before a request needs them; a softmax field,
         the bev ablation's, cannot answer: None), its proposals and `keypoints` as the
-        stage-two share (None: not shared), the grid of its own map."""
+        stage-two share (None: not shared), the grid of its own map and, if made, both
+        fields rasterized on it."""
         road, obj = prediction.road, prediction.object
         fields = [f if isinstance(f, EvidenceField) else None for f in (road, obj)]
         for f in fields:
@@ -90,7 +100,7 @@ class FrameEvidence:
         d = prediction.detections
         return FrameEvidence(
             stamp_ns, t_map_from_sensor, fields[0], fields[1],
-            StageTwoShare(d.boxes, d.scores, keypoints), own_grid,
+            StageTwoShare(d.boxes, d.scores, keypoints), own_grid, own_rasters,
         )  # fmt: skip
 
 
@@ -264,10 +274,10 @@ class Responder:
         return dropped + self._serve()
 
     def add_frame(self, frame: FrameEvidence) -> list[Answer]:
-        """A frame was processed: keep it, answer the requests waiting for it. Once budgeted
-        requests came, its own-map ranking is made now (the caller's thread), not on the
-        answer path."""
-        if self._budgets_seen:
+        """A frame was processed: keep it, answer the requests waiting for it. Its own-map
+        ranking is made now (the caller's thread), not on the answer path, once budgeted
+        requests came or whenever the frame brings its rasters (then it costs ~1 ms)."""
+        if self._budgets_seen or frame.own_rasters is not None:
             _ = frame.own_certainty
         with self._lock:
             self._frames[frame.stamp_ns] = frame

@@ -157,16 +157,16 @@ def prediction_messages(
     processing_time: float,
     with_cells: bool,
     viewer: bool,
+    rasters: Any = None,
 ) -> tuple[EvidentialMap | None, tuple[Any, ...]]:
     """A CAV's frame for the wire: the EvidentialMap of its Prediction (None unless both
     layers are evidence fields; the bev ablation's softmax maps are not) and, with viewer,
     its road layer's confidence and uncertainty OccupancyGrids (else ()); both layers are
-    rasterized once for both."""
+    rasterized once for both (`rasters`: the caller's map_rasters, else made here)."""
     from gevbev_ros.bridge.grid import road_viewer_grids
 
     gaussian = isinstance(pred.road, EvidenceField) and isinstance(pred.object, EvidenceField)
-    rasters = None
-    if gaussian and (with_cells or viewer):
+    if rasters is None and gaussian and (with_cells or viewer):
         rasters = rasterize_shared([pred.road, pred.object], grid)
     msg = None
     if gaussian:

@@ -185,10 +185,13 @@ class CavNode:
                 self.counters.add("keypoints_not_encodable")
                 self.log.error(f"keypoints not shared: {exc}")
                 kp = None
-        frame = FrameEvidence.of_prediction(stamp_ns, pose, pred, kp, self.grid)
+        rasters = self.out.rasters(pred)  # for the map and the answers' ranking alike
+        frame = FrameEvidence.of_prediction(
+            stamp_ns, pose, pred, kp, self.grid, own_rasters=rasters
+        )
         elapsed = time.monotonic() - started
         self.processing_ms.append(1000 * elapsed)
-        self.out.publish(stamp_ns, pose, pred, elapsed)
+        self.out.publish(stamp_ns, pose, pred, elapsed, rasters)
         self.out.publish_answers(self.responder.add_frame(frame))
 
     # ------------------------------------------------------------------ diagnostics

@@ -21,7 +21,7 @@ from gevbev_core.cpm.select import (
 )
 from gevbev_core.data.types import GridSpec
 from gevbev_core.errors import ConfigError
-from gevbev_core.evidential.field import EvidenceField
+from gevbev_core.evidential.field import EvidenceField, rasterize_shared
 from gevbev_core.model.heads.keypoints import Keypoints
 from tests.gevbev_core.cooperative.test_cooperative import _frame
 from tests.gevbev_core.cpm.fields import rigid
@@ -347,3 +347,23 @@ def test_a_budgeted_answer_draws_the_cells_its_own_map_ranks_first() -> None:
     assert roomy is not None and not roomy.omitted.any
     for layer in ("road", "object"):
         np.testing.assert_array_equal(roomy.layer(layer).cells, full.layer(layer).cells)
+
+
+def test_own_rasters_rank_as_a_fresh_rasterization_and_are_used_at_add_frame() -> None:
+    grid = GridSpec.centered(6.0, 0.4)
+    fresh = _lattice_frame(grid)
+    assert fresh.road is not None and fresh.object is not None
+    rasters = rasterize_shared([fresh.road, fresh.object], grid)
+    given = replace(fresh, own_rasters=rasters)
+    assert fresh.own_certainty is not None and given.own_certainty is not None
+    for a, b in zip(fresh.own_certainty, given.own_certainty, strict=True):
+        np.testing.assert_array_equal(a, b)
+        assert (a > 0).sum() > 100  # a real raster, not an empty one
+    # a frame that brings its rasters is ranked when it is added, before any budget came
+    responder = Responder("coop", size_of=size_of)
+    with_rasters = replace(_lattice_frame(grid), own_rasters=rasters)
+    responder.add_frame(with_rasters)
+    assert vars(with_rasters).get("own_certainty") is not None
+    without = _lattice_frame(grid)
+    responder.add_frame(without)
+    assert vars(without).get("own_certainty") is None  # no budget yet: left for later
