@@ -233,7 +233,8 @@ class Responder:
         """A budgeted answer drawing only the most promising requested cells: ranked by the
         frame's own map (own_map_candidates), the best CELLS_PER_BYTE x budget are drawn
         exactly and fitted (fit_to_budget: most certain first); while that fits without a cut,
-        twice as many. The candidates never drawn count as omitted. None: no own map to rank
+        twice as many; none when the share alone fills the budget. The candidates never drawn
+        count as omitted. None: no own map to rank
         on, or the budget may hold every candidate: the caller draws every requested cell
         (the ranking misses cells at the edge of the own map's coverage)."""
         self._budgets_seen = True
@@ -243,6 +244,14 @@ class Responder:
         t_coop_from_ego = np.linalg.inv(frame.t_map_from_sensor) @ request.t_map_from_ego
         candidates = own_map_candidates(request, certainty, grid, t_coop_from_ego, self.u_coop)
         total = sum(len(c) for c, _ in candidates)
+        # the share alone may fill the budget (the proposals of a busy scene): then not one
+        # cell is drawn, and the answer is what drawing and cutting would have left
+        bare, left = narrowed(request, candidates, 0)
+        fitted, omitted = fit_to_budget(
+            self._draw(bare, frame, share), request.byte_budget, lambda r: size_of(request, r)
+        )
+        if size_of(request, fitted) >= request.byte_budget:
+            return replace(fitted, omitted=replace(omitted, road=left[0], object=left[1]))
         k = int(CELLS_PER_BYTE * request.byte_budget)
         while k < total:
             sub, left = narrowed(request, candidates, k)

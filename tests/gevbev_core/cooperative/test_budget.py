@@ -367,3 +367,43 @@ def test_own_rasters_rank_as_a_fresh_rasterization_and_are_used_at_add_frame() -
     without = _lattice_frame(grid)
     responder.add_frame(without)
     assert vars(without).get("own_certainty") is None  # no budget yet: left for later
+
+
+def test_a_budget_the_share_alone_fills_draws_no_cell(monkeypatch: pytest.MonkeyPatch) -> None:
+    grid = GridSpec.centered(6.0, 0.4)
+    kp = Keypoints(np.zeros((30, 3), np.float32), np.ones((30, 8), np.float32), "coop")
+    busy = replace(
+        _lattice_frame(grid), share=StageTwoShare(np.ones((60, 7)), np.full(60, 0.5), kp)
+    )
+    request = _request()
+    bare = replace(
+        Responder("coop").answer(request, busy), road=LayerEvidence(), object=LayerEvidence()
+    )
+    no_kp = replace(bare, share=StageTwoShare(np.ones((60, 7)), np.full(60, 0.5), None))
+    budget = size_of(request, no_kp) - 1  # the proposals alone overfill it
+    drawn: list[int] = []
+    original = Responder._draw
+
+    def counting(self: Responder, req: CpmRequestData, *args: object) -> CpmResponseData:
+        drawn.append(int(req.road_mask.sum() + req.object_mask.sum()))
+        return original(self, req, *args)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(Responder, "_draw", counting)
+    got = Responder("coop", size_of=size_of).answer(replace(request, byte_budget=budget), busy)
+    assert drawn == [0]  # no cell drawn
+    assert got is not None and len(got.road) == len(got.object) == 0
+    assert got.share is not None and got.share.keypoints is None and len(got.share.boxes) == 60
+    # what drawing every cell and cutting would have sent, and the candidates left out
+    monkeypatch.setattr(Responder, "_draw", original)
+    cut, _ = fit_to_budget(
+        Responder("coop").answer(request, busy), budget, lambda r: size_of(request, r)
+    )  # type: ignore[arg-type]
+    assert len(cut.road) == len(cut.object) == 0 and cut.share is not None
+    np.testing.assert_array_equal(cut.share.boxes, got.share.boxes)
+    assert busy.own_certainty is not None
+    cands = own_map_candidates(
+        request, busy.own_certainty, grid,
+        np.linalg.inv(busy.t_map_from_sensor) @ request.t_map_from_ego, 1.0,
+    )  # fmt: skip
+    assert (got.omitted.road, got.omitted.object) == tuple(len(c) for c, _ in cands)
+    assert got.omitted.keypoints and got.omitted.road > 0
