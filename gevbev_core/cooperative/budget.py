@@ -157,6 +157,9 @@ def narrowed(
     """The request restricted to the k candidate cells of both layers with the most own-map
     evidence (ties: layer, then cell), and per layer how many candidates it leaves out."""
     (road, s_road), (obj, s_obj) = candidates
+    if k <= 0:  # nothing kept: no ranking needed
+        none = np.zeros(request.grid.num_cells, np.bool_)
+        return replace(request, road_mask=none, object_mask=none.copy()), (len(road), len(obj))
     score = np.concatenate([s_road, s_obj])
     which = np.concatenate([np.zeros(len(road), np.int8), np.ones(len(obj), np.int8)])
     cells = np.concatenate([road, obj])
