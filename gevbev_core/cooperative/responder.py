@@ -231,12 +231,12 @@ class Responder:
         size_of: Callable[[CpmRequestData, CpmResponseData], int],
     ) -> CpmResponseData | None:
         """A budgeted answer drawing only the most promising requested cells: ranked by the
-        frame's own map (own_map_candidates), the best CELLS_PER_BYTE x budget are drawn
-        exactly and fitted (fit_to_budget: most certain first); while that fits without a cut,
-        twice as many; none when the share alone fills the budget. The candidates never drawn
-        count as omitted. None: no own map to rank
-        on, or the budget may hold every candidate: the caller draws every requested cell
-        (the ranking misses cells at the edge of the own map's coverage)."""
+        frame's own map (own_map_candidates), the best CELLS_PER_BYTE x what the share leaves
+        of the budget are drawn exactly and fitted (fit_to_budget: most certain first); while
+        that fits without a cut, twice as many; none when the share alone fills the budget.
+        The candidates never drawn count as omitted. None: no own map to rank on, or the
+        budget may hold every candidate: the caller draws every requested cell (the ranking
+        misses cells at the edge of the own map's coverage)."""
         self._budgets_seen = True
         certainty, grid = frame.own_certainty, frame.own_grid
         if certainty is None or grid is None:
@@ -252,7 +252,12 @@ class Responder:
         )
         if size_of(request, fitted) >= request.byte_budget:
             return replace(fitted, omitted=replace(omitted, road=left[0], object=left[1]))
-        k = int(CELLS_PER_BYTE * request.byte_budget)
+        # cells share what the share without its keypoints leaves of the budget (keypoints go
+        # only when every cell fits beside them)
+        s = fitted.share
+        bare_no_kp = replace(fitted, share=replace(s, keypoints=None)) if s else fitted
+        fixed = size_of(request, bare_no_kp)
+        k = max(1, int(CELLS_PER_BYTE * (request.byte_budget - fixed)))
         while k < total:
             sub, left = narrowed(request, candidates, k)
             fitted, omitted = fit_to_budget(

@@ -407,3 +407,11 @@ def test_a_budget_the_share_alone_fills_draws_no_cell(monkeypatch: pytest.Monkey
     )  # fmt: skip
     assert (got.omitted.road, got.omitted.object) == tuple(len(c) for c, _ in cands)
     assert got.omitted.keypoints and got.omitted.road > 0
+    # 300 bytes beside the proposals: the cells drawn are sized to those 300, not the budget
+    monkeypatch.setattr(Responder, "_draw", counting)
+    drawn.clear()
+    roomy = budget + 1 + 300
+    got = Responder("coop", size_of=size_of).answer(replace(request, byte_budget=roomy), busy)
+    assert got is not None and len(got.road) + len(got.object) > 0
+    assert size_of(request, got) <= roomy
+    assert drawn[0] == 0 and 0 < drawn[1] <= 1.5 * 300 + 1, drawn
