@@ -9,8 +9,10 @@ packet_bytes is the transport's largest datagram (maxMessageSize): the DDS defau
 sends a large sample as 64 KB datagrams that IP cuts into ~44 packets, and losing any one of
 them loses the datagram; the radio profile (PACKET_RADIO, 1,400 bytes: the GeoNetworking
 payload of a V2X radio) makes RTPS fragment samples itself, so a lost packet costs a packet.
-Reliable writers send heartbeats every heartbeat_ms (Fast DDS: 3 s), so a lost fragment is
-repaired within the deadline rather than seconds later.
+Reliable writers send heartbeats every heartbeat_ms (Fast DDS: 3 s; here 10 ms), so a lost
+fragment is repaired within the deadline rather than seconds later: the receiver hears of it
+at the next heartbeat and asks for it again at once. At 6 Mbit/s with 5 % loss and a 100 ms
+deadline, 50 ms met 31-32 of 40 requests on a validate drive, 10 ms 36-39 (docs/RESULTS.md).
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ __all__ = ["HEARTBEAT_MS", "PACKET_DEFAULT", "PACKET_RADIO", "VehicleProfile"]
 PACKET_DEFAULT = 65500
 PACKET_RADIO = 1400
 SOCKET_BUFFER = 4 * 1024 * 1024  # net.core.rmem_max on this machine kind
-HEARTBEAT_MS = 50  # reliable writers' heartbeat period
+HEARTBEAT_MS = 10  # reliable writers' heartbeat period (chosen on LONG40, docs/RESULTS.md)
 
 
 @dataclass(frozen=True)

@@ -14,6 +14,7 @@ from pathlib import Path
 import pytest
 
 from gevbev_ros.link.netns import Link, LinkError, LinkSpec, parse_link, preflight
+from gevbev_ros.link.profile import HEARTBEAT_MS
 from gevbev_ros.weights import DEFAULT_WEIGHTS
 
 REPO = Path(__file__).resolve().parents[2]
@@ -184,7 +185,7 @@ def test_demo_through_a_lossy_27_mbit_link(
         for f in p["per_frame"]:  # each fused answer: the sender's CPU time and its bytes
             assert set(f["senders"]) <= set(f["answers"]), f
             assert all(a["answer_ms"] > 0 and a["bytes"] > 0 for a in f["answers"].values()), f
-    assert r["link"]["heartbeat_ms"] == 50
+    assert r["link"]["heartbeat_ms"] == HEARTBEAT_MS
     assert "radio link 27 Mbit/s, loss 5 %" in done.stdout
     print(f"link demo: {time.monotonic() - started:.0f} s")
 
