@@ -128,9 +128,11 @@ class CavNode:
             self.counters.add("dropped_stale")
 
     def on_pose(self, msg: Any) -> None:
-        pose = self.decoded(matrix_from_pose, msg.pose, "bad_pose", "pose")
-        if pose is not None:
-            self.poses.add(ns_from_time(msg.header.stamp), pose)
+        def keep(m: Any) -> bool:  # PoseBook.add refuses a pose that is not rigid
+            self.poses.add(ns_from_time(m.header.stamp), matrix_from_pose(m.pose))
+            return True
+
+        if self.decoded(keep, msg, "bad_pose", "pose"):
             self.counters.add("poses")
 
     def on_request(self, raw: bytes, _info: Any) -> None:
