@@ -24,6 +24,7 @@ from gevbev_core.cpm.select import (
     CpmRequestData,
     CpmResponseData,
     EvidenceSource,
+    Omitted,
     StageTwoShare,
     make_response,
 )
@@ -244,19 +245,18 @@ class Responder:
         t_coop_from_ego = np.linalg.inv(frame.t_map_from_sensor) @ request.t_map_from_ego
         candidates = own_map_candidates(request, certainty, grid, t_coop_from_ego, self.u_coop)
         total = sum(len(c) for c, _ in candidates)
-        # the share alone may fill the budget (the proposals of a busy scene): then not one
-        # cell is drawn, and the answer is what drawing and cutting would have left
+        # the share without its keypoints (they go only when every cell fits beside them)
+        # may fill the budget alone (the proposals of a busy scene): then not one cell is
+        # drawn, and the answer is what drawing and cutting would have left
         bare, left = narrowed(request, candidates, 0)
-        fitted, omitted = fit_to_budget(
-            self._draw(bare, frame, share), request.byte_budget, lambda r: size_of(request, r)
-        )
-        if size_of(request, fitted) >= request.byte_budget:
-            return replace(fitted, omitted=replace(omitted, road=left[0], object=left[1]))
-        # cells share what the share without its keypoints leaves of the budget (keypoints go
-        # only when every cell fits beside them)
-        s = fitted.share
-        bare_no_kp = replace(fitted, share=replace(s, keypoints=None)) if s else fitted
-        fixed = size_of(request, bare_no_kp)
+        response = self._draw(bare, frame, share)
+        no_kp = response
+        if response.share is not None and response.share.keypoints is not None:
+            no_kp = replace(response, share=replace(response.share, keypoints=None))
+        fixed = size_of(request, no_kp)
+        if fixed >= request.byte_budget:
+            cut = Omitted(left[0], left[1], keypoints=no_kp is not response)
+            return replace(no_kp, omitted=cut)
         k = max(1, int(CELLS_PER_BYTE * (request.byte_budget - fixed)))
         while k < total:
             sub, left = narrowed(request, candidates, k)
