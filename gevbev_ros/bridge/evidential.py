@@ -161,13 +161,12 @@ def prediction_messages(
 ) -> tuple[EvidentialMap | None, tuple[Any, ...]]:
     """A CAV's frame for the wire: the EvidentialMap of its Prediction (None unless both
     layers are evidence fields; the bev ablation's softmax maps are not) and, with viewer,
-    its road layer's confidence and uncertainty OccupancyGrids (else ()); both layers are
-    rasterized once for both (`rasters`: the caller's map_rasters, else made here)."""
+    its road layer's confidence and uncertainty OccupancyGrids (else ()); `rasters`: both
+    layers rasterized on `grid` once for both (rasterize_shared; CavOutputs.rasters makes
+    them whenever the map carries cells or a viewer listens)."""
     from gevbev_ros.bridge.grid import road_viewer_grids
 
     gaussian = isinstance(pred.road, EvidenceField) and isinstance(pred.object, EvidenceField)
-    if rasters is None and gaussian and (with_cells or viewer):
-        rasters = rasterize_shared([pred.road, pred.object], grid)
     msg = None
     if gaussian:
         msg = map_to_msg(
