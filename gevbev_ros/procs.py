@@ -9,7 +9,7 @@ import sys
 import threading
 import time
 from collections import deque
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -25,28 +25,38 @@ class Child:
     lines: deque[str] = field(default_factory=lambda: deque(maxlen=2000))
     echo: bool = True
     _reader: threading.Thread | None = None
+    _new_line: threading.Condition = field(default_factory=threading.Condition)
 
     def start_reader(self) -> None:
         def read() -> None:
             assert self.proc.stdout is not None
             for raw in self.proc.stdout:
                 line = raw.rstrip("\n")
-                self.lines.append(line)
+                with self._new_line:
+                    self.lines.append(line)
+                    self._new_line.notify_all()
                 if self.echo:
                     print(f"[{self.name}] {line}", flush=True)
+            with self._new_line:  # the output ended: waiters look at the process
+                self._new_line.notify_all()
 
         self._reader = threading.Thread(target=read, daemon=True)
         self._reader.start()
 
-    def wait_for_line(self, text: str, timeout: float) -> bool:
+    def wait_until(self, done: Callable[[list[str]], bool], timeout: float) -> bool:
+        """Wait until done(the lines so far) holds: True; False when the process ended
+        without it or after `timeout` s. Woken by each new line (no polling)."""
         deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            if any(text in line for line in list(self.lines)):
-                return True
-            if self.proc.poll() is not None:
-                return False
-            time.sleep(0.05)
-        return False
+        with self._new_line:
+            while not done(list(self.lines)):
+                left = deadline - time.monotonic()
+                if left <= 0 or self.proc.poll() is not None:
+                    return done(list(self.lines))
+                self._new_line.wait(min(left, 0.5))
+        return True
+
+    def wait_for_line(self, text: str, timeout: float) -> bool:
+        return self.wait_until(lambda lines: any(text in line for line in lines), timeout)
 
     def send(self, line: str) -> None:
         """Write one line to the child's stdin (started with stdin=True)."""

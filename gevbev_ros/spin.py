@@ -2,15 +2,24 @@
 
 from __future__ import annotations
 
+import importlib
 import json
 import sys
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from typing import Any, TypeVar
 
-__all__ = ["report_on_exit", "run_node", "until_shutdown"]
+__all__ = ["preload", "report_on_exit", "run_node", "until_shutdown"]
 
 T = TypeVar("T")
+
+
+def preload(*modules: str) -> None:
+    """Import now, before the node says "ready", what its callbacks import lazily: on the
+    first message it would cost seconds of CPU (torch is 2.5 CPU-s) while the vehicles answer
+    their first requests (docs/link.md)."""
+    for name in modules:
+        importlib.import_module(name)
 
 
 @contextmanager

@@ -128,6 +128,15 @@ class PendingTable:
             ]
             return [self._close(s, now_ns) for s in seqs]
 
+    def next_deadline_ns(self) -> int | None:
+        """The earliest deadline of the open requests (ns), None: none open has one."""
+        with self._lock:
+            deadlines = [
+                p.request.deadline_ns for p in self._open.values()
+                if p.request.deadline_ns is not None
+            ]  # fmt: skip
+            return min(deadlines, default=None)
+
     def close_all(self, now_ns: int) -> list[Pending]:
         """Close every open request (shutdown)."""
         with self._lock:

@@ -139,6 +139,10 @@ class EgoSession:
         """The open requests whose deadline passed, closed now."""
         return self.table.due(now_ns)
 
+    def next_deadline_ns(self) -> int | None:
+        """When the next open request is due (ns; None: none is open with a deadline)."""
+        return self.table.next_deadline_ns()
+
     def close(self, pending: Pending, closed_ns: int) -> tuple[FusionOutcome, bool]:
         """Fuse a closed request; with adaptive budgets, learn from it. The outcome, and
         whether the CAVs' own part of the wait alone filled the budget's target share."""

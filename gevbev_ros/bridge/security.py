@@ -18,12 +18,12 @@ __all__ = [
     "MAX_BYTES",
     "REQUEST_DEPTH",
     "RESPONSE_DEPTH",
+    "Draining",
     "SignedHead",
     "block_bound",
     "read_signed",
     "receive",
     "sign_to_wire",
-    "subscribe_draining",
     "tail_generation_ns",
 ]
 
@@ -136,30 +136,38 @@ def read_signed(data: bytes, msg_class: Any) -> SignedHead:
 Skip = Callable[[str, tuple[object, ...]], bool]
 
 
-def subscribe_draining(
-    node: Any, msg_class: Any, topic: str, callback: Callable[[bytes, Any], None], qos: Any
-) -> Any:
+class Draining:
     """A raw subscription whose callback, once woken, also takes every message already
     queued (up to the queue's depth): one wake-up of the executor, and one turn of the GIL
     (a node's inference thread holds it in 5 ms slices), serve a whole backlog, so a flood
     is refused as fast as it arrives instead of overwriting real messages in the queue.
-    callback(raw, info): info is the message info (received_timestamp: when DDS got it)."""
-    from rclpy.exceptions import InvalidHandle
+    callback(raw, info): info is the message info (received_timestamp: when DDS got it).
+    drain() takes the queue now, from the executor thread: what DDS received before a
+    deadline is served before the deadline's timer closes anything."""
 
-    def drain(raw: bytes, info: Any) -> None:
-        callback(raw, info)
-        for _ in range(qos.depth):
+    def __init__(
+        self, node: Any, msg_class: Any, topic: str, callback: Callable[[bytes, Any], None],
+        qos: Any,
+    ) -> None:  # fmt: skip
+        self.msg_class, self.callback, self.depth = msg_class, callback, qos.depth
+        self.sub = node.create_subscription(msg_class, topic, self._woken, qos, raw=True)
+
+    def _woken(self, raw: bytes, info: Any) -> None:
+        self.callback(raw, info)
+        self.drain()
+
+    def drain(self) -> None:
+        from rclpy.exceptions import InvalidHandle
+
+        for _ in range(self.depth):
             try:
-                with sub.handle:
-                    taken = sub.handle.take_message(msg_class, True)
+                with self.sub.handle:
+                    taken = self.sub.handle.take_message(self.msg_class, True)
             except InvalidHandle:  # destroyed while shutting down
                 return
             if taken is None:
                 return
-            callback(taken[0], taken[1])
-
-    sub = node.create_subscription(msg_class, topic, drain, qos, raw=True)
-    return sub
+            self.callback(taken[0], taken[1])
 
 
 def receive(

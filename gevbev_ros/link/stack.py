@@ -417,13 +417,8 @@ def _wait_matched(player: Child, node: Child, seen: dict[str, int], timeout_s: f
 
 def _wait_frame(player: Child, k: int, timeout_s: float) -> None:
     """Wait until `player` printed its k-th 'frame done' line."""
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        if sum("bag_play: frame done" in line for line in list(player.lines)) >= k:
-            return
-        if player.proc.poll() is not None:
-            break
-        time.sleep(0.01)
+    if player.wait_until(lambda ls: sum("bag_play: frame done" in x for x in ls) >= k, timeout_s):
+        return
     raise DemoError(
         f"{player.name}: frame {k} not done within {timeout_s:.0f} s:\n"
         + "\n".join(list(player.lines)[-20:])

@@ -36,6 +36,9 @@ CLOCK_PERIOD_S = 0.05
 #: (s). Our writer sees a reader first; a best-effort message sent before the reader has
 #: matched the writer is lost (the writer cannot tell when that happened).
 SETTLE_S = 0.5
+#: the longest spin while waiting for a frame's outputs or the orchestrator's next line (s):
+#: both wake the spin at once; a short one only costs CPU the nodes need (docs/link.md)
+IDLE_SPIN_S = 0.25
 
 
 def parse_args(argv: Sequence[str]) -> argparse.Namespace:
@@ -168,7 +171,8 @@ class BagPlayer:
             else None
         )
         self.lines: queue.Queue[str] = queue.Queue()
-        if args.step_stdin:
+        if args.step_stdin:  # a line wakes the spin (no polling while the orchestrator waits)
+            self.line_came = node.create_guard_condition(lambda: None)
             threading.Thread(target=self._read_stdin, daemon=True).start()
 
     def _read_stdin(self) -> None:
@@ -176,7 +180,9 @@ class BagPlayer:
         (the match events are reported meanwhile)."""
         for line in sys.stdin:
             self.lines.put(line)
+            self.line_came.trigger()
         self.lines.put("")
+        self.line_came.trigger()
 
     def _qos(self, conn: Any, override: str | None) -> Any:
         """The profile to offer one connection of the bag with: the override, the recorded
@@ -315,7 +321,7 @@ class BagPlayer:
             try:
                 return self.lines.get_nowait() != ""
             except queue.Empty:
-                rclpy.spin_once(self.node, timeout_sec=0.02)
+                rclpy.spin_once(self.node, timeout_sec=IDLE_SPIN_S)
 
     def drain(self, timeout_s: float = 5.0) -> None:
         """Wait until reliable subscribers acknowledged everything (before the process exits)."""
@@ -406,7 +412,7 @@ class Pace:
                     f"{self.timeout_s:.0f} s; going on"
                 )
                 return False
-            rclpy.spin_once(self.node, timeout_sec=0.02)
+            rclpy.spin_once(self.node, timeout_sec=IDLE_SPIN_S)  # a message wakes it
         return True
 
 

@@ -30,7 +30,7 @@ from gevbev_ros.bridge.cpm import request_from_msg
 from gevbev_ros.bridge.geometry import matrix_from_pose, ns_from_time
 from gevbev_ros.bridge.msgtypes import cpm_qos, default_qos
 from gevbev_ros.bridge.pointcloud import from_pointcloud2
-from gevbev_ros.bridge.security import REQUEST_DEPTH, receive, subscribe_draining
+from gevbev_ros.bridge.security import REQUEST_DEPTH, Draining, receive
 from gevbev_ros.diagnostics import Health, Reporter, log_matches
 from gevbev_ros.inputs import Decoder
 from gevbev_ros.newest import NewestOnly
@@ -96,7 +96,7 @@ class CavNode:
         # the reader keeps a deep queue (a flood must not push real requests out before the
         # drain refuses it), no lifespan; the lifespan and KEEP_LAST 4 are the writers'
         deep = cpm_qos(params.cpm_reliability, depth=REQUEST_DEPTH)
-        subscribe_draining(node, CpmRequest, "~/input/cpm_request", self.on_request, deep)
+        Draining(node, CpmRequest, "~/input/cpm_request", self.on_request, deep)
         node.create_timer(params.summary_period, self.summary)
         watch_live(node, CavNodeParams, self.set_live)
         # the newest cloud waits for the model; one arriving meanwhile replaces it

@@ -27,6 +27,7 @@ from gevbev_ros.meter import (
     write_json,
 )
 from gevbev_ros.rosenv import apply_ros_environment
+from gevbev_ros.spin import preload
 
 DEFAULT_TOPICS = ["/cpm/request", "/cav_*/cpm/response", "/ego/stats", "/ego/evaluation"]
 
@@ -54,6 +55,7 @@ class Meter:
     """Raw subscriptions on matching topics; records every message."""
 
     def __init__(self, node: Any, patterns: list[str], best_effort: bool = False) -> None:
+        preload("gevbev_ros.bridge.cpm", "rclpy.serialization")  # measure's
         self.node = node
         self.patterns = patterns
         self.best_effort = best_effort

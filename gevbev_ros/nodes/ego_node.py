@@ -28,6 +28,7 @@ import numpy as np
 from gevbev_core.cooperative import BoxFusion, EgoSession, OwnShares
 from gevbev_core.data.types import GridSpec
 from gevbev_core.trust import Gate
+from gevbev_ros.alarm import Alarm
 from gevbev_ros.bridge.boxes import from_box_array
 from gevbev_ros.bridge.cpm import arrival_from_msg, request_to_msg
 from gevbev_ros.bridge.evidential import ego_view_from_msg
@@ -35,7 +36,7 @@ from gevbev_ros.bridge.geometry import ns_from_time
 from gevbev_ros.bridge.grid import occupancy_grid_to_raster
 from gevbev_ros.bridge.keypoints import keypoints_from_pointcloud2
 from gevbev_ros.bridge.msgtypes import cpm_qos, default_qos, received_ns
-from gevbev_ros.bridge.security import RESPONSE_DEPTH, receive, sign_to_wire, subscribe_draining
+from gevbev_ros.bridge.security import RESPONSE_DEPTH, Draining, receive, sign_to_wire
 from gevbev_ros.diagnostics import Health, Reporter
 from gevbev_ros.inputs import Decoder
 from gevbev_ros.node_params import EgoNodeParams
@@ -103,10 +104,11 @@ class EgoNode:
         # deep reader queues against floods (docs/security.md), no lifespan (a late answer is
         # still counted late); the lifespan and KEEP_LAST 4 are the writers'
         deep = cpm_qos(params.cpm_reliability, depth=RESPONSE_DEPTH)
-        for cav in self.session.expected:
-            topic = f"~/input/cpm_response/cav_{cav}"
-            subscribe_draining(node, CpmResponse, topic, self.on_response, deep)
-        node.create_timer(0.005, self.check_deadlines)
+        self.responses = [
+            Draining(node, CpmResponse, f"~/input/cpm_response/cav_{c}", self.on_response, deep)
+            for c in self.session.expected
+        ]
+        self.alarm = Alarm(node, self.check_deadlines)  # at the next open request's deadline
         node.create_timer(params.summary_period, self.summary)
         watch_live(node, EgoNodeParams, self.set_live)
 
@@ -158,6 +160,7 @@ class EgoNode:
                 continue
             self.pub_request.publish(sign_to_wire(request_to_msg(request, frame_id), self.gate))
             self.counters.add(f"requests_{mode.value}")
+        self.alarm.arm(self.session.next_deadline_ns())
 
     def not_ours(self, sender_id: str, key: tuple[object, ...]) -> bool:
         """A response to another ego: neither checked nor decoded."""
@@ -186,9 +189,12 @@ class EgoNode:
             self.worker.submit(self.finish, admitted.done, arrival_ns)
 
     def check_deadlines(self) -> None:
+        for queue in self.responses:  # what DDS received by now counts, callback run or not
+            queue.drain()
         now = self.now_ns()
         for pending in self.session.due(now):
             self.worker.submit(self.finish, pending, now)
+        self.alarm.arm(self.session.next_deadline_ns())
 
     # ------------------------------------------------------------------ fusion (worker)
     def finish(self, pending: Any, closed_ns: int) -> None:

@@ -29,7 +29,12 @@ import numpy as np
 
 from gevbev_ros.node_params import GtMonitorParams
 from gevbev_ros.params import Counters
-from gevbev_ros.spin import report_on_exit, run_node
+from gevbev_ros.spin import preload, report_on_exit, run_node
+
+#: what the callbacks import (preload: imported before "ready")
+CALLBACK_MODULES = (
+    "gevbev_ros.bridge.evidential", "gevbev_core.eval.grids", "gevbev_core.metrics.bev",
+)  # fmt: skip
 
 
 class GtMonitor:
@@ -41,6 +46,7 @@ class GtMonitor:
         from gevbev_core.data.types import GridSpec
         from gevbev_ros.bridge.msgtypes import default_qos
 
+        preload(*CALLBACK_MODULES)
         if not params.ego_id:
             raise ValueError("gt_monitor: parameter ego_id is required (e.g. -p ego_id:=641)")
         self.node, self.params, self.log = node, params, node.get_logger()
