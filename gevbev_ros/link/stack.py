@@ -125,7 +125,9 @@ def run_pass(
         where: dict[str, Where] = {}
         for cav in cavs:
             radio = net.radios[cav]
-            profile = VehicleProfile(radio.address, link.packet_bytes, link.heartbeat_ms)
+            profile = VehicleProfile(
+                radio.address, link.packet_bytes, link.heartbeat_ms, cpm_topics=cpm_topics(cavs)
+            )
             env = dict(base)
             env["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(profile.write(Path(tmp) / f"{cav}.xml"))
             env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "SUBNET"
@@ -340,6 +342,11 @@ def pass_summary(
             for s in sorted(stats, key=lambda s: s["stamp_ns"])
         ],
     }
+
+
+def cpm_topics(cavs: list[str]) -> tuple[str, ...]:
+    """The topics that cross the link: the ego's requests and every CAV's responses."""
+    return (CPM_REQUEST, *(f"{vehicle_namespace(c)}/cpm/response" for c in cavs))
 
 
 def _meter_topics(cav: str, *, is_ego: bool) -> list[str]:

@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 
 from gevbev_ros.link.netns import Link, LinkError, LinkSpec, parse_link, preflight
-from gevbev_ros.link.profile import HEARTBEAT_MS
+from gevbev_ros.link.profile import HEARTBEAT_MS, PACKET_RADIO, VehicleProfile
 from gevbev_ros.weights import DEFAULT_WEIGHTS
 
 REPO = Path(__file__).resolve().parents[2]
@@ -217,3 +217,93 @@ def test_faults_through_the_link_cut_and_restored_killed_and_restarted(
     # cav_node killed and started again before frame 6: fused again within two frames
     assert fused[5] or fused[6], frames
     assert fused[7], frames
+
+
+_SNIFF = """
+import socket, struct, sys, time
+# every IPv4 packet from sys.argv[1] on the radio for sys.argv[2] s: UDP datagram sizes
+s = socket.socket(socket.AF_PACKET, socket.SOCK_RAW, socket.ntohs(0x0800))
+s.bind(("radio0", 0)); s.settimeout(0.2); print("ready", flush=True)
+end, sizes, fragments = time.monotonic() + float(sys.argv[2]), [], 0
+while time.monotonic() < end:
+    try:
+        frame = s.recv(70000)
+    except TimeoutError:
+        continue
+    ip = frame[14:]
+    if ip[9] != 17 or socket.inet_ntoa(ip[12:16]) != sys.argv[1]:
+        continue
+    flags = struct.unpack("!H", ip[6:8])[0]
+    fragments += bool(flags & 0x3FFF)  # more fragments, or an offset: IP cut a datagram
+    if flags & 0x1FFF == 0:  # the first piece carries the UDP header and its length
+        sizes.append(struct.unpack("!H", ip[(ip[0] & 15) * 4 + 4:][:2])[0] - 8)
+print(max(sizes, default=0), fragments, flush=True)
+"""
+_PUB = """
+import sys, time, rclpy
+from std_msgs.msg import UInt8MultiArray
+rclpy.init(); node = rclpy.create_node("big_pub")
+pub = node.create_publisher(UInt8MultiArray, sys.argv[1], 10)
+end = time.monotonic() + 20
+while pub.get_subscription_count() == 0 and time.monotonic() < end:
+    rclpy.spin_once(node, timeout_sec=0.05)
+time.sleep(1.0)  # the reader has matched us back
+for _ in range(3):
+    pub.publish(UInt8MultiArray(data=bytes(20_000))); time.sleep(0.2)
+pub.wait_for_all_acked(rclpy.duration.Duration(seconds=5)); print("sent", flush=True)
+"""
+_SUB = """
+import sys, rclpy
+from std_msgs.msg import UInt8MultiArray
+rclpy.init(); node = rclpy.create_node("big_sub"); got = []
+for topic in sys.argv[1:]:
+    node.create_subscription(UInt8MultiArray, topic, lambda m: got.append(len(m.data)), 10)
+print("ready", flush=True)
+while rclpy.ok():
+    rclpy.spin_once(node, timeout_sec=0.1)
+"""
+
+
+@needs_netns
+def test_radio_datagrams_only_on_the_cpm_topics(
+    ros_env: dict[str, str], tmp_path: Path, no_leftovers: None
+) -> None:
+    """The radio profile: a CPM topic's 20 kB samples cross the link as RTPS fragments of at
+    most 1,400 bytes (no IP fragmentation); another topic keeps 64 KB datagrams (IP cuts them:
+    the vehicle's own clouds and maps are not fragmented by RTPS on its loopback)."""
+    cpm = "/cpm/request"
+    with Link(LinkSpec(27.0), ["a", "b"]) as link:
+        env = {}
+        for v, radio in link.radios.items():
+            path = VehicleProfile(radio.address, PACKET_RADIO, cpm_topics=(cpm,)).write(
+                tmp_path / f"{v}.xml"
+            )
+            env[v] = {**ros_env, "FASTRTPS_DEFAULT_PROFILES_FILE": str(path),
+                      "ROS_AUTOMATIC_DISCOVERY_RANGE": "SUBNET"}  # fmt: skip
+        sub = subprocess.Popen(
+            [*link.exec_prefix("b"), sys.executable, "-c", _SUB, cpm, "/other"],
+            env=env["b"], stdout=subprocess.PIPE, text=True,
+        )  # fmt: skip
+        try:
+            assert sub.stdout is not None and sub.stdout.readline().strip() == "ready"
+            seen = {}
+            for topic in (cpm, "/other"):
+                sniff = subprocess.Popen(
+                    [*link.exec_prefix("b"), sys.executable, "-c", _SNIFF,
+                     link.radios["a"].address, "12"],
+                    stdout=subprocess.PIPE, text=True,
+                )  # fmt: skip
+                assert sniff.stdout is not None and sniff.stdout.readline().strip() == "ready"
+                pub = subprocess.run(
+                    [*link.exec_prefix("a"), sys.executable, "-c", _PUB, topic],
+                    env=env["a"], capture_output=True, text=True, timeout=60, check=True,
+                )  # fmt: skip
+                assert pub.stdout.strip() == "sent", pub.stderr[-2000:]
+                largest, fragments = map(int, sniff.stdout.readline().split())
+                sniff.wait(20)
+                seen[topic] = (largest, fragments)
+        finally:
+            sub.kill()
+            sub.wait(10)
+    assert seen[cpm][0] <= PACKET_RADIO and seen[cpm][1] == 0, seen
+    assert seen["/other"][0] >= 20_000 and seen["/other"][1] > 0, seen

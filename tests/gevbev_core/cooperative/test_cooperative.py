@@ -84,13 +84,17 @@ def test_pending_table_closes_when_complete_or_due_and_tells_late_from_stray() -
     planner = RequestPlanner("ego", deadline_ns=50)
     table = PendingTable(["a", "b"])
     first, second = _pending(planner, v), _pending(planner, v)
+    assert table.next_deadline_ns() is None  # nothing open: the ego's alarm is disarmed
     table.open(first)
     table.open(second)
+    assert table.next_deadline_ns() == 50  # the earliest open deadline
     assert table.request(first.request.seq) is first.request
     assert table.add(1, Arrival("a", 10, None)) == (Admission.ADDED, None)
     state, done = table.add(1, Arrival("b", 20, None))
     assert state is Admission.COMPLETE and done is first and len(done.arrivals) == 2
+    assert table.next_deadline_ns() == 50  # the complete one closed, the other still due
     assert table.due(49) == [] and table.due(50) == [second]
+    assert table.next_deadline_ns() is None
     assert table.add(2, Arrival("a", 70, None)) == (Admission.LATE, None)
     closed = table.closed(2)
     assert closed is not None and closed.at_ns == 50

@@ -68,7 +68,9 @@ def test_session_plans_admits_fuses_and_learns_the_budget() -> None:
     assert session.budgets["cpm_all"].budget() == 5_625
     # share_all was never answered: due at its deadline, fused with nothing, its budget halved
     assert session.due(99 * MS) == []
+    assert session.next_deadline_ns() == 100 * MS
     (late,) = session.due(100 * MS)
+    assert session.next_deadline_ns() is None
     out, cpu_bound = session.close(late, 100 * MS)
     assert sorted(out.result.stats.missing) == ["a", "b"] and not cpu_bound
     assert session.budgets["share_all"].budget() == 1_875
