@@ -5,8 +5,8 @@ cell) it publishes a CpmRequest, collects the answers until every listed CAV ans
 deadline passed (default 50 ms), fuses them and publishes the fused map (the first mode's),
 the late-fused boxes refined by stage two, and FusionStats per mode. The logic is
 gevbev_core.cooperative's (EgoSession: planning, the pending table, fusion, byte budgets;
-fuse_boxes); fusion runs on a worker thread. Topics are private (the demo remaps them,
-docs/dataflow.md):
+fuse_boxes); fusion runs on a worker thread (gevbev_ros.ego_fusion). Topics are private (the
+demo remaps them, docs/dataflow.md):
   in   ~/input/evidential_map (the ego's own cav_node), ~/input/proposals, ~/input/keypoints,
        ~/input/hd_map nav_msgs/OccupancyGrid (latched), ~/input/cpm_response/cav_<id> per CAV
   out  ~/output/cpm_request, ~/output/fused_map, ~/output/fused_boxes, ~/output/stats,
@@ -20,10 +20,7 @@ from __future__ import annotations
 
 import sys
 from collections.abc import Sequence
-from concurrent.futures import ThreadPoolExecutor
 from typing import Any
-
-import numpy as np
 
 from gevbev_core.cooperative import BoxFusion, EgoSession, OwnShares
 from gevbev_core.data.types import GridSpec
@@ -38,6 +35,7 @@ from gevbev_ros.bridge.keypoints import keypoints_from_pointcloud2
 from gevbev_ros.bridge.msgtypes import cpm_qos, default_qos, received_ns
 from gevbev_ros.bridge.security import RESPONSE_DEPTH, Draining, receive, sign_to_wire
 from gevbev_ros.diagnostics import Health, Reporter
+from gevbev_ros.ego_fusion import EgoFusion
 from gevbev_ros.inputs import Decoder
 from gevbev_ros.node_params import EgoNodeParams
 from gevbev_ros.outputs import EgoOutputs
@@ -45,9 +43,6 @@ from gevbev_ros.params import Counters, declare, watch_live
 from gevbev_ros.spin import report_on_exit, run_node
 from gevbev_ros.weights import load_roi_head
 
-#: how long late box fusion waits for the ego's own proposals, which come on their own topic
-#: and may trail the answers (seconds)
-OWN_SHARE_WAIT_S = 0.1
 #: counters whose growth makes /diagnostics WARN
 WARN_ON = (
     "responses_late", "responses_missing", "responses_unmatched", "responses_invalid",
@@ -72,10 +67,6 @@ class EgoNode:
         if params.stage_two and head is None:
             self.log.warning("stage_two: the checkpoint has no RoI head; boxes stay stage one")
         self.channels = head.config.keypoint_channels if head else None
-        # the ego's own car is dropped from the fused boxes
-        self.boxes = BoxFusion(
-            self.frame_id, head.refine if head else None, self.channels, params.ego_box()
-        )
         self.session = EgoSession(
             params.ego_id, params.cavs, params.modes, u_ego=params.u_ego,
             deadline_ms=params.deadline_ms, stage_two=self.roi_head is not None,
@@ -87,12 +78,18 @@ class EgoNode:
         self.health = Reporter(node, health, f"gevbev/ego_node/{params.ego_id}", params.ego_id)
         self.hd_map: Any = None
         self.own = OwnShares()  # the ego's own proposals and keypoints, by frame
-        self.latencies: list[float] = []
-        self.worker = ThreadPoolExecutor(1, thread_name_prefix="fusion")
         self.response_class = CpmResponse
         cpm = cpm_qos(params.cpm_reliability, params.deadline_ms)
         self.pub_request = node.create_publisher(CpmRequest, "~/output/cpm_request", cpm)
-        self.out = EgoOutputs(node, params.modes, grid=self.grid, frame_id=self.frame_id)
+        out = EgoOutputs(node, params.modes, grid=self.grid, frame_id=self.frame_id)
+        # the ego's own car is dropped from the fused boxes
+        boxes = BoxFusion(
+            self.frame_id, head.refine if head else None, self.channels, params.ego_box()
+        )
+        self.fusion = EgoFusion(
+            self.session, out, boxes, self.own, counters=self.counters, log=self.log,
+            now_ns=self.now_ns, rejected=self.gate.rejected.total, stage_two=head is not None,
+        )  # fmt: skip
         rel = default_qos("gevbev_msgs/msg/CpmRequest", "")
         sub = node.create_subscription
         sub(EvidentialMap, "~/input/evidential_map", self.on_map, rel)
@@ -185,64 +182,20 @@ class EgoNode:
         if verdict is not None:  # refused, late or unmatched
             self.counters.add(verdict[0])
             self.log.warning(f"response from {msg.sender_id!r} to seq {seq}: {verdict[1]}")
-        if admitted.done is not None:  # every expected CAV answered: fuse now, not at a tick
-            self.worker.submit(self.finish, admitted.done, arrival_ns)
+        if admitted.done is not None:  # every expected CAV answered: fuse now
+            self.fusion.submit(admitted.done, arrival_ns)
 
     def check_deadlines(self) -> None:
         for queue in self.responses:  # what DDS received by now counts, callback run or not
             queue.drain()
         now = self.now_ns()
         for pending in self.session.due(now):
-            self.worker.submit(self.finish, pending, now)
+            self.fusion.submit(pending, now)
         self.alarm.arm(self.session.next_deadline_ns())
-
-    # ------------------------------------------------------------------ fusion (worker)
-    def finish(self, pending: Any, closed_ns: int) -> None:
-        try:
-            self.fuse(pending, closed_ns)
-        except Exception as exc:
-            self.counters.add("failed_fusions")
-            self.log.error(f"fusion of request {pending.request.seq}: {exc}")
-
-    def fuse(self, pending: Any, closed_ns: int) -> None:
-        out, cpu_bound = self.session.close(pending, closed_ns)
-        primary = pending.mode == self.session.primary
-        self.out.publish_map(out.result, pending, primary)
-        latency_ms = (self.now_ns() - pending.opened_ns) / 1e6
-        # the fused map is out: boxes, logs and stats do not delay it
-        self.counters.add("budget_cpu_bound", int(cpu_bound))
-        boxes = self.publish_boxes(out) if primary else None
-        for line in out.problems:
-            self.log.warning(line)
-        for name, n in out.counts().items():
-            self.counters.add(name, n)
-        self.latencies.append(latency_ms)
-        self.out.publish_stats(out, boxes, latency_ms, self.gate.rejected.total())
-
-    def publish_boxes(self, out: Any) -> Any:
-        """Late-fused boxes of the ego's own share and the fused answers' shares, refined by
-        stage two; the FusedBoxes, or None (nothing to fuse, or it failed: counted)."""
-        stamp = out.pending.request.stamp_ns
-        own = self.own.share(stamp, wait_s=OWN_SHARE_WAIT_S)  # the map is out already
-        if self.roi_head is not None and not self.own.has_keypoints(stamp):
-            self.counters.add("ego_keypoints_missing")
-        try:  # the boxes are their own output: a failure here keeps the stats
-            fused = self.boxes.of(out, own)
-        except Exception as exc:
-            self.counters.add("failed_box_fusions")
-            self.log.error(f"boxes of request {out.pending.request.seq}: {exc}")
-            return None
-        if fused is not None:
-            for line in fused.problems:
-                self.counters.add("bad_keypoints")
-                self.log.error(line)
-            self.out.publish_boxes(fused, stamp)
-        return fused
 
     # ------------------------------------------------------------------ diagnostics
     def summary(self, publish: bool = True) -> None:
-        lat = self.latencies[-200:]
-        p50 = float(np.median(lat)) if lat else float("nan")
+        p50 = self.fusion.median_latency_ms()
         self.health.report(
             dict(self.counters.values), f"median request -> fused latency {p50:.1f} ms",
             f"ego {self.params.ego_id}: ", publish=publish, median_latency_ms=f"{p50:.1f}",
@@ -256,7 +209,7 @@ class EgoNode:
         }
 
     def close(self) -> None:
-        self.worker.shutdown(wait=True, cancel_futures=False)
+        self.fusion.close()
 
 
 def main(argv: Sequence[str] | None = None) -> int:
