@@ -106,7 +106,8 @@ def _assert_map_is(msg: Any, fused: FusionResult, stamp_ns: int) -> None:
 # One rerun: the ego's own proposals and its map come on two topics, and the executor may take
 # the map first; with answers arriving at once the boxes were fused once without the ego's own
 # share (a score 0.8 for 0.9; 1 of 5 full suites on 2026-12-22). Since 21a50a2 late box fusion
-# waits up to 100 ms for them (gevbev_ros.ego_fusion.OWN_SHARE_WAIT_S); the rerun covers an executor slower than that.
+# waits up to 100 ms for them (gevbev_ros.ego_fusion.OWN_SHARE_WAIT_S); the rerun covers an
+# executor slower than that.
 @pytest.mark.flaky(reruns=1, reruns_delay=5)
 def test_fused_map_and_boxes_equal_the_core_fusion(spawn, tmp_path) -> None:
     got, counters, _ = _run(spawn, tmp_path, "fusion", 2, deadline_ms=5000.0)
