@@ -11,7 +11,7 @@ before it publishes the next frame, so a slow machine drops no cloud and gets th
 With --step-stdin an orchestrator steps the frames and reads the player's events from stdout:
 'frame done STAMP' and 'matched TOPIC' (a publisher or a lock-step subscription of the player
 matched a new peer: after restarting a node, the next frame waits until it is matched, or its
-best-effort cloud would be lost).
+best-effort cloud would be lost). It exits when its stdin closes, not after its last frame.
 """
 
 from __future__ import annotations
@@ -88,7 +88,8 @@ def parse_args(argv: Sequence[str]) -> argparse.Namespace:
         action="store_true",
         help="with --lockstep: publish each frame when a line arrives on stdin and print "
         "'bag_play: frame done STAMP' once its outputs are there, 'bag_play: matched TOPIC' "
-        "on every new match (an orchestrator paces players in several network namespaces)",
+        "on every new match (an orchestrator paces players in several network namespaces); "
+        "exit once stdin closes, not after the last frame",
     )
     p.add_argument(
         "--wait-graph",
@@ -323,6 +324,14 @@ class BagPlayer:
             except queue.Empty:
                 rclpy.spin_once(self.node, timeout_sec=IDLE_SPIN_S)
 
+    def until_stdin_closes(self) -> None:
+        """After the last frame: spin until the orchestrator closes stdin (the lines left are
+        for frames the bag does not have). A participant leaving the domain makes every other
+        one process its endpoints' removal, so an early exit would load the two cores while
+        the other vehicles still answer the last frame's requests."""
+        while self.next_step():
+            pass
+
     def drain(self, timeout_s: float = 5.0) -> None:
         """Wait until reliable subscribers acknowledged everything (before the process exits)."""
         from rclpy.duration import Duration
@@ -460,6 +469,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             done = sum(player.counts.values())
             stalls = f", {player.pace.stalls} lockstep stalls" if player.pace else ""
             print(f"bag_play: done, {done} messages ({summary}){stalls}", flush=True)
+            if args.step_stdin:  # leaving DDS loads every process while others still answer
+                player.until_stdin_closes()
     finally:
         player.close()
         node.destroy_node()

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import hashlib
 import json
+import subprocess
+import time
 from pathlib import Path
 
 import numpy as np
@@ -156,6 +158,33 @@ def test_lockstep_waits_for_a_slow_node_and_counts_a_stall(spawn, tmp_path: Path
     )  # fmt: skip
     out, _ = stuck.communicate(timeout=90)
     assert stuck.returncode == 0 and "5 lockstep stalls" in out, out
+
+
+@pytest.mark.ros
+def test_a_stepped_player_exits_when_its_stdin_closes_not_after_its_last_frame(
+    spawn, tmp_path: Path
+) -> None:
+    """Its leaving the domain would load every process while the last frame is answered."""
+    bag = tmp_path / "bag"
+    _write_bag(bag, frames=3, points=100)
+    player = spawn(
+        "-m", "gevbev_ros.nodes.bag_play", str(bag), "--lockstep", "/nobody",
+        "--lockstep-timeout", "0.2", "--topics", "/gt/objects", "--step-stdin", "--quiet",
+        stdin=subprocess.PIPE,
+    )  # fmt: skip
+    lines: list[str] = []
+    for _ in range(3):
+        player.stdin.write("next\n")
+        player.stdin.flush()
+    while not lines or not lines[-1].startswith("bag_play: done"):
+        line = player.stdout.readline()
+        assert line, "\n".join(lines)
+        lines.append(line.strip())
+    assert sum(x.startswith("bag_play: frame done") for x in lines) == 3, lines
+    time.sleep(1.0)
+    assert player.poll() is None, "exited before its stdin closed"
+    player.stdin.close()
+    assert player.wait(15) == 0
 
 
 @pytest.mark.ros
