@@ -219,8 +219,9 @@ def run_pass(
     tx = {v: after[v] - before[v] for v in cavs}
     scores = node_final(monitor.lines, "gt_monitor")
     out = pass_summary(
-        records, mode, frames=frames, expected=len(coops), tx_bytes=tx, scores=scores
-    )
+        records, mode, frames=frames, expected=len(coops), tx_bytes=tx, scores=scores,
+        deadline_ms=config.deadline_ms,
+    )  # fmt: skip
     finals = [node_final(n.lines) for n in nodes if n is not killed]
     _add_answers(out["per_frame"], finals, ego)
     answer = [t for f in finals for t in f.get("answer_ms", [])]
@@ -269,6 +270,7 @@ def pass_summary(
     frames: int,
     expected: int,
     tx_bytes: dict[str, int],
+    deadline_ms: float,
     scores: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """A pass's figures from its meters' records, the radios' byte counters and the
@@ -277,7 +279,9 @@ def pass_summary(
     latency_ms: request published -> fused map published (FusionStats), p50/p90 over the
     frames fused; deadline_met: the fraction of the pass's requests fused complete (every
     expected CAV's answer fused: none missing, late or invalid) before the deadline (a request
-    without stats counts as not met); bytes_on_link: what every radio sent during the replay;
+    without stats counts as not met); fused_in_time: the stricter fraction
+    of requests fused complete whose fused map was also published within the deadline (the
+    fusion after the last answer counted); bytes_on_link: what every radio sent during the replay;
     cpm_bytes: the meters' CPM bytes (requests as sent once, responses as published)."""
     stats = [r for r in records if r["msgtype"].endswith("/FusionStats")]
     evaluations = [r for r in records if r["msgtype"].endswith("/MapEvaluation")]
@@ -291,6 +295,7 @@ def pass_summary(
         for s in stats
     ]
     n_requests = max(len(requests), len(stats), 1)
+    in_time = sum(c and t <= deadline_ms for c, t in zip(complete, latency, strict=True))
 
     def score(kind: str, key: str) -> float | None:
         return monitor_score(scores, kind, mode, key)
@@ -300,6 +305,7 @@ def pass_summary(
         "fused": len(stats),
         "complete": int(sum(complete)),
         "deadline_met": sum(complete) / n_requests,
+        "fused_in_time": in_time / n_requests,
         "late": int(sum(s["extra"]["late"] for s in stats)),
         "latency_ms": {
             "p50": float(np.percentile(latency, 50)) if latency.size else None,
@@ -437,7 +443,8 @@ def _one_line(p: dict[str, Any]) -> str:
     p50, p90 = fmt_or_na(lat["p50"], ".1f"), fmt_or_na(lat["p90"], ".1f")
     return (
         f"fused {p['fused']}/{p['requests']} ({p['complete']} complete), deadline met "
-        f"{100 * p['deadline_met']:.0f} %, latency p50 {p50} / p90 {p90} ms, "
+        f"{100 * p['deadline_met']:.0f} % ({100 * p['fused_in_time']:.0f} % with the fused "
+        f"map out in time), latency p50 {p50} / p90 {p90} ms, "
         f"{p['bytes_on_link']:,} B on the link for {p['cpm_bytes']:,} B of CPMs"
     )
 
@@ -451,14 +458,15 @@ def print_link_table(r: dict[str, Any]) -> None:
         f"{r['frames']} frames, ego {r['ego']}, CAVs {', '.join(r['cavs'][1:])}:"
     )
     print(
-        f"{'mode':<10}{'fused':>7}{'met %':>7}{'p50 ms':>8}{'p90 ms':>8}{'link kB':>10}"
-        f"{'CPM kB':>9}{'IoU road':>10}{'IoU obj':>9}"
+        f"{'mode':<10}{'fused':>7}{'met %':>7}{'out %':>7}{'p50 ms':>8}{'p90 ms':>8}"
+        f"{'link kB':>10}{'CPM kB':>9}{'IoU road':>10}{'IoU obj':>9}"
     )
 
     for mode, p in r["by_mode"].items():
         lat, iou = p["latency_ms"], p["iou_all"]
         print(
             f"{mode:<10}{p['fused']:>4}/{p['requests']:<2}{100 * p['deadline_met']:>7.0f}"
+            f"{100 * p['fused_in_time']:>7.0f}"
             f"{fmt_or_na(lat['p50'], '.1f'):>8}{fmt_or_na(lat['p90'], '.1f'):>8}"
             f"{p['bytes_on_link'] / 1e3:>10,.1f}{p['cpm_bytes'] / 1e3:>9,.1f}"
             f"{fmt_or_na(iou['road'], '.1f'):>10}{fmt_or_na(iou['object'], '.1f'):>9}"

@@ -177,6 +177,9 @@ def test_demo_through_a_lossy_27_mbit_link(
     for mode, p in r["by_mode"].items():
         assert p["requests"] == r["frames"] == p["fused"] == p["complete"], (mode, p)
         assert p["deadline_met"] == 1.0
+        # the stricter figure: complete and the fused map published within the deadline
+        out_in_time = sum(f["latency_ms"] <= r["deadline_ms"] for f in p["per_frame"])
+        assert p["fused_in_time"] == out_in_time / p["requests"], (mode, p)
         assert set(p["latency_ms"]) >= {"p50", "p90"} and p["latency_ms"]["p90"] is not None
         assert set(p["iou_all"]) == {"road", "object"}
         assert all(v is not None for v in p["iou_all"].values())
