@@ -318,12 +318,13 @@ def start_gt_monitor(
 
 
 def wait_metering(meter: Child, topics: Sequence[str], timeout_s: float = 60.0) -> None:
-    """Until the cpm_meter `meter` has subscribed to every one of `topics`: it finds them by
-    polling the graph, and what goes out before it has would not be counted."""
+    """Until the cpm_meter `meter` has subscribed to every one of `topics` and its reader
+    matched a writer there (call it once the publishing nodes are ready): it finds topics by
+    polling the graph, and a volatile message written before the match would not be counted."""
     for topic in topics:
-        if not meter.wait_for_line(f"cpm_meter: subscribed {topic}", timeout_s):
+        if not meter.wait_for_line(f"cpm_meter: matched {topic} (", timeout_s):
             raise DemoError(
-                f"{meter.name} did not subscribe to {topic}:\n" + "\n".join(meter.lines)
+                f"{meter.name} did not match a publisher on {topic}:\n" + "\n".join(meter.lines)
             )
 
 

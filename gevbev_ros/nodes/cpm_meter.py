@@ -88,9 +88,10 @@ class Meter:
             if self.best_effort:
                 qos.reliability = ReliabilityPolicy.BEST_EFFORT
             self.subscriptions[topic] = self.node.create_subscription(
-                cls, topic, self._callback(topic, msgtype), qos, raw=True
-            )
-            print(f"cpm_meter: subscribed {topic}", flush=True)  # run_demo waits for these
+                cls, topic, self._callback(topic, msgtype), qos, raw=True,
+                event_callbacks=_matched_callbacks(topic),
+            )  # fmt: skip
+            print(f"cpm_meter: subscribed {topic}", flush=True)
 
     def _callback(self, topic: str, msgtype: str) -> Any:
         def cb(raw: bytes) -> None:
@@ -111,6 +112,19 @@ class Meter:
             f"cpm_meter: {len(self.records)} msgs on {len(self.classes)} topics, "
             f"{total / 1e3:,.1f} kB, {self.errors} errors"
         )
+
+
+def _matched_callbacks(topic: str) -> Any:
+    """Print 'cpm_meter: matched TOPIC (N publishers)' whenever the reader on `topic` matches
+    a new writer: run_demo waits for these (a volatile message written before the match is
+    not counted; a subscription alone is not a match)."""
+    from rclpy.event_handler import SubscriptionEventCallbacks
+
+    def matched(info: Any) -> None:
+        if info.current_count_change > 0:
+            print(f"cpm_meter: matched {topic} ({info.current_count} publishers)", flush=True)
+
+    return SubscriptionEventCallbacks(matched=matched)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

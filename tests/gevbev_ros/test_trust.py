@@ -20,9 +20,11 @@ EGO, VICTIM = bag_cavs(SAMPLE_BAG)[:2]  # the sample bag's ego and its one coope
 @pytest.mark.slow
 @pytest.mark.skipif(not DEFAULT_WEIGHTS.is_file(), reason="no shipped weights")
 @pytest.mark.parametrize("security", ["enforce", "off"])
-# One rerun: on an idle machine the first frames' FusionStats can go out before the cpm_meter
-# has found /ego/stats (it discovers topics every 0.5 s): 18 of 24 recorded in 1 of 5 full
-# suites on 2026-12-22. Known race of the demo's start, not fixed yet.
+# One rerun: on an idle machine the first frames' FusionStats went out before the cpm_meter's
+# reader had matched the ego's writer (18 of 24 recorded in 1 of 5 full suites on 2026-12-22).
+# The demo now waits until the meter's reader matched each writer ("cpm_meter: matched");
+# the writer's own match of that reader can still trail it by a discovery message, which is
+# not observable from outside: the rerun stays for that.
 @pytest.mark.flaky(reruns=1, reruns_delay=5)
 def test_spoofed_and_replayed_responses(
     security: str, ros_env: dict[str, str], tmp_path: Path
