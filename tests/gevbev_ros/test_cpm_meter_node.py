@@ -33,7 +33,10 @@ def test_the_meter_reports_the_match_and_counts_the_first_message_after_it(
 
     pub = node.create_publisher(String, "/metered", 10)  # reliable, volatile
     out = tmp_path / "meter.json"
-    meter = spawn("-m", "gevbev_ros.nodes.cpm_meter", "--topics", "/metered", "--json", str(out))
+    meter = spawn(  # --duration: ends (and the wait below fails) if no match is ever reported
+        "-m", "gevbev_ros.nodes.cpm_meter", "--topics", "/metered", "--json", str(out),
+        "--duration", "30",
+    )  # fmt: skip
     lines: list[str] = []
     while not any(x.startswith("cpm_meter: matched /metered (1 publishers)") for x in lines):
         line = meter.stdout.readline()
