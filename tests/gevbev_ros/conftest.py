@@ -49,6 +49,21 @@ def spawn(ros_env: dict[str, str]) -> Iterator[object]:
             proc.wait(5)
 
 
+@pytest.fixture
+def node(ros_env: dict[str, str], monkeypatch: pytest.MonkeyPatch) -> Iterator[object]:
+    """An rclpy node in this process, in its own context on the test's domain."""
+    for key, value in ros_env.items():
+        monkeypatch.setenv(key, value)
+    import rclpy
+
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    n = rclpy.create_node("test_node", context=context)
+    yield n
+    n.destroy_node()
+    rclpy.try_shutdown(context=context)
+
+
 @pytest.fixture(scope="session")
 def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A checkpoint of a randomly initialised model (stage one only): fast to load."""

@@ -11,20 +11,6 @@ from pathlib import Path
 import pytest
 
 
-@pytest.fixture
-def node(ros_env, monkeypatch):
-    for key, value in ros_env.items():
-        monkeypatch.setenv(key, value)
-    import rclpy
-
-    context = rclpy.Context()
-    rclpy.init(context=context)
-    n = rclpy.create_node("meter_test", context=context)
-    yield n
-    n.destroy_node()
-    rclpy.try_shutdown(context=context)
-
-
 @pytest.mark.ros
 def test_the_meter_reports_the_match_and_counts_the_first_message_after_it(
     node, spawn, tmp_path: Path

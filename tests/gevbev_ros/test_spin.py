@@ -5,20 +5,6 @@ from __future__ import annotations
 import pytest
 
 
-@pytest.fixture
-def node(ros_env, monkeypatch):
-    for key, value in ros_env.items():
-        monkeypatch.setenv(key, value)
-    import rclpy
-
-    context = rclpy.Context()
-    rclpy.init(context=context)
-    n = rclpy.create_node("spin_test", context=context)
-    yield n
-    n.destroy_node()
-    rclpy.try_shutdown(context=context)
-
-
 def _spin(node) -> None:
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
