@@ -29,17 +29,15 @@ OWN_SHARE_WAIT_S = 0.1
 
 class EgoFusion:
     """Fuses and publishes the requests submitted to it, one at a time, on its thread.
-    now_ns: the node's clock; rejected(): CPMs the security gate refused so far;
-    stage_two: an RoI head refines the boxes (its keypoints are expected)."""
+    now_ns: the node's clock; rejected(): CPMs the security gate refused so far. The ego's
+    keypoints are expected when `boxes` has stage two's refiner."""
 
     def __init__(
         self, session: EgoSession, out: EgoOutputs, boxes: BoxFusion, own: OwnShares, *,
         counters: Counters, log: Any, now_ns: Callable[[], int], rejected: Callable[[], int],
-        stage_two: bool,
     ) -> None:  # fmt: skip
         self.session, self.out, self.boxes, self.own = session, out, boxes, own
         self.counters, self.log, self.now_ns, self.rejected = counters, log, now_ns, rejected
-        self.stage_two = stage_two
         self.latencies_ms: list[float] = []  # request published -> fused map published
         self._worker = ThreadPoolExecutor(1, thread_name_prefix="fusion")
 
@@ -83,7 +81,7 @@ class EgoFusion:
         counted)."""
         stamp = out.pending.request.stamp_ns
         own = self.own.share(stamp, wait_s=OWN_SHARE_WAIT_S)  # the map is out already
-        if self.stage_two and not self.own.has_keypoints(stamp):
+        if self.boxes.refine is not None and not self.own.has_keypoints(stamp):
             self.counters.add("ego_keypoints_missing")
         try:  # the boxes are their own output: a failure here keeps the stats
             fused = self.boxes.of(out, own)

@@ -88,7 +88,7 @@ class EgoNode:
         )
         self.fusion = EgoFusion(
             self.session, out, boxes, self.own, counters=self.counters, log=self.log,
-            now_ns=self.now_ns, rejected=self.gate.rejected.total, stage_two=head is not None,
+            now_ns=self.now_ns, rejected=self.gate.rejected.total,
         )  # fmt: skip
         rel = default_qos("gevbev_msgs/msg/CpmRequest", "")
         sub = node.create_subscription
