@@ -123,10 +123,11 @@ def run_pass(
     group = ProcessGroup(base, echo=config.echo)
     with tempfile.TemporaryDirectory(prefix="gevbev-link-") as tmp:
         where: dict[str, Where] = {}
+        crossing = cpm_topics(cavs)
         for cav in cavs:
             radio = net.radios[cav]
             profile = VehicleProfile(
-                radio.address, link.packet_bytes, link.heartbeat_ms, cpm_topics=cpm_topics(cavs)
+                radio.address, link.packet_bytes, link.heartbeat_ms, cpm_topics=crossing
             )
             env = dict(base)
             env["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(profile.write(Path(tmp) / f"{cav}.xml"))
@@ -182,7 +183,7 @@ def run_pass(
                     cav = link.restart[0]
                     killed = next(n for n in nodes if n.name == f"cav_{cav}")
                     peers = _node_peers(cav)
-                    seen = {t: _matches(players[cav], t) for t in peers}
+                    seen = {t: _matches(list(players[cav].lines), t) for t in peers}
                     killed.proc.kill()
                     killed.proc.wait(10)
                     killed.name += "_killed"  # its exit code apart from the new one's
@@ -279,10 +280,10 @@ def pass_summary(
     latency_ms: request published -> fused map published (FusionStats), p50/p90 over the
     frames fused; deadline_met: the fraction of the pass's requests fused complete (every
     expected CAV's answer fused: none missing, late or invalid) before the deadline (a request
-    without stats counts as not met); fused_in_time: the stricter fraction
-    of requests fused complete whose fused map was also published within the deadline (the
-    fusion after the last answer counted); bytes_on_link: what every radio sent during the replay;
-    cpm_bytes: the meters' CPM bytes (requests as sent once, responses as published)."""
+    without stats counts as not met); fused_in_time: the stricter fraction of requests fused
+    complete whose fused map was also published within the deadline (the fusion after the
+    last answer counted); bytes_on_link: what every radio sent during the replay; cpm_bytes:
+    the meters' CPM bytes (requests as sent once, responses as published)."""
     stats = [r for r in records if r["msgtype"].endswith("/FusionStats")]
     evaluations = [r for r in records if r["msgtype"].endswith("/MapEvaluation")]
     requests = [r for r in records if r["msgtype"].endswith("/CpmRequest")]
@@ -404,9 +405,9 @@ def _node_peers(cav: str) -> list[str]:
     return [f"{ns}/lidar/points", f"{ns}/pose", f"{ns}/evidential_map"]
 
 
-def _matches(player: Child, topic: str) -> int:
-    """How many new peers the player has reported on `topic` so far."""
-    return sum(line == f"bag_play: matched {topic}" for line in list(player.lines))
+def _matches(lines: Sequence[str], topic: str) -> int:
+    """How many new peers a player has reported on `topic` in its `lines`."""
+    return sum(line == f"bag_play: matched {topic}" for line in lines)
 
 
 def _wait_matched(player: Child, node: Child, seen: dict[str, int], timeout_s: float) -> None:
@@ -414,18 +415,21 @@ def _wait_matched(player: Child, node: Child, seen: dict[str, int], timeout_s: f
     on every topic of `seen` and the node's cloud input matched the player (a best-effort
     cloud sent before both ends matched is lost)."""
     end = time.monotonic() + timeout_s
-    while True:
-        lacking = [t for t, n in seen.items() if _matches(player, t) <= n]
-        if not any("input points: publisher matched" in line for line in list(node.lines)):
-            lacking.append(f"{node.name} input points")
-        if not lacking:
-            return
-        if time.monotonic() > end or player.proc.poll() is not None:
-            raise DemoError(
-                f"{player.name}: the restarted node did not match on {lacking} within "
-                f"{timeout_s:.0f} s:\n" + "\n".join(list(player.lines)[-20:])
-            )
-        time.sleep(0.01)
+    node_matched = "input points: publisher matched"
+    node.wait_until(lambda ls: any(node_matched in x for x in ls), timeout_s)
+    player.wait_until(
+        lambda ls: all(_matches(ls, t) > n for t, n in seen.items()),
+        max(end - time.monotonic(), 0.0),
+    )
+    lines = list(player.lines)
+    lacking = [t for t, n in seen.items() if _matches(lines, t) <= n]
+    if not any(node_matched in x for x in list(node.lines)):
+        lacking.append(f"{node.name} input points")
+    if lacking:
+        raise DemoError(
+            f"{player.name}: the restarted node did not match on {lacking} within "
+            f"{timeout_s:.0f} s:\n" + "\n".join(lines[-20:])
+        )
 
 
 def _wait_frame(player: Child, k: int, timeout_s: float) -> None:
