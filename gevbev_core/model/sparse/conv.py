@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import itertools
 import math
 import weakref
 from collections.abc import Callable, Sequence
@@ -323,111 +324,122 @@ def sparse_conv_features(
     pairs.out_coords rows. inverse=True runs the pairs backwards (a transposed conv onto
     pairs.in_coords). Returns float[N_out, C_out]. Every op is a torch op, whose CPU kernels
     are thread-safe, unlike spconv's own CPU scatter-add.
+
+    Pair-major: only the P real pairs are gathered and multiplied (one GEMM per offset on
+    contiguous rows) and summed into the outputs by one index_add_; a submanifold conv's
+    centre offset is a dense matmul. LiDAR sites have about a third of their 27 neighbours,
+    so this does ~1 / 3 of the work of a neighbour table with a zero row per missing one.
     """
     c_out, c_in = weight.shape[0], weight.shape[-1]
     kv = pairs.kernel_volume
     if features.shape[1] != c_in:
         raise ValueError(f"sparse conv expects {c_in} input channels, got {features.shape[1]}")
     w = weight.reshape(c_out, kv, c_in).permute(1, 2, 0)  # [kv, C_in, C_out]
-    src_all, dst_all = (pairs.out_idx, pairs.in_idx) if inverse else (pairs.in_idx, pairs.out_idx)
-    num_out = (pairs.in_coords if inverse else pairs.out_coords).shape[0]
-    if sum(int(t.numel()) for t in src_all) == 0:
+    plan = _pair_plan(pairs, inverse)
+    if plan.src.numel() == 0 and plan.centre is None:
         # No pair at all (e.g. an empty batch): the output is zero, but keep it in the autograd
         # graph (zero gradients) so that a loss over an empty batch can still run backward.
-        return features.new_zeros((num_out, c_in)) @ w[0] + features.sum() * 0.0
+        return features.new_zeros((plan.num_dst, c_in)) @ w[0] + features.sum() * 0.0
     if torch.is_grad_enabled() and (features.requires_grad or weight.requires_grad):
-        # Training: one gather + one GEMM each way (_GatherConv), no scatter-add: CPU
-        # index_add_ of narrow rows was ~half of a training step.
-        tables = _neighbour_tables(pairs, inverse, features.shape[0], num_out)
-        out_t: Tensor = _GatherConv.apply(features, w, tables[0], tables[1])  # type: ignore[no-untyped-call]
+        out_t: Tensor = _PairConv.apply(features, w, plan)  # type: ignore[no-untyped-call]
         return out_t
-    if pairs.subm:
-        # The centre offset is the identity map: one dense matmul, no gather.
-        out = features @ w[kv // 2]
-        skip = kv // 2
-    else:
-        out = features.new_zeros((num_out, c_out))
-        skip = -1
-    offsets = [k for k in range(kv) if k != skip and src_all[k].numel() > 0]
-    if not offsets:
-        return out
-    # Inference: the same ops into two reused buffers (fewer large allocations, which this
-    # kind of VM backs lazily and slowly).
-    most = max(int(src_all[k].numel()) for k in offsets)
-    gather_buf = features.new_empty((most, c_in))
-    mm_buf = features.new_empty((most, c_out))
-    for k in offsets:
-        n = int(src_all[k].numel())
-        torch.index_select(features, 0, src_all[k], out=gather_buf[:n])
-        torch.mm(gather_buf[:n], w[k], out=mm_buf[:n])
-        out.index_add_(0, dst_all[k], mm_buf[:n])
-    return out
+    return _pair_forward(features, w, plan)[0]
 
 
-_TABLES: weakref.WeakKeyDictionary[IndicePairs, dict[bool, tuple[Tensor, Tensor]]] = (
-    weakref.WeakKeyDictionary()
-)
+@dataclass(frozen=True, eq=False)
+class _PairPlan:
+    """The pairs of one conv in one direction, all offsets in one list: rows
+    bounds[k]:bounds[k + 1] of src / dst (int64[P]) are offset k's (source row -> output row).
+    centre: a submanifold conv's identity offset, left out of src / dst, else None."""
+
+    src: Tensor
+    dst: Tensor
+    bounds: tuple[int, ...]
+    centre: int | None
+    num_src: int
+    num_dst: int
 
 
-def _neighbour_tables(
-    pairs: IndicePairs, inverse: bool, num_src: int, num_dst: int
-) -> tuple[Tensor, Tensor]:
-    """Gather tables of a conv: fwd int64[num_dst, kv] = the source row feeding each output
-    row through offset k (num_src where none), bwd int64[num_src, kv] = the output row each
-    source row feeds through k (num_dst where none). Cached per pairs and direction.
+_PLANS: weakref.WeakKeyDictionary[IndicePairs, dict[bool, _PairPlan]] = weakref.WeakKeyDictionary()
 
-    Every conv here (submanifold, strided, inverse) pairs each output with at most one source
-    per offset and vice versa; a pair list that breaks this raises.
-    """
-    cached = _TABLES.setdefault(pairs, {})
+
+def _pair_plan(pairs: IndicePairs, inverse: bool) -> _PairPlan:
+    """The _PairPlan of `pairs` run forwards or inverse; cached per pairs and direction."""
+    cached = _PLANS.setdefault(pairs, {})
     if inverse in cached:
         return cached[inverse]
     src, dst = (pairs.out_idx, pairs.in_idx) if inverse else (pairs.in_idx, pairs.out_idx)
-    kv = pairs.kernel_volume
-    device = src[0].device if src else torch.device("cpu")
-    offset = [torch.full_like(s_k, k) for k, s_k in enumerate(src)]
-    s_all, d_all, k_all = torch.cat(list(src)), torch.cat(list(dst)), torch.cat(offset)
-    fwd = torch.full((num_dst * kv,), num_src, dtype=torch.int64, device=device)
-    bwd = torch.full((num_src * kv,), num_dst, dtype=torch.int64, device=device)
-    fwd[d_all * kv + k_all] = s_all
-    bwd[s_all * kv + k_all] = d_all
-    count = int(s_all.numel())
-    if int((fwd < num_src).sum()) != count or int((bwd < num_dst).sum()) != count:
-        raise RuntimeError("sparse conv pairs are not one-to-one per kernel offset")
-    cached[inverse] = (fwd.view(num_dst, kv), bwd.view(num_src, kv))
+    num_src, num_dst = pairs.in_coords.shape[0], pairs.out_coords.shape[0]
+    if inverse:
+        num_src, num_dst = num_dst, num_src
+    centre = pairs.kernel_volume // 2 if pairs.subm else None
+    keep = [k for k in range(pairs.kernel_volume) if k != centre]
+    counts = [int(src[k].numel()) if k in keep else 0 for k in range(pairs.kernel_volume)]
+    bounds = (0, *itertools.accumulate(counts))
+    device = pairs.in_coords.device
+    cat = (
+        (torch.cat([src[k] for k in keep]), torch.cat([dst[k] for k in keep]))
+        if keep
+        else (torch.zeros(0, dtype=torch.int64, device=device),) * 2
+    )
+    cached[inverse] = _PairPlan(cat[0], cat[1], bounds, centre, num_src, num_dst)
     return cached[inverse]
 
 
-class _GatherConv(torch.autograd.Function):
-    """out = gather(features, fwd).reshape(N_out, kv * C_in) @ w.reshape(kv * C_in, C_out).
+def _pair_forward(features: Tensor, w: Tensor, plan: _PairPlan) -> tuple[Tensor, Tensor]:
+    """out float[num_dst, C_out] and the gathered rows float[P, C_in] (kept for backward)."""
+    gathered = features.index_select(0, plan.src)
+    products = features.new_empty((gathered.shape[0], w.shape[2]))
+    b = plan.bounds
+    for k in range(w.shape[0]):
+        if b[k + 1] > b[k]:
+            torch.mm(gathered[b[k] : b[k + 1]], w[k], out=products[b[k] : b[k + 1]])
+    if plan.centre is not None:
+        out = features @ w[plan.centre]
+    else:
+        out = features.new_zeros((plan.num_dst, w.shape[2]))
+    return out.index_add_(0, plan.dst, products), gathered
 
-    Backward: grad_in = gather(grad_out, bwd) @ w^T per offset (the transposed conv as a
-    gather), grad_w = gathered^T @ grad_out (the gather recomputed instead of stored).
-    """
+
+class _PairConv(torch.autograd.Function):
+    """The pair-major conv with its own backward: grad_in = index_add over src of
+    (grad_out[dst] @ w_k^T), grad_w_k = gathered_k^T @ grad_out[dst]_k (per offset)."""
 
     @staticmethod
-    def forward(ctx: Any, features: Tensor, w: Tensor, fwd: Tensor, bwd: Tensor) -> Tensor:
-        kv, c_in, c_out = w.shape
-        padded = torch.cat([features, features.new_zeros((1, c_in))])
-        gathered = padded.index_select(0, fwd.reshape(-1)).reshape(fwd.shape[0], kv * c_in)
-        ctx.save_for_backward(features, w, fwd, bwd)
-        return gathered @ w.reshape(kv * c_in, c_out)
+    def forward(ctx: Any, features: Tensor, w: Tensor, plan: _PairPlan) -> Tensor:
+        out, gathered = _pair_forward(features, w, plan)
+        ctx.save_for_backward(features, w, gathered)
+        ctx.plan = plan
+        return out
 
     @staticmethod
-    def backward(ctx: Any, grad_out: Tensor) -> tuple[Tensor | None, Tensor | None, None, None]:
-        features, w, fwd, bwd = ctx.saved_tensors
-        kv, c_in, c_out = w.shape
-        grad_in = grad_w = None
+    def backward(ctx: Any, grad_out: Tensor) -> tuple[Tensor | None, Tensor | None, None]:
+        features, w, gathered = ctx.saved_tensors
+        plan: _PairPlan = ctx.plan
+        b, c = plan.bounds, plan.centre
         grad_out = grad_out.contiguous()
+        grad_rows = grad_out.index_select(0, plan.dst)  # [P, C_out]
+        grad_in = grad_w = None
         if ctx.needs_input_grad[0]:
-            padded = torch.cat([grad_out, grad_out.new_zeros((1, c_out))])
-            g = padded.index_select(0, bwd.reshape(-1)).reshape(bwd.shape[0], kv * c_out)
-            grad_in = g @ w.permute(0, 2, 1).reshape(kv * c_out, c_in)
+            grad_gathered = grad_rows.new_empty((grad_rows.shape[0], w.shape[1]))
+            for k in range(w.shape[0]):
+                if b[k + 1] > b[k]:
+                    rows = slice(b[k], b[k + 1])
+                    torch.mm(grad_rows[rows], w[k].t(), out=grad_gathered[rows])
+            if c is not None:
+                grad_in = grad_out @ w[c].t()
+            else:
+                grad_in = grad_out.new_zeros((plan.num_src, w.shape[1]))
+            grad_in.index_add_(0, plan.src, grad_gathered)
         if ctx.needs_input_grad[1]:
-            padded = torch.cat([features, features.new_zeros((1, c_in))])
-            gathered = padded.index_select(0, fwd.reshape(-1)).reshape(fwd.shape[0], kv * c_in)
-            grad_w = (gathered.t() @ grad_out).reshape(kv, c_in, c_out)
-        return grad_in, grad_w, None, None
+            grad_w = w.new_zeros(w.shape)
+            for k in range(w.shape[0]):
+                if b[k + 1] > b[k]:
+                    rows = slice(b[k], b[k + 1])
+                    torch.mm(gathered[rows].t(), grad_rows[rows], out=grad_w[k])
+            if c is not None:
+                grad_w[c] = features.t() @ grad_out
+        return grad_in, grad_w, None
 
 
 class _SparseConvNd(nn.Module):
