@@ -343,7 +343,7 @@ def sparse_conv_features(
     if torch.is_grad_enabled() and (features.requires_grad or weight.requires_grad):
         out_t: Tensor = _PairConv.apply(features, w, plan)  # type: ignore[no-untyped-call]
         return out_t
-    return _pair_forward(features, w, plan)[0]
+    return _pair_forward_no_grad(features, w, plan)
 
 
 @dataclass(frozen=True, eq=False)
@@ -399,6 +399,27 @@ def _pair_forward(features: Tensor, w: Tensor, plan: _PairPlan) -> tuple[Tensor,
     else:
         out = features.new_zeros((plan.num_dst, w.shape[2]))
     return out.index_add_(0, plan.dst, products), gathered
+
+
+def _pair_forward_no_grad(features: Tensor, w: Tensor, plan: _PairPlan) -> Tensor:
+    """_pair_forward's output without autograd: offset by offset through two reused buffers
+    (fewer large allocations, which this kind of VM backs lazily and slowly; one gather of
+    all pairs made the backbone ~10 % slower at inference); the same sums in the same order."""
+    if plan.centre is not None:
+        out = features @ w[plan.centre]
+    else:
+        out = features.new_zeros((plan.num_dst, w.shape[2]))
+    b = plan.bounds
+    most = max(b[k + 1] - b[k] for k in range(w.shape[0]))
+    gather_buf = features.new_empty((most, w.shape[1]))
+    mm_buf = features.new_empty((most, w.shape[2]))
+    for k in range(w.shape[0]):
+        n = b[k + 1] - b[k]
+        if n:
+            torch.index_select(features, 0, plan.src[b[k] : b[k + 1]], out=gather_buf[:n])
+            torch.mm(gather_buf[:n], w[k], out=mm_buf[:n])
+            out.index_add_(0, plan.dst[b[k] : b[k + 1]], mm_buf[:n])
+    return out
 
 
 class _PairConv(torch.autograd.Function):
