@@ -96,21 +96,25 @@ class CoordinateExpansion(nn.Module):
         idx = p2.coords.to(torch.int64)
         occ = feats.new_zeros((b, 1, h, w))
         occ[idx[:, 0], 0, idx[:, 1], idx[:, 2]] = 1.0
+        # Rows of the flattened [B * H * W, C] grid: index_copy / index_select (and their
+        # backward passes) are several times faster on CPU than tensor-index put / get.
+        rows = (idx[:, 0] * h + idx[:, 1]) * w + idx[:, 2]
         low = None if self.training else self.dense_dtype
         for conv, bn in self._layers():
             k = conv.kernel_size[0]
-            grid = feats.new_zeros((b, h, w, feats.shape[1]))
-            grid = grid.index_put((idx[:, 0], idx[:, 1], idx[:, 2]), feats)
+            grid = feats.new_zeros((b * h * w, feats.shape[1])).index_copy(0, rows, feats)
             # Sparse weight [C_out, ky, kx, C_in] is torch's cross-correlation kernel
             # [C_out, C_in, ky, kx]: input cell = output cell - padding + offset.
-            x_in, w_in = grid.permute(0, 3, 1, 2), conv.weight.permute(0, 3, 1, 2)
+            x_in = grid.view(b, h, w, -1).permute(0, 3, 1, 2)
+            w_in = conv.weight.permute(0, 3, 1, 2)
             if low is not None:
                 x_in, w_in = x_in.to(low), w_in.to(low)
             y = F.conv2d(x_in, w_in, padding=k // 2).to(grid.dtype)
             # A regular conv's output sites: every cell whose window holds an active input.
             occ = F.max_pool2d(occ, k, stride=1, padding=k // 2)
             idx = torch.nonzero(occ[:, 0] > 0)  # sorted by (b, y, x)
-            feats = y.permute(0, 2, 3, 1)[idx[:, 0], idx[:, 1], idx[:, 2]]
+            rows = (idx[:, 0] * h + idx[:, 1]) * w + idx[:, 2]
+            feats = y.permute(0, 2, 3, 1).reshape(b * h * w, -1).index_select(0, rows)
             feats = batch_norm_any(bn, self.act(feats))
         out = SparseTensor(feats, idx.to(torch.int32), (h, w), b)
         return Sparse2D(out, p2.grid, p2.stride)
