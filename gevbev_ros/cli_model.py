@@ -55,6 +55,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
             "checkpoint_minutes": args.checkpoint_minutes,
             "stop_after_minutes": args.stop_after_minutes,
             "stop_after_steps": args.stop_after_steps,
+            "stop_after_cpu_hours": args.stop_after_cpu_hours,
             "log_every": args.log_every,
         }.items()
         if v is not None
@@ -207,6 +208,13 @@ def add_train(p: argparse.ArgumentParser) -> None:
         type=float,
         default=None,
         help="checkpoint and stop after this long (resume later with the same command)",
+    )
+    p.add_argument(
+        "--stop-after-cpu-hours",
+        type=float,
+        default=None,
+        help="checkpoint and stop once the run's CPU time (all invocations and processes, "
+        "as its checkpoint counts it) reaches this: an exact budget",
     )
     p.add_argument(
         "--network",

@@ -11,12 +11,13 @@ drops the free-space points), and the whole model is trained on the same stream 
 towns (same seed, same order) for the same CPU time. Equal CPU time, not equal steps: a
 probe of `--probe-steps` steps per variant measures its CPU seconds per step (the trainer's
 CPU time and the stream worker's generation time, as the checkpoint counts them; the first
-`--probe-skip` steps, which start the stream, are left out), and each run gets the steps
-that fill `--cpu-minutes`. Each
-checkpoint records the CPU time it really used (in the JSON beside the target): it differs
-where a variant's cost per step changes as it trains (the Gaussian heads' spreads widen) or
-other work shared the machine during a probe or a run (torch's threads spin while they wait
-for a core, so CPU time grows with contention). Then
+`--probe-skip` steps, which start the stream, are left out), and each run's schedule gets
+the steps that fill `--cpu-minutes`; the run itself stops when its CPU time reaches
+`--cpu-minutes` (`gevbev train --stop-after-cpu-hours`), so every variant gets the same CPU
+within one step. A variant whose steps get dearer as it trains (the Gaussian heads' spreads
+widen) stops before the end of its schedule; the JSON has its planned and trained steps.
+CPU time grows with contention (torch's threads spin while they wait for a core): give the
+runs the machine to themselves. Then
 `gevbev eval` on every validate set (every `--every`-th frame). Resumable: a finished probe,
 run or evaluation on disk is reused.
 """
@@ -147,10 +148,19 @@ def main(argv: list[str] | None = None) -> int:
             flush=True,
         )
         _gevbev(
-            *_train_args(args, v), "--steps", str(steps), "--log-every", "20", "--out", str(ckpt)
+            *_train_args(args, v),
+            "--steps",
+            str(steps),
+            "--stop-after-cpu-hours",
+            str(args.cpu_minutes / 60),
+            "--log-every",
+            "20",
+            "--out",
+            str(ckpt),
         )
         state = _state(ckpt)
         runs[v] = {
+            "steps_planned": steps,
             "steps": int(state["step"]),
             "samples": int(state["samples_seen"]),
             "towns_seen": state["towns_seen"],

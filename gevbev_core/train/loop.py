@@ -56,6 +56,7 @@ EXECUTION = (
     "checkpoint_minutes",
     "stop_after_steps",
     "stop_after_minutes",
+    "stop_after_cpu_hours",
     "device",
 )
 
@@ -73,7 +74,9 @@ class TrainConfig:
     Execution (may differ on resume): threads (torch CPU threads), log_every (steps),
     checkpoint_minutes (wall clock between checkpoints), stop_after_steps /
     stop_after_minutes (end this invocation early with a checkpoint, 0: run to the end),
-    device (auto | cpu | cuda).
+    stop_after_cpu_hours (end the run once its CPU time, all invocations and processes as the
+    checkpoint counts it, reaches this: an exact budget; a resumed run past it trains no
+    step), device (auto | cpu | cuda).
     """
 
     steps: int = 2000
@@ -92,6 +95,7 @@ class TrainConfig:
     checkpoint_minutes: float = 10.0
     stop_after_steps: int = 0
     stop_after_minutes: float = 0.0
+    stop_after_cpu_hours: float = 0.0
     device: str = "auto"
 
     def __post_init__(self) -> None:
@@ -104,6 +108,7 @@ class TrainConfig:
             (self.threads >= 1, f"threads must be >= 1, got {self.threads}"),
             (self.log_every >= 1, f"log_every must be >= 1, got {self.log_every}"),
             (self.checkpoint_minutes > 0, "checkpoint_minutes must be > 0"),
+            (self.stop_after_cpu_hours >= 0, "stop_after_cpu_hours must be >= 0"),
         )
         for ok, what in checks:
             if not ok:
@@ -297,7 +302,7 @@ def run(
 ) -> dict[str, Any]:
     """Train `stage` on `source` to config.steps, checkpointing to `out` and resuming from
     it when it exists (same stage, model, content settings and process count). Returns
-    {"step", "done", "history"}; every rank returns the same."""
+    {"step", "done", "history", "budget_reached"}; every rank returns the same."""
     if (source.rank, source.world_size) != (ranks.rank, ranks.world_size):
         raise ConfigError(
             f"run: the source is rank {source.rank} of {source.world_size}, this process "
@@ -373,8 +378,15 @@ def run(
             },
         )
 
+    def over_budget() -> bool:
+        # every rank calls it (cpu_seconds is a collective); all get the same sum
+        return bool(config.stop_after_cpu_hours) and (
+            cpu_seconds() >= 3600 * config.stop_after_cpu_hours
+        )
+
+    stopped_by_budget = over_budget()  # a resumed run past its budget trains no step
     try:
-        while step < config.steps:
+        while step < config.steps and not stopped_by_budget:
             batch = [next(it) for _ in range(local)]
             kl = annealing_coefficient((step + 1) / config.steps, config.annealing)
             optimizer.zero_grad(set_to_none=True)
@@ -421,13 +433,15 @@ def run(
                     f"{rate:.2f} samples/s, {cpu / 3600:.2f} CPU-h, ETA {eta / 60:.0f} min"
                 )
                 terms = _Terms()
+            stopped_by_budget = over_budget()
             flags = torch.tensor(
                 [
                     now - last_save >= 60 * config.checkpoint_minutes,
                     (config.stop_after_steps and step - start_step >= config.stop_after_steps)
                     or (
                         config.stop_after_minutes and now - wall0 >= 60 * config.stop_after_minutes
-                    ),
+                    )
+                    or stopped_by_budget,
                 ],
                 dtype=torch.int64,
             )
@@ -444,8 +458,9 @@ def run(
             close()
         source.close()
     done = step >= config.steps
+    why = f" (CPU budget {config.stop_after_cpu_hours:g} h reached)" if stopped_by_budget else ""
     log(
         f"{'done' if done else 'stopped'}: step {step}/{config.steps} in "
-        f"{(time.monotonic() - wall0) / 60:.1f} min -> {out}"
+        f"{(time.monotonic() - wall0) / 60:.1f} min -> {out}{why}"
     )
-    return {"step": step, "done": done, "history": history}
+    return {"step": step, "done": done, "history": history, "budget_reached": stopped_by_budget}

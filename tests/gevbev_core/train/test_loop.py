@@ -102,6 +102,26 @@ def test_a_resumed_run_continues_the_same_loss_trajectory(scene: Path, tmp_path:
         torch.testing.assert_close(b[key], value, rtol=1e-4, atol=1e-6, msg=key)
 
 
+def test_a_cpu_budget_stops_the_run_and_a_resume_past_it_trains_nothing(
+    scene: Path, tmp_path: Path
+) -> None:
+    probe = tmp_path / "probe.pt"
+    _train(scene, probe, TrainConfig(steps=1000, stop_after_steps=1, **TINY))
+    first_step = float(torch.load(probe, weights_only=False)["cpu_seconds"])
+    budget = 3 * first_step  # a few steps; stop_after_steps=60 only guards the test
+    config = TrainConfig(
+        steps=1000, stop_after_steps=60, stop_after_cpu_hours=budget / 3600, **TINY
+    )
+    out = tmp_path / "run.pt"
+    res = _train(scene, out, config)
+    assert res["budget_reached"] and not res["done"] and 1 < res["step"] < 60
+    state = torch.load(out, weights_only=False)
+    assert state["step"] == res["step"] and state["cpu_seconds"] >= budget
+    again = _train(scene, out, config)  # resumed past its budget: no step
+    assert again["budget_reached"] and again["step"] == res["step"]
+    assert again["history"] == res["history"]
+
+
 def test_a_checkpoint_of_other_settings_is_refused(scene: Path, tmp_path: Path) -> None:
     out = tmp_path / "run.pt"
     _train(scene, out, TrainConfig(steps=1, **TINY))
