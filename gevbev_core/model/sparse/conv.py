@@ -326,9 +326,10 @@ def sparse_conv_features(
     are thread-safe, unlike spconv's own CPU scatter-add.
 
     Pair-major: only the P real pairs are gathered and multiplied (one GEMM per offset on
-    contiguous rows) and summed into the outputs by one index_add_; a submanifold conv's
-    centre offset is a dense matmul. LiDAR sites have about a third of their 27 neighbours,
-    so this does ~1 / 3 of the work of a neighbour table with a zero row per missing one.
+    contiguous rows) and summed into the outputs by index_add_ (one call in training, one per
+    offset at inference); a submanifold conv's centre offset is a dense matmul. LiDAR sites
+    have about a third of their 27 neighbours, so this does ~1 / 3 of the work of a
+    neighbour table with a zero row per missing one.
     """
     c_out, c_in = weight.shape[0], weight.shape[-1]
     kv = pairs.kernel_volume
@@ -373,6 +374,11 @@ def _pair_plan(pairs: IndicePairs, inverse: bool) -> _PairPlan:
     if inverse:
         num_src, num_dst = num_dst, num_src
     centre = pairs.kernel_volume // 2 if pairs.subm else None
+    if centre is not None and not (
+        torch.equal(src[centre], torch.arange(num_src, device=src[centre].device))
+        and torch.equal(dst[centre], src[centre])
+    ):
+        raise ValueError("submanifold pairs: the centre offset must map every site onto itself")
     keep = [k for k in range(pairs.kernel_volume) if k != centre]
     counts = [int(src[k].numel()) if k in keep else 0 for k in range(pairs.kernel_volume)]
     bounds = (0, *itertools.accumulate(counts))
@@ -424,18 +430,24 @@ def _pair_forward_no_grad(features: Tensor, w: Tensor, plan: _PairPlan) -> Tenso
 
 class _PairConv(torch.autograd.Function):
     """The pair-major conv with its own backward: grad_in = index_add over src of
-    (grad_out[dst] @ w_k^T), grad_w_k = gathered_k^T @ grad_out[dst]_k (per offset)."""
+    (grad_out[dst] @ w_k^T), grad_w_k = gathered_k^T @ grad_out[dst]_k (per offset). The
+    gathered rows are kept for grad_w only (no double backward)."""
 
     @staticmethod
     def forward(ctx: Any, features: Tensor, w: Tensor, plan: _PairPlan) -> Tensor:
         out, gathered = _pair_forward(features, w, plan)
-        ctx.save_for_backward(features, w, gathered)
+        needs_w = ctx.needs_input_grad[1]
+        ctx.save_for_backward(
+            w,
+            gathered if needs_w else None,
+            features if needs_w and plan.centre is not None else None,
+        )
         ctx.plan = plan
         return out
 
     @staticmethod
     def backward(ctx: Any, grad_out: Tensor) -> tuple[Tensor | None, Tensor | None, None]:
-        features, w, gathered = ctx.saved_tensors
+        w, gathered, features = ctx.saved_tensors
         plan: _PairPlan = ctx.plan
         b, c = plan.bounds, plan.centre
         grad_out = grad_out.contiguous()

@@ -10,6 +10,7 @@ import torch
 from torch import Tensor
 
 from gevbev_core.model.sparse.conv import (
+    IndicePairs,
     SparseConv2d,
     SparseConv3d,
     SparseInverseConv2d,
@@ -19,6 +20,8 @@ from gevbev_core.model.sparse.conv import (
     SubMConv3d,
     conv_output_shape,
     ensure_spconv_cpu_patched,
+    get_indice_pairs,
+    sparse_conv_features,
 )
 from tests.gevbev_core.model.reference import (
     dense_conv,
@@ -286,6 +289,34 @@ def test_inverse_conv_without_its_forward_pairs_raises() -> None:
     down(x)
     with pytest.raises(ValueError, match="not on the sites"):
         SparseInverseConv3d(4, 4, 3, indice_key="d").double()(x)
+
+
+def test_submanifold_pairs_whose_centre_is_not_the_identity_are_refused() -> None:
+    # The executor runs a submanifold conv's centre offset as a dense matmul; pairs built
+    # elsewhere that break that would be silently wrong, so they raise.
+    x = random_sites(40, SHAPE3, 1, seed=3)
+    geometry = dict(kernel_size=(3, 3, 3), stride=(1, 1, 1), padding=(1, 1, 1))
+    pairs = get_indice_pairs(x.coords, 1, SHAPE3, dilation=(1, 1, 1), subm=True, **geometry)
+    centre = pairs.kernel_volume // 2
+    shuffled = list(pairs.out_idx)
+    shuffled[centre] = torch.roll(shuffled[centre], 1)
+    bad = IndicePairs(
+        pairs.in_idx,
+        tuple(shuffled),
+        pairs.in_coords,
+        pairs.out_coords,
+        pairs.in_spatial_shape,
+        pairs.out_spatial_shape,
+        pairs.kernel_size,
+        pairs.stride,
+        pairs.padding,
+        pairs.dilation,
+        True,
+    )
+    weight = torch.randn(5, 3, 3, 3, 4, dtype=torch.float64)
+    sparse_conv_features(x.features, weight, pairs)  # the real pairs pass
+    with pytest.raises(ValueError, match="centre offset"):
+        sparse_conv_features(x.features, weight, bad)
 
 
 def test_output_shape_never_drops_an_input_cell() -> None:
