@@ -122,6 +122,25 @@ def test_a_cpu_budget_stops_the_run_and_a_resume_past_it_trains_nothing(
     assert again["history"] == res["history"]
 
 
+def test_gevbev_train_passes_its_cpu_budget_on(scene: Path, tmp_path: Path) -> None:
+    import argparse
+
+    from gevbev_ros.cli_model import _cmd_train, add_train
+
+    parser = argparse.ArgumentParser()
+    add_train(parser)
+    out = tmp_path / "cli.pt"
+    given = ["--data", str(scene), "--out", str(out), "--steps", "1000", "--threads", "1"]
+    # 1.8 CPU-s: one step or a few of the default model; --stop-after-steps only guards
+    args = parser.parse_args(
+        [*given, "--stop-after-cpu-hours", "0.0005", "--stop-after-steps", "50"]
+    )
+    assert _cmd_train(args) == 0
+    state = torch.load(out, weights_only=False)
+    assert state["train_config"]["stop_after_cpu_hours"] == 0.0005
+    assert 1 <= state["step"] < 50 and state["cpu_seconds"] >= 1.8
+
+
 def test_a_checkpoint_of_other_settings_is_refused(scene: Path, tmp_path: Path) -> None:
     out = tmp_path / "run.pt"
     _train(scene, out, TrainConfig(steps=1, **TINY))
