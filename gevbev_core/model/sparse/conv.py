@@ -325,9 +325,9 @@ def sparse_conv_features(
     pairs.in_coords). Returns float[N_out, C_out]. Every op is a torch op, whose CPU kernels
     are thread-safe, unlike spconv's own CPU scatter-add.
 
-    Pair-major: only the P real pairs are gathered and multiplied (one GEMM per offset on
-    contiguous rows) and summed into the outputs by index_add_ (one call in training, one per
-    offset at inference); a submanifold conv's centre offset is a dense matmul. LiDAR sites
+    Pair-major: only the P real pairs are gathered and multiplied, offset by offset (one GEMM
+    each on contiguous rows), and summed into the outputs by index_add_; a submanifold conv's
+    centre offset is a dense matmul. Training and inference run the same forward. LiDAR sites
     have about a third of their 27 neighbours, so this does ~1 / 3 of the work of a
     neighbour table with a zero row per missing one.
     """
@@ -344,7 +344,7 @@ def sparse_conv_features(
     if torch.is_grad_enabled() and (features.requires_grad or weight.requires_grad):
         out_t: Tensor = _PairConv.apply(features, w, plan)  # type: ignore[no-untyped-call]
         return out_t
-    return _pair_forward_no_grad(features, w, plan)
+    return _pair_forward(features, w, plan)
 
 
 @dataclass(frozen=True, eq=False)
@@ -392,25 +392,10 @@ def _pair_plan(pairs: IndicePairs, inverse: bool) -> _PairPlan:
     return cached[inverse]
 
 
-def _pair_forward(features: Tensor, w: Tensor, plan: _PairPlan) -> tuple[Tensor, Tensor]:
-    """out float[num_dst, C_out] and the gathered rows float[P, C_in] (kept for backward)."""
-    gathered = features.index_select(0, plan.src)
-    products = features.new_empty((gathered.shape[0], w.shape[2]))
-    b = plan.bounds
-    for k in range(w.shape[0]):
-        if b[k + 1] > b[k]:
-            torch.mm(gathered[b[k] : b[k + 1]], w[k], out=products[b[k] : b[k + 1]])
-    if plan.centre is not None:
-        out = features @ w[plan.centre]
-    else:
-        out = features.new_zeros((plan.num_dst, w.shape[2]))
-    return out.index_add_(0, plan.dst, products), gathered
-
-
-def _pair_forward_no_grad(features: Tensor, w: Tensor, plan: _PairPlan) -> Tensor:
-    """_pair_forward's output without autograd: offset by offset through two reused buffers
-    (fewer large allocations, which this kind of VM backs lazily and slowly; one gather of
-    all pairs made the backbone ~10 % slower at inference); the same sums in the same order."""
+def _pair_forward(features: Tensor, w: Tensor, plan: _PairPlan) -> Tensor:
+    """float[num_dst, C_out]: offset by offset through two reused buffers (fewer large
+    allocations, which this kind of VM backs lazily and slowly; one gather of all pairs made
+    the backbone ~10 % slower at inference)."""
     if plan.centre is not None:
         out = features @ w[plan.centre]
     else:
@@ -429,25 +414,19 @@ def _pair_forward_no_grad(features: Tensor, w: Tensor, plan: _PairPlan) -> Tenso
 
 
 class _PairConv(torch.autograd.Function):
-    """The pair-major conv with its own backward: grad_in = index_add over src of
-    (grad_out[dst] @ w_k^T), grad_w_k = gathered_k^T @ grad_out[dst]_k (per offset). The
-    gathered rows are kept for grad_w only (no double backward)."""
+    """The pair-major conv with its own backward: grad_in = one index_add over src of
+    (grad_out[dst] @ w_k^T), grad_w_k = features[src_k]^T @ grad_out[dst_k] (the gather
+    recomputed per offset instead of kept from the forward). No double backward."""
 
     @staticmethod
     def forward(ctx: Any, features: Tensor, w: Tensor, plan: _PairPlan) -> Tensor:
-        out, gathered = _pair_forward(features, w, plan)
-        needs_w = ctx.needs_input_grad[1]
-        ctx.save_for_backward(
-            w,
-            gathered if needs_w else None,
-            features if needs_w and plan.centre is not None else None,
-        )
+        ctx.save_for_backward(features, w)
         ctx.plan = plan
-        return out
+        return _pair_forward(features, w, plan)
 
     @staticmethod
     def backward(ctx: Any, grad_out: Tensor) -> tuple[Tensor | None, Tensor | None, None]:
-        w, gathered, features = ctx.saved_tensors
+        features, w = ctx.saved_tensors
         plan: _PairPlan = ctx.plan
         b, c = plan.bounds, plan.centre
         grad_out = grad_out.contiguous()
@@ -469,7 +448,8 @@ class _PairConv(torch.autograd.Function):
             for k in range(w.shape[0]):
                 if b[k + 1] > b[k]:
                     rows = slice(b[k], b[k + 1])
-                    torch.mm(gathered[rows].t(), grad_rows[rows], out=grad_w[k])
+                    gathered = features.index_select(0, plan.src[rows])
+                    torch.mm(gathered.t(), grad_rows[rows], out=grad_w[k])
             if c is not None:
                 grad_w[c] = features.t() @ grad_out
         return grad_in, grad_w, None
