@@ -97,7 +97,7 @@ class CoordinateExpansion(nn.Module):
         occ = feats.new_zeros((b, 1, h, w))
         occ[idx[:, 0], 0, idx[:, 1], idx[:, 2]] = 1.0
         # Rows of the flattened [B * H * W, C] grid: index_copy / index_select (and their
-        # backward passes) are several times faster on CPU than tensor-index put / get.
+        # backward passes) are faster on CPU than tensor-index put / get (platform-notes).
         rows = (idx[:, 0] * h + idx[:, 1]) * w + idx[:, 2]
         low = None if self.training else self.dense_dtype
         for conv, bn in self._layers():
