@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Literal
+from typing import Any, Literal
 
 import torch
 import torch.nn.functional as F
@@ -24,6 +24,81 @@ def batch_norm_any(bn: nn.BatchNorm1d, x: Tensor) -> Tensor:
     return F.batch_norm(x, bn.running_mean, bn.running_var, bn.weight, bn.bias, False, 0.0, bn.eps)
 
 
+class _SparseInputConv2d(torch.autograd.Function):
+    """Dense conv2d (stride 1, padding k // 2) of features that live on a few grid rows only:
+    the first expansion layer, whose input is P2 (~20-25 % of the cells in training).
+
+    forward(x float[N, C_in], weight float[C_out, k, k, C_in], rows int64[N] into the
+    flattened [B * H * W] grid, (B, H, W)) -> float[B * H * W, C_out], channels last. The
+    forward is the dense conv (mkldnn); the backward only works on the N input rows: it
+    gathers the output gradient at each row's k * k shifted cells (g: [N, k * k * C_out], in
+    row chunks), then grad_x = g @ w and grad_w = g^T @ x, instead of the dense backward over
+    all B * H * W cells (which computes a gradient for every empty cell too).
+    """
+
+    @staticmethod
+    def forward(
+        ctx: Any, x: Tensor, weight: Tensor, rows: Tensor, dims: tuple[int, int, int]
+    ) -> Tensor:
+        b, h, w = dims
+        grid = x.new_zeros((b * h * w, x.shape[1])).index_copy(0, rows, x)
+        # Sparse weight [C_out, ky, kx, C_in] is torch's cross-correlation kernel
+        # [C_out, C_in, ky, kx]: input cell = output cell - padding + offset.
+        y = F.conv2d(
+            grid.view(b, h, w, -1).permute(0, 3, 1, 2),
+            weight.permute(0, 3, 1, 2),
+            padding=weight.shape[1] // 2,
+        )
+        ctx.save_for_backward(x, weight, rows)
+        ctx.dims = dims
+        return y.permute(0, 2, 3, 1).reshape(b * h * w, -1)
+
+    @staticmethod
+    def backward(ctx: Any, grad: Tensor) -> tuple[Tensor | None, Tensor | None, None, None]:
+        x, weight, rows = ctx.saved_tensors
+        b, h, w = ctx.dims
+        c_out, k, c_in = weight.shape[0], weight.shape[1], weight.shape[3]
+        p = k // 2
+        # The output gradient on a grid padded by p: every shifted cell of an input row exists.
+        hp, wp = h + 2 * p, w + 2 * p
+        padded = grad.new_zeros((b, hp, wp, c_out))
+        padded[:, p : p + h, p : p + w] = grad.view(b, h, w, c_out)
+        padded = padded.view(-1, c_out)
+        bi = torch.div(rows, h * w, rounding_mode="floor")
+        yx = rows - bi * (h * w)
+        yi = torch.div(yx, w, rounding_mode="floor")
+        base = (bi * hp + yi) * wp + (yx - yi * w)
+        # Input cell i feeds output cell i + p - (dy, dx), i.e. padded cell i + 2p - (dy, dx).
+        shift = torch.tensor(
+            [(2 * p - dy) * wp + (2 * p - dx) for dy in range(k) for dx in range(k)],
+            dtype=base.dtype,
+            device=base.device,
+        )
+        w_rows = weight.permute(1, 2, 0, 3).reshape(k * k * c_out, c_in)  # [(dy, dx, o), i]
+        grad_x = x.new_empty(x.shape) if ctx.needs_input_grad[0] else None
+        grad_w = weight.new_zeros((k * k * c_out, c_in)) if ctx.needs_input_grad[1] else None
+        # Row chunks of <= 4M gathered floats: [n, k * k * C_out] each, two GEMMs per chunk.
+        step = max(1, (1 << 22) // (k * k * c_out))
+        for start in range(0, x.shape[0], step):
+            stop = min(start + step, x.shape[0])
+            cells = (base[start:stop, None] + shift).reshape(-1)
+            g = padded.index_select(0, cells).view(stop - start, -1)
+            if grad_x is not None:
+                torch.mm(g, w_rows, out=grad_x[start:stop])
+            if grad_w is not None:
+                grad_w.addmm_(g.t(), x[start:stop])
+        if grad_w is not None:
+            grad_w = grad_w.view(k, k, c_out, c_in).permute(2, 0, 1, 3).contiguous()
+        return grad_x, grad_w, None, None
+
+
+def _sparse_input_conv2d(
+    x: Tensor, weight: Tensor, rows: Tensor, dims: tuple[int, int, int]
+) -> Tensor:
+    out: Tensor = _SparseInputConv2d.apply(x, weight, rows, dims)  # type: ignore[no-untyped-call]
+    return out
+
+
 class CoordinateExpansion(nn.Module):
     """Coordinate-expanding 2D sparse convs on P2: each a regular (not submanifold) SparseConv2d
     with stride 1 and padding k // 2, which creates every site within k // 2 cells (Chebyshev)
@@ -35,7 +110,8 @@ class CoordinateExpansion(nn.Module):
     runs the same weights as masked dense conv2d on the [B, C, H, W] grid (zeros off the active
     set, the output sites from a max-pool of the occupancy): the same sites and, up to float
     summation order, the same features; much faster once the expansion fills most of the grid
-    (a 64-beam sweep fills about 95 % of it), at B * C * H * W floats of memory.
+    (a 64-beam sweep fills about 95 % of it), at B * C * H * W floats of memory. With
+    gradients, the first layer's backward runs on the P2 rows only (_SparseInputConv2d).
 
     dense_dtype (attribute, default None = the features' dtype): the precision of the dense
     convs in eval mode; torch.bfloat16 halves their time on CPUs with native bf16
@@ -100,21 +176,25 @@ class CoordinateExpansion(nn.Module):
         # backward passes) are faster on CPU than tensor-index put / get (platform-notes).
         rows = (idx[:, 0] * h + idx[:, 1]) * w + idx[:, 2]
         low = None if self.training else self.dense_dtype
-        for conv, bn in self._layers():
+        for layer, (conv, bn) in enumerate(self._layers()):
             k = conv.kernel_size[0]
-            grid = feats.new_zeros((b * h * w, feats.shape[1])).index_copy(0, rows, feats)
-            # Sparse weight [C_out, ky, kx, C_in] is torch's cross-correlation kernel
-            # [C_out, C_in, ky, kx]: input cell = output cell - padding + offset.
-            x_in = grid.view(b, h, w, -1).permute(0, 3, 1, 2)
-            w_in = conv.weight.permute(0, 3, 1, 2)
-            if low is not None:
-                x_in, w_in = x_in.to(low), w_in.to(low)
-            y = F.conv2d(x_in, w_in, padding=k // 2).to(grid.dtype)
+            grads = torch.is_grad_enabled() and (feats.requires_grad or conv.weight.requires_grad)
+            if layer == 0 and grads:
+                y = _sparse_input_conv2d(feats, conv.weight, rows, (b, h, w))
+            else:
+                grid = feats.new_zeros((b * h * w, feats.shape[1])).index_copy(0, rows, feats)
+                # Sparse weight [C_out, ky, kx, C_in] is torch's cross-correlation kernel
+                # [C_out, C_in, ky, kx]: input cell = output cell - padding + offset.
+                x_in = grid.view(b, h, w, -1).permute(0, 3, 1, 2)
+                w_in = conv.weight.permute(0, 3, 1, 2)
+                if low is not None:
+                    x_in, w_in = x_in.to(low), w_in.to(low)
+                y = F.conv2d(x_in, w_in, padding=k // 2).to(grid.dtype)
+                y = y.permute(0, 2, 3, 1).reshape(b * h * w, -1)
             # A regular conv's output sites: every cell whose window holds an active input.
             occ = F.max_pool2d(occ, k, stride=1, padding=k // 2)
             idx = torch.nonzero(occ[:, 0] > 0)  # sorted by (b, y, x)
             rows = (idx[:, 0] * h + idx[:, 1]) * w + idx[:, 2]
-            feats = y.permute(0, 2, 3, 1).reshape(b * h * w, -1).index_select(0, rows)
-            feats = batch_norm_any(bn, self.act(feats))
+            feats = batch_norm_any(bn, self.act(y.index_select(0, rows)))
         out = SparseTensor(feats, idx.to(torch.int32), (h, w), b)
         return Sparse2D(out, p2.grid, p2.stride)

@@ -278,12 +278,53 @@ def test_dense_executor_equals_sparse_with_same_weights(training: bool) -> None:
         (
             e.features * torch.linspace(-1, 1, e.features.numel()).view_as(e.features)
         ).sum().backward()
-        outs.append((e, f.grad, hd.expansion.convs[0].weight.grad))
+        outs.append((e, f.grad, [cv.weight.grad for cv in hd.expansion.convs]))
     (es, gs, ws), (ed, gd, wd) = outs
     assert torch.equal(es.coords, ed.coords)
     torch.testing.assert_close(es.features, ed.features, rtol=1e-10, atol=1e-10)
     torch.testing.assert_close(gs, gd, rtol=1e-10, atol=1e-10)
-    torch.testing.assert_close(ws, wd, rtol=1e-10, atol=1e-10)
+    for a, b in zip(ws, wd, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-10)
+
+
+def test_dense_first_layer_backward_matches_dense_autograd_at_the_borders() -> None:
+    """The first layer's row-only backward against autograd through the whole dense conv,
+    with sites on every edge and corner of both samples (the padded shifts)."""
+    from gevbev_core.model.heads.dist_expand import _SparseInputConv2d
+
+    h, w = 9, 11
+    sites = [(b, y, x) for b in (0, 1) for y in (0, h - 1) for x in (0, w - 1)]
+    sites += [(0, 4, 0), (1, 0, 5), (1, h - 1, 6), (0, 3, w - 1), *random_sites(20, (h, w), 2, 3)]
+    p2 = make_p2(sorted(set(sites)), (h, w), channels=6, dtype=torch.float64)
+    c = p2.coords.long()
+    rows = (c[:, 0] * h + c[:, 1]) * w + c[:, 2]
+    for k in (5, 3):
+        weight = torch.randn(4, k, k, 6, dtype=torch.float64, requires_grad=True)
+        x = p2.features.clone().requires_grad_(True)
+        y = _SparseInputConv2d.apply(x, weight, rows, (2, h, w))
+        gy = torch.randn(y.shape, dtype=torch.float64)
+        gx, gw = torch.autograd.grad((y * gy).sum(), (x, weight))
+        x_ref = x.detach().clone().requires_grad_(True)
+        w_ref = weight.detach().clone().requires_grad_(True)
+        grid = x_ref.new_zeros((2 * h * w, 6)).index_copy(0, rows, x_ref)
+        ref = (
+            F.conv2d(
+                grid.view(2, h, w, 6).permute(0, 3, 1, 2),
+                w_ref.permute(0, 3, 1, 2),
+                padding=k // 2,
+            )
+            .permute(0, 2, 3, 1)
+            .reshape(2 * h * w, 4)
+        )
+        gx_ref, gw_ref = torch.autograd.grad((ref * gy).sum(), (x_ref, w_ref))
+        torch.testing.assert_close(y, ref, rtol=1e-12, atol=1e-12)
+        torch.testing.assert_close(gx, gx_ref, rtol=1e-10, atol=1e-10)
+        torch.testing.assert_close(gw, gw_ref, rtol=1e-10, atol=1e-10)
+    assert torch.autograd.gradcheck(
+        lambda a, b_: _SparseInputConv2d.apply(a, b_, rows, (2, h, w)),
+        (p2.features.clone().requires_grad_(True),
+         torch.randn(3, 3, 3, 6, dtype=torch.float64, requires_grad=True)),
+    )  # fmt: skip
 
 
 @pytest.mark.skipif(not bf16_native(), reason="this CPU has no native bfloat16")
