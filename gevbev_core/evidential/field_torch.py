@@ -48,8 +48,8 @@ class _GaussEvidence(torch.autograd.Function):
         out = evidence.new_zeros((m, 2))
         for s in range(0, ia.numel(), _CHUNK):
             c, q, d = ia[s : s + _CHUNK], ib[s : s + _CHUNK], dxy[s : s + _CHUNK]
-            g = _kernel(sigmas[c], d)
-            out.index_add_(0, q, evidence[c] * g)
+            g = _kernel(sigmas.index_select(0, c), d)
+            out.index_add_(0, q, evidence.index_select(0, c) * g)
         ctx.save_for_backward(evidence, sigmas, dxy, ia, ib)
         return out
 
@@ -61,12 +61,12 @@ class _GaussEvidence(torch.autograd.Function):
         grad_s = torch.zeros_like(sigmas)
         for s in range(0, ia.numel(), _CHUNK):
             c, q, d = ia[s : s + _CHUNK], ib[s : s + _CHUNK], dxy[s : s + _CHUNK]
-            sig = sigmas[c]  # [P, 4] = sx_fg, sy_fg, sx_bg, sy_bg
+            sig = sigmas.index_select(0, c)  # [P, 4] = sx_fg, sy_fg, sx_bg, sy_bg
             g = _kernel(sig, d)  # [P, 2]
-            go = grad_out[q]  # [P, 2]
+            go = grad_out.index_select(0, q)  # [P, 2]
             grad_e.index_add_(0, c, go * g)
             # d/d sigma of o * exp(-0.5 * (d / sigma)^2) is o * exp(...) * d^2 / sigma^3.
-            gw = (go * g * evidence[c]).repeat_interleave(2, dim=1)  # [P, 4]
+            gw = (go * g * evidence.index_select(0, c)).repeat_interleave(2, dim=1)  # [P, 4]
             d2 = (d * d).repeat(1, 2)  # [P, 4] = dx2, dy2, dx2, dy2
             grad_s.index_add_(0, c, gw * d2 / sig**3)
         return grad_e, grad_s, None, None, None, None
@@ -95,7 +95,9 @@ def draw_evidence_torch(
     EvidenceField(centers, evidence, sigmas).draw(query). pairs: from field_pairs, optional.
     """
     ia, ib = field_pairs(centers, query, nu) if pairs is None else pairs
-    dxy = (query.detach()[ib] - centers.detach()[ia]).to(evidence.dtype)
+    dxy = (query.detach().index_select(0, ib) - centers.detach().index_select(0, ia)).to(
+        evidence.dtype
+    )
     out: Tensor = _GaussEvidence.apply(  # type: ignore[no-untyped-call]
         evidence, sigmas, dxy, ia, ib, query.shape[0]
     )

@@ -37,8 +37,8 @@ def gauss_draw(  # noqa: PLR0917 (parallel arrays of two point sets, as the call
             if ci.numel() == 0:
                 continue
             ia, ib = field_pairs(centers.index_select(0, ci), query.index_select(0, qi), nu)
-            ias.append(ci[ia])
-            ibs.append(qi[ib])
+            ias.append(ci.index_select(0, ia))
+            ibs.append(qi.index_select(0, ib))
     ia_all, ib_all = torch.cat(ias), torch.cat(ibs)
     drawn = draw_evidence_torch(centers, evidence, sigmas, query, nu, pairs=(ia_all, ib_all))
     reached = torch.bincount(ib_all, minlength=m) > 0
