@@ -187,8 +187,8 @@ def train_device(name: str) -> torch.device:
 
 
 def init_distributed(device_name: str) -> Ranks:
-    """Under torchrun (WORLD_SIZE > 1): join the process group (nccl on CUDA, one GPU per
-    LOCAL_RANK; gloo on the CPU); otherwise rank 0 of 1."""
+    """Under torchrun (WORLD_SIZE > 1): join the process group (nccl for CUDA tensors, one
+    GPU per LOCAL_RANK, gloo for CPU tensors); otherwise rank 0 of 1."""
     device = train_device(device_name)
     world = int(os.environ.get("WORLD_SIZE", "1"))
     if world <= 1:
@@ -197,7 +197,9 @@ def init_distributed(device_name: str) -> Ranks:
         device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
         torch.cuda.set_device(device)
     if not dist.is_initialized():
-        dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
+        # The loop's small collectives (gradient flags, logged terms, CPU time) are CPU
+        # tensors: gloo carries those, nccl the gradients on the GPU.
+        dist.init_process_group("cpu:gloo,cuda:nccl" if device.type == "cuda" else "gloo")
     return Ranks(dist.get_rank(), dist.get_world_size(), device)
 
 
@@ -268,7 +270,9 @@ def _resume(out: Path, stage: Stage, config: TrainConfig, ranks: Ranks) -> dict[
     """The checkpoint at `out` if there is one, checked to continue this very run."""
     if not out.exists():
         return None
-    state = read_checkpoint(out, ranks.device)
+    # On the CPU: load_state_dict moves the tensors onto the parameters' device, and AdamW's
+    # step counters must stay CPU scalars (on the GPU each read would synchronise).
+    state = read_checkpoint(out)
     want = {
         "stage": stage.name,
         "model_config": stage.model.config.to_dict(),

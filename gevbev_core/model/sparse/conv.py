@@ -13,6 +13,8 @@ from typing import Any, ClassVar
 import torch
 from torch import Tensor, nn
 
+from gevbev_core.model.sparse.pairs_torch import torch_indice_pairs
+
 __all__ = [
     "IndiceCache",
     "IndicePairs",
@@ -212,6 +214,12 @@ def _spconv_is_cpu_only() -> bool:
     return bool(SpconvOps.is_cpu_only_build())
 
 
+def _use_torch_pairs(coords: Tensor) -> bool:
+    """Build pairs with pairs_torch (on the device) instead of spconv: for CUDA coordinates
+    when spconv has no CUDA kernels (the PyPI wheel)."""
+    return bool(coords.is_cuda) and _spconv_is_cpu_only()
+
+
 def get_indice_pairs(
     coords: Tensor,
     batch_size: int,
@@ -223,82 +231,39 @@ def get_indice_pairs(
     dilation: Sequence[int],
     subm: bool,
 ) -> IndicePairs:
-    """Index pairs of a sparse conv on int32[N, 1 + D] coords, built by spconv's C++ code.
+    """Index pairs of a sparse conv on int32[N, 1 + D] coords: built by spconv's C++ code,
+    or by torch ops on the GPU where spconv has no CUDA kernels (pairs_torch).
 
     Submanifold: outputs are the input sites, kernel centred (odd kernels only). Regular: output
     sites are every site of the output grid (see conv_output_shape) whose receptive field holds
     an active input, input = output * stride - padding + offset * dilation.
-    spconv stores only the first half of a submanifold kernel (its pairs are symmetric) and
-    skips the centre; both are expanded here, so every offset has explicit pairs.
     """
-    from spconv.core import ConvAlgo
-    from spconv.pytorch import ops
-
-    ensure_spconv_cpu_patched()
     ndim = len(spatial_shape)
     ksize, strd = list(kernel_size), list(stride)
     pad, dil = list(padding), list(dilation)
-    if subm:
-        out_shape = tuple(spatial_shape)
-        call_shape = list(spatial_shape)
-    else:
-        out_shape = conv_output_shape(spatial_shape, ksize, strd, pad, dil)
-        # spconv uses floor mode: hand it the smallest input extent for which floor mode gives
-        # our output extent; coordinates stay below the real extent, so nothing else changes.
-        call_shape = [
-            (o - 1) * s - 2 * p + d * (k - 1) + 1
-            for o, k, s, p, d in zip(out_shape, ksize, strd, pad, dil, strict=True)
-        ]
-        call_shape = [max(c, n) for c, n in zip(call_shape, spatial_shape, strict=True)]
+    out_shape = (
+        tuple(spatial_shape) if subm else conv_output_shape(spatial_shape, ksize, strd, pad, dil)
+    )
     kv = math.prod(ksize)
     if coords.shape[0] == 0:
         empty = torch.zeros(0, dtype=torch.int64, device=coords.device)
-        return IndicePairs(
-            (empty,) * kv,
-            (empty,) * kv,
+        in_idx, out_idx = [empty] * kv, [empty] * kv
+        out_coords = coords if subm else coords.new_zeros((0, ndim + 1))
+    elif _use_torch_pairs(coords):
+        in_idx, out_idx, out_coords = torch_indice_pairs(
             coords,
-            coords if subm else coords.new_zeros((0, ndim + 1)),
-            tuple(spatial_shape),
+            spatial_shape,
             out_shape,
-            tuple(ksize),
-            tuple(strd),
-            tuple(pad),
-            tuple(dil),
-            subm,
+            kernel_size=ksize,
+            stride=strd,
+            padding=pad,
+            dilation=dil,
+            subm=subm,
         )
-    device = coords.device
-    spconv_coords = coords.contiguous()
-    if coords.is_cuda and _spconv_is_cpu_only():
-        # The PyPI wheel has no CUDA kernels: build the pairs on the CPU and move them over.
-        spconv_coords = spconv_coords.cpu()
-    out_coords, pairs, counts = ops.get_indice_pairs(
-        spconv_coords,
-        batch_size,
-        call_shape,
-        ConvAlgo.Native,
-        ksize,
-        strd,
-        pad,
-        dil,
-        [0] * ndim,
-        subm=subm,
-        transpose=False,
-    )
-    counts_list = [int(c) for c in counts.tolist()]
-    pairs64 = pairs.to(device=device, dtype=torch.int64)
-    out_coords = out_coords.to(device)
-    in_idx: list[Tensor] = []
-    out_idx: list[Tensor] = []
-    center = kv // 2
-    for k in range(kv):
-        if subm and k == center:
-            ident = torch.arange(coords.shape[0], dtype=torch.int64, device=device)
-            in_idx.append(ident)
-            out_idx.append(ident)
-            continue
-        n = counts_list[kv - 1 - k] if subm and k > center else counts_list[k]
-        in_idx.append(pairs64[0, k, :n])
-        out_idx.append(pairs64[1, k, :n])
+    else:
+        in_idx, out_idx, out_coords = _spconv_pairs(
+            coords, batch_size, spatial_shape, out_shape, ksize, strd, pad, dil, subm
+        )
     return IndicePairs(
         tuple(in_idx),
         tuple(out_idx),
@@ -312,6 +277,67 @@ def get_indice_pairs(
         tuple(dil),
         subm,
     )
+
+
+def _spconv_pairs(  # noqa: PLR0917 (get_indice_pairs' geometry, passed on)
+    coords: Tensor,
+    batch_size: int,
+    spatial_shape: Sequence[int],
+    out_shape: tuple[int, ...],
+    ksize: list[int],
+    strd: list[int],
+    pad: list[int],
+    dil: list[int],
+    subm: bool,
+) -> tuple[list[Tensor], list[Tensor], Tensor]:
+    """get_indice_pairs by spconv (CPU coords): per offset in / out rows, output sites.
+
+    spconv stores only the first half of a submanifold kernel (its pairs are symmetric) and
+    skips the centre; both are expanded here, so every offset has explicit pairs.
+    """
+    from spconv.core import ConvAlgo
+    from spconv.pytorch import ops
+
+    ensure_spconv_cpu_patched()
+    call_shape = list(spatial_shape)
+    if not subm:
+        # spconv uses floor mode: hand it the smallest input extent for which floor mode gives
+        # our output extent; coordinates stay below the real extent, so nothing else changes.
+        call_shape = [
+            max((o - 1) * s - 2 * p + d * (k - 1) + 1, n)
+            for o, k, s, p, d, n in zip(
+                out_shape, ksize, strd, pad, dil, spatial_shape, strict=True
+            )
+        ]
+    kv = math.prod(ksize)
+    out_coords, pairs, counts = ops.get_indice_pairs(
+        coords.contiguous(),
+        batch_size,
+        call_shape,
+        ConvAlgo.Native,
+        ksize,
+        strd,
+        pad,
+        dil,
+        [0] * len(spatial_shape),
+        subm=subm,
+        transpose=False,
+    )
+    counts_list = [int(c) for c in counts.tolist()]
+    pairs64 = pairs.to(dtype=torch.int64)
+    in_idx: list[Tensor] = []
+    out_idx: list[Tensor] = []
+    center = kv // 2
+    for k in range(kv):
+        if subm and k == center:
+            ident = torch.arange(coords.shape[0], dtype=torch.int64, device=coords.device)
+            in_idx.append(ident)
+            out_idx.append(ident)
+            continue
+        n = counts_list[kv - 1 - k] if subm and k > center else counts_list[k]
+        in_idx.append(pairs64[0, k, :n])
+        out_idx.append(pairs64[1, k, :n])
+    return in_idx, out_idx, out_coords
 
 
 def sparse_conv_features(

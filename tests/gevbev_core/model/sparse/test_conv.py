@@ -35,6 +35,16 @@ SHAPE3 = (10, 40, 40)
 SHAPE2 = (60, 60)
 
 
+@pytest.fixture(params=["spconv", "torch"])
+def pair_builder(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) -> str:
+    """Every test using it runs with spconv's pairs and with pairs_torch's (CUDA's path)."""
+    from gevbev_core.model.sparse import conv
+
+    builder = str(request.param)
+    monkeypatch.setattr(conv, "_use_torch_pairs", lambda coords: builder == "torch")
+    return builder
+
+
 @contextmanager
 def threads(n: int) -> Iterator[None]:
     before = torch.get_num_threads()
@@ -109,7 +119,9 @@ def _check_regular(conv: SparseConv3d | SparseConv2d | SubMConv3d | SubMConv2d, 
     ],
     ids=["subm3", "down-k3", "down-k2", "height-5", "expand3d"],
 )
-def test_conv3d_matches_dense_reference(make: Callable[[], SparseConv3d]) -> None:
+def test_conv3d_matches_dense_reference(
+    make: Callable[[], SparseConv3d], pair_builder: str
+) -> None:
     x = random_sites(2500, SHAPE3, 2, seed=1)
     _check_regular(make(), x)
 
@@ -124,12 +136,14 @@ def test_conv3d_matches_dense_reference(make: Callable[[], SparseConv3d]) -> Non
     ],
     ids=["subm3", "expand5", "expand3", "down-k3"],
 )
-def test_conv2d_matches_dense_reference(make: Callable[[], SparseConv2d]) -> None:
+def test_conv2d_matches_dense_reference(
+    make: Callable[[], SparseConv2d], pair_builder: str
+) -> None:
     x = random_sites(600, SHAPE2, 2, seed=2)
     _check_regular(make(), x)
 
 
-def test_expanding_conv2d_grows_sites_by_the_kernel_radius() -> None:
+def test_expanding_conv2d_grows_sites_by_the_kernel_radius(pair_builder: str) -> None:
     x = random_sites(1, (20, 20), 1, seed=0)
     x = SparseTensor(x.features, torch.tensor([[0, 0, 10]], dtype=torch.int32), (20, 20), 1)
     y = SparseConv2d(4, 2, 5, stride=1, padding=2).double()(x)
@@ -143,7 +157,9 @@ def test_expanding_conv2d_grows_sites_by_the_kernel_radius() -> None:
     ("ndim", "kernel", "padding"),
     [(3, 3, 1), (3, 2, 0), (2, 3, 1), (2, 2, 0)],
 )
-def test_inverse_conv_matches_dense_transposed_conv(ndim: int, kernel: int, padding: int) -> None:
+def test_inverse_conv_matches_dense_transposed_conv(
+    ndim: int, kernel: int, padding: int, pair_builder: str
+) -> None:
     shape = SHAPE3 if ndim == 3 else SHAPE2
     x = random_sites(2000 if ndim == 3 else 600, shape, 2, seed=3)
     down_cls = SparseConv3d if ndim == 3 else SparseConv2d
