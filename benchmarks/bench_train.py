@@ -1,7 +1,7 @@
 """Training throughput, samples per CPU-hour: v1's training step (commit addc89b) against this
 tree's, in the same run, with this tree's step broken down by stage.
 
-Run: python -m benchmarks.bench_train [--rounds 3] [--steps 6] [--no-write]
+Run: python -m benchmarks.bench_train [--rounds 3] [--steps 6] [--baseline COMMIT] [--no-write]
 
 One 64-beam, 3-CAV town of 4 frames (this tree's `gevbev synth`, material sensor: the only one
 v1 has) is written once; each round then runs one child process per configuration, in turn
@@ -165,23 +165,37 @@ def main() -> int:
     p.add_argument("--threads", type=int, default=2, help="torch threads of every child")
     p.add_argument("--seed", type=int, default=5)
     p.add_argument("--no-write", action="store_true", help="print only, leave docs/ alone")
+    p.add_argument(
+        "--baseline",
+        metavar="COMMIT",
+        help=f"also run `{DEFAULT}` with the code of COMMIT (a temporary worktree), "
+        "interleaved: the paired gain of the changes since COMMIT",
+    )
     args = p.parse_args()
     common = {"steps": args.steps, "warmup": args.warmup, "threads": args.threads}
-    runs: dict[str, list[dict[str, Any]]] = {k: [] for k in [*CONFIGS, "profile"]}
+    configs = dict(CONFIGS)
+    base_name = f"{DEFAULT} at {args.baseline}" if args.baseline else None
+    if base_name:
+        configs[base_name] = CONFIGS[DEFAULT]
+    runs: dict[str, list[dict[str, Any]]] = {k: [] for k in [*configs, "profile"]}
     with tempfile.TemporaryDirectory(prefix="gevbev-bench-train-") as tmp:
         from gevbev_core.data.synth import generate
 
         data = Path(tmp) / "data"
         generate(data, scenarios=1, frames=4, cavs=3, seed=args.seed, beams=64, split="train",
                  points_format="bin", lidar="material", progress=False)  # fmt: skip
-        v1 = Path(tmp) / "v1"
-        subprocess.run(
-            ["git", "-C", str(ROOT), "worktree", "add", "--detach", "-q", str(v1), V1], check=True
-        )
+        trees = {"v1": (Path(tmp) / "v1", V1)}
+        if base_name:
+            trees[base_name] = (Path(tmp) / "baseline", args.baseline)
+        for path, commit in trees.values():
+            subprocess.run(
+                ["git", "-C", str(ROOT), "worktree", "add", "--detach", "-q", str(path), commit],
+                check=True,
+            )
         try:
             for r in range(args.rounds):
-                for name, extra in [*CONFIGS.items(), ("profile", PROFILE)]:
-                    code = v1 if name == "v1" else ROOT
+                for name, extra in [*configs.items(), ("profile", PROFILE)]:
+                    code = trees[name][0] if name in trees else ROOT
                     res = run_child(code, data / "train", {**common, **extra})
                     runs[name].append(res)
                     print(
@@ -190,9 +204,11 @@ def main() -> int:
                         flush=True,
                     )
         finally:
-            subprocess.run(
-                ["git", "-C", str(ROOT), "worktree", "remove", "--force", str(v1)], check=False
-            )
+            for path, _ in trees.values():
+                subprocess.run(
+                    ["git", "-C", str(ROOT), "worktree", "remove", "--force", str(path)],
+                    check=False,
+                )
     cpu = {k: float(np.median([r["cpu_per_sample"] for r in v])) for k, v in runs.items()}
     rows: list[dict[str, object]] = [
         {
@@ -201,7 +217,7 @@ def main() -> int:
             "samples per CPU-hour": f"{3600 / cpu[k]:.0f}",
             "x v1": f"{cpu['v1'] / cpu[k]:.2f}",
         }
-        for k in CONFIGS
+        for k in configs
     ]
     split = {s: float(np.median([r["split"][s] for r in runs["profile"]])) for s in STAGES}
     total = sum(split.values())
@@ -210,14 +226,27 @@ def main() -> int:
     print(f"profile of {DEFAULT} (CPU-s per sample, {cpu['profile']:.2f} in all):")
     for s in STAGES:
         print(f"  {s:12} {split[s]:.3f}  {100 * split[s] / total:4.1f} %")
+    paired = ""
+    if base_name:
+        ratios = [
+            b["cpu_per_sample"] / n["cpu_per_sample"]
+            for b, n in zip(runs[base_name], runs[DEFAULT], strict=True)
+        ]
+        paired = (
+            f"\n\nPaired against {args.baseline} (`{DEFAULT}`, its CPU-s per sample over this "
+            f"tree's, per round): {', '.join(f'{x:.3f}' for x in ratios)}; median "
+            f"{float(np.median(ratios)):.3f}."
+        )
+        print(paired.strip())
     if not args.no_write:
         notes = (
-            f"{args.rounds} rounds x {len(CONFIGS)} configurations, interleaved; each child "
+            f"{args.rounds} rounds x {len(configs)} configurations, interleaved; each child "
             f"trains {args.steps} steps of batch 2 after {args.warmup} warm-up steps on one "
             "64-beam 3-CAV material-sensor town of 4 frames, torch threads "
             f"{args.threads}, data prepared in-process; CPU seconds of the child process "
-            "(all threads) per sample, medians over rounds. The machine is shared with other "
-            "engineers' work: compare the columns of one run, not figures across records.\n\n"
+            "(all threads) per sample, medians over rounds. The speed of machines of this kind "
+            "drifts within the hour: compare the columns of one run, not figures across "
+            f"records.{paired}\n\n"
             f"Step profile of `{DEFAULT}` (CPU-s per sample, medians; the child times each stage "
             "with process_time, forward split by module; 'targets' = road and object target "
             "sampling, 'losses' includes the detection head's target assignment):\n\n"
@@ -229,7 +258,7 @@ def main() -> int:
         write_record("bench_train", "Training throughput: v1 (addc89b) vs new", rows, notes)
         (DOCS / "bench_train.json").write_text(
             json.dumps(
-                {"configs": CONFIGS, "runs": runs, "cpu_per_sample": cpu, "profile": split},
+                {"configs": configs, "runs": runs, "cpu_per_sample": cpu, "profile": split},
                 indent=1,
             )
             + "\n"
