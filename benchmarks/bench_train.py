@@ -10,8 +10,9 @@ v1 has) is written once; each round then runs one child process per configuratio
 every sample read, built (free space), augmented and given targets, then forward, losses,
 backward and AdamW; it counts the process's CPU seconds (all threads) per sample, data
 preparation included (in-process, so that no loader process's CPU escapes the count).
-Configurations (CONFIGS): v1; this tree with each lever off and on (glibc malloc keeping
-freed memory, the network); and `profile`, the default configuration timed stage by stage
+Configurations (CONFIGS): v1 (at --threads, 2 by default, as its `gevbev train` ran, and at
+1 thread); this tree with each lever off and on (glibc malloc keeping freed memory, torch
+threads, the network); and `profile`, the default configuration timed stage by stage
 (its extra voxelize pass and timers make it a little slower; it is not compared). Writes
 docs/benchmarks/bench_train.md and .json.
 """
@@ -35,11 +36,14 @@ V1 = "addc89b"
 #: name -> child settings; "v1" runs the v1 worktree, the others this tree.
 CONFIGS: dict[str, dict[str, Any]] = {
     "v1": {},
+    "v1, 1 thread": {"threads": 1},
     "new fast": {"network": "fast"},
     "new fast + malloc": {"network": "fast", "malloc": True},
-    "new lite + malloc": {"network": "lite", "malloc": True},
+    "new fast + malloc, 1 thread": {"network": "fast", "malloc": True, "threads": 1},
+    "new lite + malloc, 1 thread": {"network": "lite", "malloc": True, "threads": 1},
 }
-DEFAULT = "new fast + malloc"
+#: what `gevbev train` runs (glibc keeping freed memory, torch threads 1)
+DEFAULT = "new fast + malloc, 1 thread"
 PROFILE = {**CONFIGS[DEFAULT], "profile": True}
 STAGES = (
     "read",
@@ -162,7 +166,12 @@ def main() -> int:
     p.add_argument("--rounds", type=int, default=3)
     p.add_argument("--steps", type=int, default=6, help="timed steps per child (batch 2)")
     p.add_argument("--warmup", type=int, default=2)
-    p.add_argument("--threads", type=int, default=2, help="torch threads of every child")
+    p.add_argument(
+        "--threads",
+        type=int,
+        default=2,
+        help="torch threads of a child whose configuration sets none",
+    )
     p.add_argument("--seed", type=int, default=5)
     p.add_argument("--no-write", action="store_true", help="print only, leave docs/ alone")
     p.add_argument(
@@ -210,12 +219,18 @@ def main() -> int:
                     check=False,
                 )
     cpu = {k: float(np.median([r["cpu_per_sample"] for r in v])) for k, v in runs.items()}
+
+    def v1_at(config: dict[str, Any]) -> str:
+        """The v1 configuration with the torch threads of `config`."""
+        return "v1, 1 thread" if config.get("threads", args.threads) == 1 else "v1"
+
     rows: list[dict[str, object]] = [
         {
             "configuration": k,
             "CPU-s per sample (median)": f"{cpu[k]:.2f}",
             "samples per CPU-hour": f"{3600 / cpu[k]:.0f}",
             "x v1": f"{cpu['v1'] / cpu[k]:.2f}",
+            "x v1 at its threads": f"{cpu[v1_at(configs[k])] / cpu[k]:.2f}",
         }
         for k in configs
     ]
@@ -243,7 +258,9 @@ def main() -> int:
             f"{args.rounds} rounds x {len(configs)} configurations, interleaved; each child "
             f"trains {args.steps} steps of batch 2 after {args.warmup} warm-up steps on one "
             "64-beam 3-CAV material-sensor town of 4 frames, torch threads "
-            f"{args.threads}, data prepared in-process; CPU seconds of the child process "
+            f"{args.threads} unless the configuration says otherwise, OMP_WAIT_POLICY=PASSIVE "
+            "(as the `gevbev` CLI sets it), data prepared in-process; CPU seconds of the child "
+            "process "
             "(all threads) per sample, medians over rounds. The speed of machines of this kind "
             "drifts within the hour: compare the columns of one run, not figures across "
             f"records.{paired}\n\n"

@@ -5,7 +5,7 @@
     cav_id: ""                 # required: its frame is cav_<id>/lidar
     checkpoint: ""             # empty: the shipped weights gevbev_core/weights/gevbev.pt
     device: "cpu"              # or "cuda"
-    threads: 2                 # torch CPU threads
+    threads: 1                 # torch CPU threads (2 were slower on a 2-core VM: platform-notes)
     head_precision: "fp32"     # fp32 | bf16 (heads' dense convs; bf16 needs a CPU with bf16)
     grid_extent: 50.0          # m, half size of the map's raster grid
     grid_resolution: 0.4       # m

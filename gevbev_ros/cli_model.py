@@ -193,7 +193,14 @@ def add_train(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--seed", type=int, default=None)
     p.add_argument("--workers", type=int, default=1, help="data loading processes")
-    p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default 2)")
+    p.add_argument(
+        "--threads",
+        type=int,
+        default=None,
+        help="torch CPU threads (default 1: a second one cost ~1/3 more CPU per sample and "
+        "bought no wall time on a 2-core VM, docs/benchmarks/bench_train.md; use the other "
+        "core with --workers or a second torchrun process)",
+    )
     p.add_argument("--device", default="auto", help="auto | cpu | cuda")
     p.add_argument("--log-every", type=int, default=None, help="steps between progress lines")
     p.add_argument("--checkpoint-minutes", type=float, default=None, help="default 10")

@@ -34,7 +34,7 @@ class CavNodeParams(SecurityParams):
     cav_id: str = param("", "CAV id: frames are cav_<id>/lidar (required)")
     checkpoint: str = param("", "model checkpoint (.pt); empty: the shipped default weights")
     device: str = param("cpu", "torch device: cpu or cuda")
-    threads: int = param(2, "torch CPU threads", lo=1, hi=64)
+    threads: int = param(1, "torch CPU threads", lo=1, hi=64)
     head_precision: str = param(
         "fp32", "distribution heads' dense convs (bf16: faster on CPUs with bf16)",
         choices=("fp32", "bf16"),

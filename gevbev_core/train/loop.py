@@ -90,7 +90,7 @@ class TrainConfig:
     clip: float = 10.0
     annealing: float = 1.0
     seed: int = 0
-    threads: int = 2
+    threads: int = 1
     log_every: int = 20
     checkpoint_minutes: float = 10.0
     stop_after_steps: int = 0
