@@ -33,7 +33,7 @@ from benchmarks.record import DOCS, write_record
 
 ROOT = Path(__file__).resolve().parents[1]
 V1 = "addc89b"
-#: name -> child settings; "v1" runs the v1 worktree, the others this tree.
+#: name -> child settings; V1_CONFIGS run the v1 worktree, the others this tree.
 CONFIGS: dict[str, dict[str, Any]] = {
     "v1": {},
     "v1, 1 thread": {"threads": 1},
@@ -42,6 +42,8 @@ CONFIGS: dict[str, dict[str, Any]] = {
     "new fast + malloc, 1 thread": {"network": "fast", "malloc": True, "threads": 1},
     "new lite + malloc, 1 thread": {"network": "lite", "malloc": True, "threads": 1},
 }
+#: the configurations that run v1's worktree
+V1_CONFIGS = ("v1", "v1, 1 thread")
 #: what `gevbev train` runs (glibc keeping freed memory, torch threads 1)
 DEFAULT = "new fast + malloc, 1 thread"
 PROFILE = {**CONFIGS[DEFAULT], "profile": True}
@@ -204,7 +206,8 @@ def main() -> int:
         try:
             for r in range(args.rounds):
                 for name, extra in [*configs.items(), ("profile", PROFILE)]:
-                    code = trees[name][0] if name in trees else ROOT
+                    tree = "v1" if name in V1_CONFIGS else name
+                    code = trees[tree][0] if tree in trees else ROOT
                     res = run_child(code, data / "train", {**common, **extra})
                     runs[name].append(res)
                     print(
