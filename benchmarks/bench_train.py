@@ -183,6 +183,11 @@ def main() -> int:
         "interleaved: the paired gain of the changes since COMMIT",
     )
     args = p.parse_args()
+    odd = [
+        k for k, c in CONFIGS.items() if c.get("threads", args.threads) not in (1, args.threads)
+    ]
+    if odd:  # "x v1 at its threads" needs a v1 run at each configuration's thread count
+        p.error(f"configurations {odd} set threads other than 1 or --threads {args.threads}")
     common = {"steps": args.steps, "warmup": args.warmup, "threads": args.threads}
     configs = dict(CONFIGS)
     base_name = f"{DEFAULT} at {args.baseline}" if args.baseline else None
@@ -198,12 +203,22 @@ def main() -> int:
         trees = {"v1": (Path(tmp) / "v1", V1)}
         if base_name:
             trees[base_name] = (Path(tmp) / "baseline", args.baseline)
-        for path, commit in trees.values():
-            subprocess.run(
-                ["git", "-C", str(ROOT), "worktree", "add", "--detach", "-q", str(path), commit],
-                check=True,
-            )
         try:
+            for path, commit in trees.values():
+                subprocess.run(
+                    [
+                        "git",
+                        "-C",
+                        str(ROOT),
+                        "worktree",
+                        "add",
+                        "--detach",
+                        "-q",
+                        str(path),
+                        commit,
+                    ],
+                    check=True,
+                )
             for r in range(args.rounds):
                 for name, extra in [*configs.items(), ("profile", PROFILE)]:
                     tree = "v1" if name in V1_CONFIGS else name

@@ -197,7 +197,7 @@ def add_train(p: argparse.ArgumentParser) -> None:
         "--threads",
         type=int,
         default=None,
-        help="torch CPU threads (default 1: a second one cost ~1/3 more CPU per sample and "
+        help="torch CPU threads (default 1: a second one cost ~40 %% more CPU per sample and "
         "bought no wall time on a 2-core VM, docs/benchmarks/bench_train.md; use the other "
         "core with --workers or a second torchrun process)",
     )

@@ -128,7 +128,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=7101)
     p.add_argument("--lr", type=float, default=3e-4)
     p.add_argument("--annealing", type=float, default=0.5)
-    p.add_argument("--threads", type=int, default=2)
+    # 1: under OMP_WAIT_POLICY=PASSIVE a second thread costs ~40 % more CPU per sample
+    # (docs/benchmarks/bench_train.md); the 2026-12-24 runs used 2.
+    p.add_argument("--threads", type=int, default=1)
     p.add_argument("--probe-steps", type=int, default=40)
     p.add_argument("--probe-skip", type=int, default=20)
     args = p.parse_args(argv)

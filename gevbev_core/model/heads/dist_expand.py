@@ -8,6 +8,7 @@ from typing import Any, Literal
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+from torch.autograd.function import once_differentiable
 
 from gevbev_core.model.sparse.compress import Sparse2D
 from gevbev_core.model.sparse.conv import SparseConv2d, SparseTensor
@@ -24,9 +25,13 @@ def batch_norm_any(bn: nn.BatchNorm1d, x: Tensor) -> Tensor:
     return F.batch_norm(x, bn.running_mean, bn.running_var, bn.weight, bn.bias, False, 0.0, bn.eps)
 
 
+#: Gathered output-gradient floats per row chunk of _SparseInputConv2d's backward (16 MB).
+_CHUNK_FLOATS = 1 << 22
+
+
 class _SparseInputConv2d(torch.autograd.Function):
     """Dense conv2d (stride 1, padding k // 2) of features that live on a few grid rows only:
-    the first expansion layer, whose input is P2 (~20-25 % of the cells in training).
+    the first expansion layer, whose input is P2 (24 % of the cells of a 64-beam bench batch).
 
     forward(x float[N, C_in], weight float[C_out, k, k, C_in], rows int64[N] into the
     flattened [B * H * W] grid, (B, H, W)) -> float[B * H * W, C_out], channels last. The
@@ -54,6 +59,7 @@ class _SparseInputConv2d(torch.autograd.Function):
         return y.permute(0, 2, 3, 1).reshape(b * h * w, -1)
 
     @staticmethod
+    @once_differentiable
     def backward(ctx: Any, grad: Tensor) -> tuple[Tensor | None, Tensor | None, None, None]:
         x, weight, rows = ctx.saved_tensors
         b, h, w = ctx.dims
@@ -62,7 +68,7 @@ class _SparseInputConv2d(torch.autograd.Function):
         # The output gradient on a grid padded by p: every shifted cell of an input row exists.
         hp, wp = h + 2 * p, w + 2 * p
         padded = grad.new_zeros((b, hp, wp, c_out))
-        padded[:, p : p + h, p : p + w] = grad.view(b, h, w, c_out)
+        padded[:, p : p + h, p : p + w] = grad.reshape(b, h, w, c_out)
         padded = padded.view(-1, c_out)
         bi = torch.div(rows, h * w, rounding_mode="floor")
         yx = rows - bi * (h * w)
@@ -77,8 +83,8 @@ class _SparseInputConv2d(torch.autograd.Function):
         w_rows = weight.permute(1, 2, 0, 3).reshape(k * k * c_out, c_in)  # [(dy, dx, o), i]
         grad_x = x.new_empty(x.shape) if ctx.needs_input_grad[0] else None
         grad_w = weight.new_zeros((k * k * c_out, c_in)) if ctx.needs_input_grad[1] else None
-        # Row chunks of <= 4M gathered floats: [n, k * k * C_out] each, two GEMMs per chunk.
-        step = max(1, (1 << 22) // (k * k * c_out))
+        # Row chunks of <= _CHUNK_FLOATS gathered floats, [n, k * k * C_out]: two GEMMs each.
+        step = max(1, _CHUNK_FLOATS // (k * k * c_out))
         for start in range(0, x.shape[0], step):
             stop = min(start + step, x.shape[0])
             cells = (base[start:stop, None] + shift).reshape(-1)
@@ -115,7 +121,8 @@ class CoordinateExpansion(nn.Module):
 
     dense_dtype (attribute, default None = the features' dtype): the precision of the dense
     convs in eval mode; torch.bfloat16 halves their time on CPUs with native bf16
-    (GevBEV.set_head_precision). Training always runs them in the features' dtype.
+    (GevBEV.set_head_precision). Training runs them in the features' dtype, and so does the
+    first layer of any pass with gradients.
     """
 
     def __init__(

@@ -287,10 +287,18 @@ def test_dense_executor_equals_sparse_with_same_weights(training: bool) -> None:
         torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-10)
 
 
-def test_dense_first_layer_backward_matches_dense_autograd_at_the_borders() -> None:
+@pytest.mark.parametrize("chunk_floats", [None, 100])
+def test_dense_first_layer_backward_matches_dense_autograd_at_the_borders(
+    chunk_floats: int | None, monkeypatch: pytest.MonkeyPatch
+) -> None:
     """The first layer's row-only backward against autograd through the whole dense conv,
-    with sites on every edge and corner of both samples (the padded shifts)."""
+    with sites on every edge and corner of both samples (the padded shifts), in one row chunk
+    and in chunks of 1-4 rows."""
+    from gevbev_core.model.heads import dist_expand
     from gevbev_core.model.heads.dist_expand import _SparseInputConv2d
+
+    if chunk_floats is not None:
+        monkeypatch.setattr(dist_expand, "_CHUNK_FLOATS", chunk_floats)
 
     h, w = 9, 11
     sites = [(b, y, x) for b in (0, 1) for y in (0, h - 1) for x in (0, w - 1)]

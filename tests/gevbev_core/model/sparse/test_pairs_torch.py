@@ -20,6 +20,8 @@ GEOMETRIES = {  # name: (spatial shape, kernel, stride, padding, subm)
     "subm2d": ((60, 60), (3, 3), (1, 1), (1, 1), True),
     "expand2d-5": ((60, 60), (5, 5), (1, 1), (2, 2), False),
     "down2d-k3": ((61, 59), (3, 3), (2, 2), (1, 1), False),
+    "down2d-k3-dil2": ((61, 59), (3, 3), (2, 2), (2, 2), False),
+    "aniso2d": ((40, 57), (3, 5), (1, 2), (1, 2), False),
 }
 
 
@@ -27,7 +29,7 @@ def pairs(
     coords: torch.Tensor, name: str, builder: str, monkeypatch: pytest.MonkeyPatch
 ) -> IndicePairs:
     shape, k, s, p, subm = GEOMETRIES[name]
-    dil = (2,) * len(k) if name.endswith("dil2") else (1,) * len(k)
+    dil = (2,) * len(k) if "dil2" in name else (1,) * len(k)
     with monkeypatch.context() as m:
         m.setattr(conv, "_use_torch_pairs", lambda c: builder == "torch")
         return get_indice_pairs(
@@ -74,6 +76,19 @@ def test_same_pairs_as_spconv(name: str, monkeypatch: pytest.MonkeyPatch) -> Non
         for axis, n in enumerate((2, *got.out_spatial_shape)):
             flat = flat * n + keys[:, axis]
         assert bool((flat[1:] > flat[:-1]).all())
+
+
+def test_torch_pairs_are_used_for_cuda_coords_when_spconv_has_no_cuda(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    from types import SimpleNamespace
+
+    assert conv._spconv_is_cpu_only()  # the PyPI wheel this project pins
+    cuda, cpu = SimpleNamespace(is_cuda=True), torch.zeros(1, 4, dtype=torch.int32)
+    assert conv._use_torch_pairs(cuda)  # type: ignore[arg-type]
+    assert not conv._use_torch_pairs(cpu)
+    monkeypatch.setattr(conv, "_spconv_is_cpu_only", lambda: False)  # a CUDA build of spconv
+    assert not conv._use_torch_pairs(cuda)  # type: ignore[arg-type]
 
 
 def test_model_forward_and_gradients_equal_with_either_builder(
