@@ -14,14 +14,15 @@
 #             the machine's start, the install and the transfers)
 #   DEVICE    cuda (default) or cpu (to try the script on a machine without a GPU)
 #   PYTHON    the interpreter (default python3); OUT where the files go (default data/gpu)
-#   WORKERS   town-generating processes (default: cores - 4); THREADS torch CPU threads (4)
+#   WORKERS   town-generating processes (default: cores - 4); THREADS torch CPU threads (1:
+#             with OMP_WAIT_POLICY=PASSIVE and busy cores more were slower, platform-notes)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PYTHON:-python3}
 OUT=${OUT:-data/gpu}
 MINUTES=${MINUTES:-6}
 DEVICE=${DEVICE:-cuda}
-THREADS=${THREADS:-4}
+THREADS=${THREADS:-1}
 WORKERS=${WORKERS:-$(($(nproc) > 6 ? $(nproc) - 4 : 2))}
 mkdir -p "$OUT"
 export PYTHONUNBUFFERED=1 OMP_WAIT_POLICY=PASSIVE PYTHONPATH="$PWD${PYTHONPATH:+:$PYTHONPATH}"

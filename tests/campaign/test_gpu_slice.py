@@ -17,7 +17,7 @@ SCRIPT = Path(__file__).resolve().parents[2] / "campaign" / "gpu_slice.sh"
 def _slice(out: Path) -> str:
     # MINUTES=0.01: the wall-clock stop ends the run after its first step
     env = {**os.environ, "DEVICE": "cpu", "PYTHON": sys.executable, "MINUTES": "0.01"}
-    env.update(WORKERS="1", THREADS="2", OUT=str(out))
+    env.update(WORKERS="1", OUT=str(out))
     done = subprocess.run(
         ["bash", str(SCRIPT)], check=False, env=env, capture_output=True, text=True, timeout=300
     )
