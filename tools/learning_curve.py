@@ -2,7 +2,7 @@
 
 Usage:
   python tools/learning_curve.py add --ckpt CKPT --label NAME --data DIR [DIR ...]
-      [--every 8] [--threads 2] [--json docs/results/learning_curve.json]
+      [--every 8] [--threads 1] [--json docs/results/learning_curve.json]
   python tools/learning_curve.py plot [--json ...] [--png docs/images/learning_curve.png]
 
 `add` evaluates CKPT with `gevbev eval` on every DIR (validate splits only: the test split is
@@ -145,7 +145,8 @@ def main(argv: list[str] | None = None) -> int:
     a.add_argument("--label", required=True)
     a.add_argument("--data", type=Path, nargs="+", required=True, help="validate split folders")
     a.add_argument("--every", type=int, default=8, help="every k-th frame of each scenario")
-    a.add_argument("--threads", type=int, default=2)
+    # 1, as `gevbev eval`: under its OMP_WAIT_POLICY=PASSIVE 2 were slower (platform-notes)
+    a.add_argument("--threads", type=int, default=1)
     p = sub.add_parser("plot", help="draw the curve")
     p.add_argument("--png", type=Path, default=REPO / "docs/images/learning_curve.png")
     for q in (a, p):
