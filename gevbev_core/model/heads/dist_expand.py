@@ -29,13 +29,36 @@ def batch_norm_any(bn: nn.BatchNorm1d, x: Tensor) -> Tensor:
 _CHUNK_FLOATS = 1 << 22
 
 
+def _grid_conv(
+    x: Tensor,
+    weight: Tensor,
+    rows: Tensor,
+    dims: tuple[int, int, int],
+    dtype: torch.dtype | None = None,
+) -> Tensor:
+    """Dense conv2d (stride 1, padding k // 2) of x float[N, C_in] placed on `rows` of the
+    flattened zero [B * H * W] grid (dims = (B, H, W)), in `dtype` (None: x's): float[B * H
+    * W, C_out] in x's dtype, channels last. weight: float[C_out, k, k, C_in]."""
+    b, h, w = dims
+    # index_copy / index_select on flattened rows (and their backward passes) are faster on
+    # CPU than tensor-index put / get (platform-notes).
+    grid = x.new_zeros((b * h * w, x.shape[1])).index_copy(0, rows, x)
+    # Sparse weight [C_out, ky, kx, C_in] is torch's cross-correlation kernel
+    # [C_out, C_in, ky, kx]: input cell = output cell - padding + offset.
+    x_in = grid.view(b, h, w, -1).permute(0, 3, 1, 2)
+    w_in = weight.permute(0, 3, 1, 2)
+    if dtype is not None:
+        x_in, w_in = x_in.to(dtype), w_in.to(dtype)
+    y = F.conv2d(x_in, w_in, padding=weight.shape[1] // 2).to(x.dtype)
+    return y.permute(0, 2, 3, 1).reshape(b * h * w, -1)
+
+
 class _SparseInputConv2d(torch.autograd.Function):
     """Dense conv2d (stride 1, padding k // 2) of features that live on a few grid rows only:
     the first expansion layer, whose input is P2 (24 % of the cells of a 64-beam bench batch).
 
-    forward(x float[N, C_in], weight float[C_out, k, k, C_in], rows int64[N] into the
-    flattened [B * H * W] grid, (B, H, W)) -> float[B * H * W, C_out], channels last. The
-    forward is the dense conv (mkldnn); the backward only works on the N input rows: it
+    forward(x, weight, rows, dims) = _grid_conv(x, weight, rows, dims), the dense conv
+    (mkldnn); the backward only works on the N input rows: it
     gathers the output gradient at each row's k * k shifted cells (g: [N, k * k * C_out], in
     row chunks), then grad_x = g @ w and grad_w = g^T @ x, instead of the dense backward over
     all B * H * W cells (which computes a gradient for every empty cell too).
@@ -45,18 +68,9 @@ class _SparseInputConv2d(torch.autograd.Function):
     def forward(
         ctx: Any, x: Tensor, weight: Tensor, rows: Tensor, dims: tuple[int, int, int]
     ) -> Tensor:
-        b, h, w = dims
-        grid = x.new_zeros((b * h * w, x.shape[1])).index_copy(0, rows, x)
-        # Sparse weight [C_out, ky, kx, C_in] is torch's cross-correlation kernel
-        # [C_out, C_in, ky, kx]: input cell = output cell - padding + offset.
-        y = F.conv2d(
-            grid.view(b, h, w, -1).permute(0, 3, 1, 2),
-            weight.permute(0, 3, 1, 2),
-            padding=weight.shape[1] // 2,
-        )
         ctx.save_for_backward(x, weight, rows)
         ctx.dims = dims
-        return y.permute(0, 2, 3, 1).reshape(b * h * w, -1)
+        return _grid_conv(x, weight, rows, dims)
 
     @staticmethod
     @once_differentiable
@@ -179,9 +193,7 @@ class CoordinateExpansion(nn.Module):
         idx = p2.coords.to(torch.int64)
         occ = feats.new_zeros((b, 1, h, w))
         occ[idx[:, 0], 0, idx[:, 1], idx[:, 2]] = 1.0
-        # Rows of the flattened [B * H * W, C] grid: index_copy / index_select (and their
-        # backward passes) are faster on CPU than tensor-index put / get (platform-notes).
-        rows = (idx[:, 0] * h + idx[:, 1]) * w + idx[:, 2]
+        rows = (idx[:, 0] * h + idx[:, 1]) * w + idx[:, 2]  # of the flattened grid
         low = None if self.training else self.dense_dtype
         for layer, (conv, bn) in enumerate(self._layers()):
             k = conv.kernel_size[0]
@@ -189,15 +201,7 @@ class CoordinateExpansion(nn.Module):
             if layer == 0 and grads:
                 y = _sparse_input_conv2d(feats, conv.weight, rows, (b, h, w))
             else:
-                grid = feats.new_zeros((b * h * w, feats.shape[1])).index_copy(0, rows, feats)
-                # Sparse weight [C_out, ky, kx, C_in] is torch's cross-correlation kernel
-                # [C_out, C_in, ky, kx]: input cell = output cell - padding + offset.
-                x_in = grid.view(b, h, w, -1).permute(0, 3, 1, 2)
-                w_in = conv.weight.permute(0, 3, 1, 2)
-                if low is not None:
-                    x_in, w_in = x_in.to(low), w_in.to(low)
-                y = F.conv2d(x_in, w_in, padding=k // 2).to(grid.dtype)
-                y = y.permute(0, 2, 3, 1).reshape(b * h * w, -1)
+                y = _grid_conv(feats, conv.weight, rows, (b, h, w), low)
             # A regular conv's output sites: every cell whose window holds an active input.
             occ = F.max_pool2d(occ, k, stride=1, padding=k // 2)
             idx = torch.nonzero(occ[:, 0] > 0)  # sorted by (b, y, x)
