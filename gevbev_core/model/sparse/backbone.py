@@ -10,7 +10,8 @@ from torch import Tensor, nn
 from gevbev_core.model.config import BackboneConfig
 from gevbev_core.model.sparse.compress import HeightCompression, Sparse2D, bev_grid
 from gevbev_core.model.sparse.conv import SparseTensor
-from gevbev_core.model.sparse.unet import SparseUNet, UNetFeatures, lookup_sites
+from gevbev_core.model.sparse.sites import lookup_sites
+from gevbev_core.model.sparse.unet import SparseUNet, UNetFeatures
 from gevbev_core.model.sparse.voxelize import (
     POINT_FEATURE_DIM,
     PointBatch,

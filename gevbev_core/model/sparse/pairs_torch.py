@@ -1,9 +1,9 @@
 """Index pairs of a sparse conv from torch ops alone, on the coordinates' own device.
 
 spconv's PyPI wheel builds pairs on the CPU only, one call at a time under the GIL: at batch 8
-a training step on a GPU would wait ~1-1.5 s for them. These are the same pairs from sort,
-searchsorted and unique, which run on CUDA; on the CPU spconv's hash tables are faster and
-stay in use (conv.get_indice_pairs chooses).
+a training step on a GPU would wait ~1-1.5 s for them (one-off timing). These are the same
+pairs from sort, searchsorted (sites.lookup_sites) and unique, which run on CUDA; on the CPU
+spconv's hash tables are faster and stay in use (conv.get_indice_pairs chooses).
 """
 
 from __future__ import annotations
@@ -15,24 +15,9 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor
 
+from gevbev_core.model.sparse.sites import lookup_sites, site_keys, sites_of_keys
+
 __all__ = ["torch_indice_pairs"]
-
-
-def _linear(batch: Tensor, axes: Tensor, shape: Sequence[int]) -> Tensor:
-    """int64 key of (batch, axes...) sites, the last axis fastest: [...] for axes [..., D]."""
-    key = batch
-    for a, n in enumerate(shape):
-        key = key * n + axes[..., a]
-    return key
-
-
-def _unlinear(key: Tensor, shape: Sequence[int]) -> Tensor:
-    """int32[M, 1 + D] sites (batch, axes...) of int64[M] keys made by _linear."""
-    cols = []
-    for n in reversed(shape):
-        cols.append(key % n)
-        key = torch.div(key, n, rounding_mode="floor")
-    return torch.stack([key, *reversed(cols)], dim=1).to(torch.int32)
 
 
 def torch_indice_pairs(
@@ -71,15 +56,13 @@ def torch_indice_pairs(
         query = sites[None] + (offsets - centre)[:, None] * dil  # [kv, N, D]
         shape = torch.tensor(list(spatial_shape), dtype=torch.int64).to(device)
         inside = ((query >= 0) & (query < shape)).all(dim=2)  # [kv, N]
-        key = _linear(b, sites, spatial_shape)
-        order = torch.argsort(key)
-        table = key[order]
-        qkey = _linear(b[None].expand(kv, -1), query, spatial_shape)  # only read where inside
-        pos = torch.searchsorted(table, qkey.reshape(-1)).clamp_(max=table.numel() - 1)
-        pos = pos.view(kv, -1)
-        found = inside & (table[pos] == qkey)
-        k_idx, o_idx = torch.nonzero(found, as_tuple=True)  # sorted by k
-        i_idx = order[pos[k_idx, o_idx]]
+        batch = b[None, :, None].expand(kv, -1, 1)
+        row = lookup_sites(
+            coords, torch.cat([batch, query], dim=2).view(-1, c.shape[1]), spatial_shape
+        )
+        row = row.view(kv, -1)
+        k_idx, o_idx = torch.nonzero(inside & (row >= 0), as_tuple=True)  # sorted by k
+        i_idx = row[k_idx, o_idx]
         out_coords = coords
     else:
         strd = torch.tensor(list(stride), dtype=torch.int64).to(device)
@@ -89,9 +72,9 @@ def torch_indice_pairs(
         o = torch.div(scaled, strd, rounding_mode="floor")
         valid = ((scaled - o * strd == 0) & (o >= 0) & (o < oshape)).all(dim=2)  # [kv, N]
         k_idx, i_idx = torch.nonzero(valid, as_tuple=True)  # sorted by k
-        okey = _linear(b[i_idx], o[k_idx, i_idx], out_shape)
+        okey = site_keys(torch.cat([b[i_idx, None], o[k_idx, i_idx]], dim=1), out_shape)
         uniq, o_idx = torch.unique(okey, sorted=True, return_inverse=True)
-        out_coords = _unlinear(uniq, out_shape)
+        out_coords = sites_of_keys(uniq, out_shape)
     bounds = [0, *itertools.accumulate(torch.bincount(k_idx, minlength=kv).tolist())]
     in_idx = [i_idx[bounds[k] : bounds[k + 1]] for k in range(kv)]
     out_idx = [o_idx[bounds[k] : bounds[k + 1]] for k in range(kv)]

@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
-from torch import Tensor, nn
+from torch import nn
 
 from gevbev_core.model.config import BackboneConfig
 from gevbev_core.model.sparse.conv import (
@@ -15,7 +15,7 @@ from gevbev_core.model.sparse.conv import (
     SubMConv3d,
 )
 
-__all__ = ["ConvBnAct", "SparseUNet", "UNetFeatures", "cat_features", "lookup_sites"]
+__all__ = ["ConvBnAct", "SparseUNet", "UNetFeatures", "cat_features"]
 
 
 class ConvBnAct(nn.Module):
@@ -39,30 +39,6 @@ def cat_features(a: SparseTensor, b: SparseTensor) -> SparseTensor:
     if a.coords is not b.coords:
         raise ValueError("cat_features: the tensors are not on the same sites")
     return a.replace_features(torch.cat([a.features, b.features], dim=1))
-
-
-def lookup_sites(table: Tensor, query: Tensor, spatial_shape: tuple[int, ...]) -> Tensor:
-    """Row of each query site in table, -1 where absent: int64[Q].
-
-    table: int32[T, 1 + D] unique sites; query: int[Q, 1 + D]; both (batch, axes slowest
-    first) within spatial_shape. Sort + binary search on a linear key, no Python loop.
-    """
-
-    def linear(c: Tensor) -> Tensor:
-        key = c[:, 0].to(torch.int64)
-        for axis, n in enumerate(spatial_shape):
-            key = key * n + c[:, axis + 1].to(torch.int64)
-        return key
-
-    tkey = linear(table)
-    order = torch.argsort(tkey)
-    sorted_key = tkey[order]
-    qkey = linear(query)
-    if sorted_key.numel() == 0:
-        return torch.full_like(qkey, -1)
-    pos = torch.searchsorted(sorted_key, qkey).clamp_(max=sorted_key.numel() - 1)
-    found = sorted_key[pos] == qkey
-    return torch.where(found, order[pos], torch.full_like(pos, -1))
 
 
 @dataclass(frozen=True, eq=False)

@@ -8,6 +8,7 @@ import torch
 
 from gevbev_core.model.sparse import conv
 from gevbev_core.model.sparse.conv import IndicePairs, get_indice_pairs
+from gevbev_core.model.sparse.sites import site_keys
 from tests.gevbev_core.model.reference import random_sites
 
 GEOMETRIES = {  # name: (spatial shape, kernel, stride, padding, subm)
@@ -71,10 +72,7 @@ def test_same_pairs_as_spconv(name: str, monkeypatch: pytest.MonkeyPatch) -> Non
     for a in got.out_idx:  # an output row at most once per offset
         assert a.unique().numel() == a.numel()
     if not GEOMETRIES[name][4]:  # regular outputs come sorted by (batch, axes)
-        keys = got.out_coords.to(torch.int64)
-        flat = torch.zeros(len(keys), dtype=torch.int64)
-        for axis, n in enumerate((2, *got.out_spatial_shape)):
-            flat = flat * n + keys[:, axis]
+        flat = site_keys(got.out_coords, got.out_spatial_shape)
         assert bool((flat[1:] > flat[:-1]).all())
 
 
