@@ -19,6 +19,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from benchmarks.child import ROOT, worktrees
+
 V1 = "addc89b"
 
 
@@ -159,35 +161,32 @@ def against_v1(
     import sys
     import tempfile
 
-    root = Path(__file__).resolve().parents[1]
     common = ["--no-write", "--runs", str(runs), "--threads", str(threads), "--seed", str(seed)]
     totals: dict[str, list[float]] = {"v1": [], "new": []}
     points: dict[str, int] = {}
-    with tempfile.TemporaryDirectory(prefix="gevbev-bench-model-") as tmp:
-        v1 = Path(tmp) / "v1"
-        git = ["git", "-C", str(root), "worktree"]
-        subprocess.run([*git, "add", "--detach", "-q", str(v1), V1], check=True)
-        try:
-            for r in range(rounds):
-                for name, code, extra in (("v1", v1, []), ("new", root, child_args)):
-                    out = Path(tmp) / f"{name}{r}.json"
-                    cmd = [sys.executable, "-m", "benchmarks.bench_model", *common, *extra]
-                    done = subprocess.run(
-                        [*cmd, "--json", str(out)],
-                        cwd=code,
-                        env={**os.environ, "PYTHONPATH": str(code)},
-                        capture_output=True,
-                        text=True,
-                        check=False,
-                    )
-                    if done.returncode != 0:
-                        raise RuntimeError(f"bench_model child {name} failed:\n{done.stderr}")
-                    res = json.loads(out.read_text())
-                    totals[name].append(res["stages"]["total"]["median_ms"])
-                    points[name] = res["points_in"]
-                    print(f"round {r + 1}/{rounds} {name}: {totals[name][-1]:.1f} ms", flush=True)
-        finally:
-            subprocess.run([*git, "remove", "--force", str(v1)], check=False)
+    with (
+        tempfile.TemporaryDirectory(prefix="gevbev-bench-model-") as tmp,
+        worktrees(Path(tmp), {"v1": V1}) as trees,
+    ):
+        v1 = trees["v1"]
+        for r in range(rounds):
+            for name, code, extra in (("v1", v1, []), ("new", ROOT, child_args)):
+                out = Path(tmp) / f"{name}{r}.json"
+                cmd = [sys.executable, "-m", "benchmarks.bench_model", *common, *extra]
+                done = subprocess.run(
+                    [*cmd, "--json", str(out)],
+                    cwd=code,
+                    env={**os.environ, "PYTHONPATH": str(code)},
+                    capture_output=True,
+                    text=True,
+                    check=False,
+                )
+                if done.returncode != 0:
+                    raise RuntimeError(f"bench_model child {name} failed:\n{done.stderr}")
+                res = json.loads(out.read_text())
+                totals[name].append(res["stages"]["total"]["median_ms"])
+                points[name] = res["points_in"]
+                print(f"round {r + 1}/{rounds} {name}: {totals[name][-1]:.1f} ms", flush=True)
     med = {k: statistics.median(v) for k, v in totals.items()}
     return {
         "rounds": rounds,

@@ -21,17 +21,15 @@ from __future__ import annotations
 
 import argparse
 import json
-import subprocess
 import tempfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from benchmarks.child import run_json_child
+from benchmarks.child import ROOT, run_json_child, worktrees
 from benchmarks.record import DOCS, write_record
 
-ROOT = Path(__file__).resolve().parents[1]
 V1 = "addc89b"
 #: name -> child settings; V1_CONFIGS run the v1 worktree, the others this tree.
 CONFIGS: dict[str, dict[str, Any]] = {
@@ -200,29 +198,11 @@ def main() -> int:
         data = Path(tmp) / "data"
         generate(data, scenarios=1, frames=4, cavs=3, seed=args.seed, beams=64, split="train",
                  points_format="bin", lidar="material", progress=False)  # fmt: skip
-        trees = {"v1": (Path(tmp) / "v1", V1)}
-        if base_name:
-            trees[base_name] = (Path(tmp) / "baseline", args.baseline)
-        try:
-            for path, commit in trees.values():
-                subprocess.run(
-                    [
-                        "git",
-                        "-C",
-                        str(ROOT),
-                        "worktree",
-                        "add",
-                        "--detach",
-                        "-q",
-                        str(path),
-                        commit,
-                    ],
-                    check=True,
-                )
+        commits = {"v1": V1, **({base_name: args.baseline} if base_name else {})}
+        with worktrees(Path(tmp), commits) as trees:
             for r in range(args.rounds):
                 for name, extra in [*configs.items(), ("profile", PROFILE)]:
-                    tree = "v1" if name in V1_CONFIGS else name
-                    code = trees[tree][0] if tree in trees else ROOT
+                    code = trees.get("v1" if name in V1_CONFIGS else name, ROOT)
                     res = run_child(code, data / "train", {**common, **extra})
                     runs[name].append(res)
                     print(
@@ -230,12 +210,6 @@ def main() -> int:
                         f"CPU-s/sample ({res['wall_per_sample']:.2f} s wall)",
                         flush=True,
                     )
-        finally:
-            for path, _ in trees.values():
-                subprocess.run(
-                    ["git", "-C", str(ROOT), "worktree", "remove", "--force", str(path)],
-                    check=False,
-                )
     cpu = {k: float(np.median([r["cpu_per_sample"] for r in v])) for k, v in runs.items()}
 
     def v1_at(config: dict[str, Any]) -> str:

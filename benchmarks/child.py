@@ -6,8 +6,29 @@ import json
 import os
 import subprocess
 import sys
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@contextmanager
+def worktrees(tmp: Path, commits: Mapping[str, str]) -> Iterator[dict[str, Path]]:
+    """name -> a temporary detached git worktree of this repository at commits[name], under
+    tmp; every one added is removed again on exit, also after an error."""
+    git = ["git", "-C", str(ROOT), "worktree"]
+    paths: dict[str, Path] = {}
+    try:
+        for name, commit in commits.items():
+            path = tmp / f"worktree-{len(paths)}"
+            subprocess.run([*git, "add", "--detach", "-q", str(path), commit], check=True)
+            paths[name] = path
+        yield paths
+    finally:
+        for path in paths.values():
+            subprocess.run([*git, "remove", "--force", str(path)], check=False)
 
 
 def run_json_child(
