@@ -35,48 +35,54 @@ def field_pairs(centers: Tensor, query: Tensor, nu: float = NU_DEFAULT) -> tuple
 
 
 class _GaussEvidence(torch.autograd.Function):
-    """e[q, k] = sum_p o[c_p, k] * exp(-0.5 * ((dx_p / sx[c_p, k])^2 + (dy_p / sy[c_p, k])^2)).
+    """e[q, k] = sum_p o[c_p, k] * exp(dx_p^2 * ax[c_p, k] + dy_p^2 * ay[c_p, k]), with
+    a = -0.5 / sigma^2 per centre (the paper's exp(-0.5 * ((dx / sx)^2 + (dy / sy)^2))).
 
-    Forward and backward run over chunks of pairs and keep only the pair offsets, so memory
-    grows with 32 bytes per pair rather than with every intermediate of autograd.
+    Channel-major: every per-pair quantity is a contiguous row of P floats (torch's kernels
+    are several times slower on [P, 2] columns), gathered from and scattered into per-centre
+    rows one channel at a time. The Gaussian weights g [2, P] are kept for the backward,
+    which maps a's gradient onto sigma per centre (da / dsigma = sigma^-3). Both run over
+    chunks of pairs. d2: float[2, P] = (dx^2, dy^2).
     """
 
     @staticmethod
     def forward(  # noqa: PLR0917 (signature imposed by torch.autograd.Function)
-        ctx: Any, evidence: Tensor, sigmas: Tensor, dxy: Tensor, ia: Tensor, ib: Tensor, m: int
+        ctx: Any, evidence: Tensor, sigmas: Tensor, d2: Tensor, ia: Tensor, ib: Tensor, m: int
     ) -> Tensor:
-        out = evidence.new_zeros((m, 2))
+        o = evidence.t().contiguous()  # [2, N]: o_fg, o_bg
+        a = (-0.5 / (sigmas * sigmas)).t().contiguous()  # [4, N]: ax_fg, ay_fg, ax_bg, ay_bg
+        out = evidence.new_zeros((2, m))
+        g = evidence.new_empty((2, ia.numel()))
         for s in range(0, ia.numel(), _CHUNK):
-            c, q, d = ia[s : s + _CHUNK], ib[s : s + _CHUNK], dxy[s : s + _CHUNK]
-            g = _kernel(sigmas.index_select(0, c), d)
-            out.index_add_(0, q, evidence.index_select(0, c) * g)
-        ctx.save_for_backward(evidence, sigmas, dxy, ia, ib)
-        return out
+            c, q = ia[s : s + _CHUNK], ib[s : s + _CHUNK]
+            dx2, dy2 = d2[0, s : s + _CHUNK], d2[1, s : s + _CHUNK]
+            for k in range(2):
+                gk = torch.addcmul(
+                    dx2 * a[2 * k].index_select(0, c), dy2, a[2 * k + 1].index_select(0, c)
+                )
+                torch.exp(gk, out=g[k, s : s + _CHUNK])
+                out[k].index_add_(0, q, o[k].index_select(0, c) * g[k, s : s + _CHUNK])
+        ctx.save_for_backward(o, sigmas, d2, g, ia, ib)
+        return out.t().contiguous()
 
     @staticmethod
     def backward(ctx: Any, *grads: Tensor) -> tuple[Tensor | None, ...]:
         (grad_out,) = grads
-        evidence, sigmas, dxy, ia, ib = ctx.saved_tensors
-        grad_e = torch.zeros_like(evidence)
-        grad_s = torch.zeros_like(sigmas)
+        o, sigmas, d2, g, ia, ib = ctx.saved_tensors
+        go = grad_out.t().contiguous()  # [2, M]
+        grad_o = torch.zeros_like(o)  # [2, N]
+        grad_a = o.new_zeros((4, o.shape[1]))  # [4, N], rows as a's
         for s in range(0, ia.numel(), _CHUNK):
-            c, q, d = ia[s : s + _CHUNK], ib[s : s + _CHUNK], dxy[s : s + _CHUNK]
-            sig = sigmas.index_select(0, c)  # [P, 4] = sx_fg, sy_fg, sx_bg, sy_bg
-            g = _kernel(sig, d)  # [P, 2]
-            go = grad_out.index_select(0, q)  # [P, 2]
-            grad_e.index_add_(0, c, go * g)
-            # d/d sigma of o * exp(-0.5 * (d / sigma)^2) is o * exp(...) * d^2 / sigma^3.
-            gw = (go * g * evidence.index_select(0, c)).repeat_interleave(2, dim=1)  # [P, 4]
-            d2 = (d * d).repeat(1, 2)  # [P, 4] = dx2, dy2, dx2, dy2
-            grad_s.index_add_(0, c, gw * d2 / sig**3)
-        return grad_e, grad_s, None, None, None, None
-
-
-def _kernel(sig: Tensor, d: Tensor) -> Tensor:
-    """Float[P, 2] Gaussian weights of offsets d [P, 2] under sigmas sig [P, 4]."""
-    zx = d[:, :1] / sig[:, 0::2]
-    zy = d[:, 1:] / sig[:, 1::2]
-    return torch.exp(-0.5 * (zx * zx + zy * zy))
+            c, q = ia[s : s + _CHUNK], ib[s : s + _CHUNK]
+            dx2, dy2 = d2[0, s : s + _CHUNK], d2[1, s : s + _CHUNK]
+            for k in range(2):
+                w = go[k].index_select(0, q) * g[k, s : s + _CHUNK]  # d out / d o, per pair
+                grad_o[k].index_add_(0, c, w)
+                v = w * o[k].index_select(0, c)  # d out / d exponent
+                grad_a[2 * k].index_add_(0, c, v * dx2)
+                grad_a[2 * k + 1].index_add_(0, c, v * dy2)
+        grad_s = grad_a.t() / (sigmas * sigmas * sigmas)
+        return grad_o.t().contiguous(), grad_s, None, None, None, None
 
 
 def draw_evidence_torch(
@@ -95,11 +101,12 @@ def draw_evidence_torch(
     EvidenceField(centers, evidence, sigmas).draw(query). pairs: from field_pairs, optional.
     """
     ia, ib = field_pairs(centers, query, nu) if pairs is None else pairs
-    dxy = (query.detach().index_select(0, ib) - centers.detach().index_select(0, ia)).to(
-        evidence.dtype
-    )
+    # (dx^2, dy^2) as rows [2, P], one coordinate at a time (row gathers of 2 floats are slow)
+    qt, ct = query.detach().t().contiguous(), centers.detach().t().contiguous()
+    d = torch.stack([qt[i].index_select(0, ib) - ct[i].index_select(0, ia) for i in range(2)])
+    d = d.to(evidence.dtype)
     out: Tensor = _GaussEvidence.apply(  # type: ignore[no-untyped-call]
-        evidence, sigmas, dxy, ia, ib, query.shape[0]
+        evidence, sigmas, d * d, ia, ib, query.shape[0]
     )
     return out
 

@@ -89,3 +89,25 @@ def test_cell_evidence_torch_matches_cell_variant():
     )
     out.sum().backward()
     assert et.grad is not None and et.grad.sum() > 0
+
+
+def test_chunked_pairs_give_the_same_values_and_gradients(monkeypatch):
+    """Forward and backward over many chunks of pairs (7 per chunk) equal one chunk."""
+    from gevbev_core.evidential import field_torch
+
+    rng = np.random.default_rng(14)
+    c = torch.from_numpy(rng.uniform(-4, 4, (40, 2)))
+    q = torch.from_numpy(rng.uniform(-4, 4, (50, 2)))
+    e = torch.from_numpy(rng.uniform(0, 3, (40, 2))).requires_grad_()
+    s = torch.from_numpy(rng.uniform(0.3, 1.0, (40, 4))).requires_grad_()
+    w = torch.from_numpy(rng.normal(size=(50, 2)))
+    runs = []
+    for chunk in (10**6, 7):
+        monkeypatch.setattr(field_torch, "_CHUNK", chunk)
+        e.grad = s.grad = None
+        out = draw_evidence_torch(c, e, s, q)
+        (out * w).sum().backward()
+        runs.append((out.detach(), e.grad.clone(), s.grad.clone()))
+    assert len(field_pairs(c, q)[0]) > 50  # several chunks of 7
+    for whole, chunked in zip(*runs, strict=True):
+        torch.testing.assert_close(chunked, whole)
