@@ -29,6 +29,8 @@ Fl = NDArray[np.floating]
 _EPS = 1e-9
 _CHUNK = 2_000_000  # point-box pairs per chunk in points_in_boxes
 _PAIR_CHUNK = 4_096  # box pairs per chunk of the polygon clipping
+#: box pairs up to which _candidate_pairs tests every pair at once (~25 MB of temporaries)
+_DIRECT_PAIRS = 1 << 20
 
 
 def _boxes(b: Fl, what: str = "boxes") -> F64:
@@ -199,12 +201,22 @@ def _intersection_area(pa: F64, pb: F64) -> F64:
 
 
 def _candidate_pairs(a: F64, b: F64) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
-    """Pairs (i, j) whose BEV footprints can overlap: their enclosing rectangles touch."""
+    """Pairs (i, j) whose BEV footprints can overlap: their circumscribed circles (radius:
+    half the diagonal) come closer than the largest sum of radii, and their enclosing
+    rectangles touch. Up to _DIRECT_PAIRS pairs (e.g. a sample's anchors against its GT
+    boxes) are tested all at once; more go through a neighbour search on the centres."""
     ra = 0.5 * np.hypot(a[:, 3], a[:, 4])
     rb = 0.5 * np.hypot(b[:, 3], b[:, 4])
     reach = float(ra.max() + rb.max()) * (1 + 1e-9) + 1e-9
-    i, j = neighbour_pairs(a[:, :2], b[:, :2], reach)
     ba, bb = enclosing_aabb_bev(a), enclosing_aabb_bev(b)
+    if len(a) * len(b) <= _DIRECT_PAIRS:
+        d = a[:, None, :2] - b[None, :, :2]
+        near = np.einsum("ijk,ijk->ij", d, d) < reach * reach
+        near &= (ba[:, None, 0] <= bb[None, :, 2]) & (bb[None, :, 0] <= ba[:, None, 2])
+        near &= (ba[:, None, 1] <= bb[None, :, 3]) & (bb[None, :, 1] <= ba[:, None, 3])
+        i, j = np.nonzero(near)
+        return i.astype(np.intp), j.astype(np.intp)
+    i, j = neighbour_pairs(a[:, :2], b[:, :2], reach)
     keep = (ba[i, 0] <= bb[j, 2]) & (bb[j, 0] <= ba[i, 2])
     keep &= (ba[i, 1] <= bb[j, 3]) & (bb[j, 1] <= ba[i, 3])
     return i[keep], j[keep]

@@ -94,7 +94,17 @@ def test_corners_and_aabb():
     np.testing.assert_allclose(enclosing_aabb_bev(b), [[0.0, 0.0, 2.0, 4.0]], atol=1e-12)
 
 
-def test_rotated_iou_against_shapely():
+@pytest.fixture(params=["direct", "neighbour search"])
+def candidate_path(request, monkeypatch):
+    """Run a test with both of _candidate_pairs' ways to find the pairs."""
+    from gevbev_core.boxes import ops
+
+    if request.param == "neighbour search":
+        monkeypatch.setattr(ops, "_DIRECT_PAIRS", 0)
+    return request.param
+
+
+def test_rotated_iou_against_shapely(candidate_path):
     rng = np.random.default_rng(1)
     a = random_boxes(rng, 40, extent=4.0)
     b = random_boxes(rng, 35, extent=4.0)
@@ -129,12 +139,31 @@ def slow_nms(boxes, scores, thr):
 
 
 @pytest.mark.parametrize("thr", [0.1, 0.3, 0.7])
-def test_nms_against_loop(thr):
+def test_nms_against_loop(thr, candidate_path):
     rng = np.random.default_rng(2)
     b = random_boxes(rng, 60, extent=5.0)
     s = rng.random(60)
     s[5] = s[6]  # a score tie
     np.testing.assert_array_equal(nms_bev(b, s, thr), slow_nms(b, s, thr))
+
+
+def test_candidate_paths_give_the_same_iou(monkeypatch):
+    """Anchor-like axis-aligned boxes on a grid against rotated GT boxes: the direct test and
+    the neighbour search find the same overlaps (IoU matrices equal to the last bit)."""
+    from gevbev_core.boxes import ops
+
+    rng = np.random.default_rng(3)
+    xy = np.stack(np.meshgrid(np.arange(-20, 20, 0.8), np.arange(-20, 20, 0.8)), -1)
+    anchors = np.zeros((xy.size // 2, 7))
+    anchors[:, :2] = xy.reshape(-1, 2)
+    anchors[:, 3:6] = (3.9, 1.6, 1.56)
+    anchors[1::2, 6] = math.pi / 2
+    gt = random_boxes(rng, 50, extent=20.0)
+    direct = boxes_iou_bev(anchors, gt)
+    monkeypatch.setattr(ops, "_DIRECT_PAIRS", 0)
+    searched = boxes_iou_bev(anchors, gt)
+    assert (direct > 0).sum() > 500
+    np.testing.assert_array_equal(direct, searched)
 
 
 def test_nms_empty_and_single():
