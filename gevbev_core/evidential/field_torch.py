@@ -15,6 +15,10 @@ __all__ = ["cell_evidence_torch", "draw_evidence_torch", "field_pairs"]
 
 # Pairs per chunk in forward and backward: bounds the temporaries to a few tens of MB.
 _CHUNK = 500_000
+#: Exponents are floored here: below it exp's float32 results are subnormal and torch's
+#: vectorized exp takes a ~25x slower path (far pairs of small sigmas); a weight moves by
+#: less than exp(-87) = 1.7e-38.
+_EXP_FLOOR = -87.0
 
 
 def field_pairs(centers: Tensor, query: Tensor, nu: float = NU_DEFAULT) -> tuple[Tensor, Tensor]:
@@ -60,6 +64,7 @@ class _GaussEvidence(torch.autograd.Function):
                 gk = torch.addcmul(
                     dx2 * a[2 * k].index_select(0, c), dy2, a[2 * k + 1].index_select(0, c)
                 )
+                gk.clamp_min_(_EXP_FLOOR)
                 torch.exp(gk, out=g[k, s : s + _CHUNK])
                 out[k].index_add_(0, q, o[k].index_select(0, c) * g[k, s : s + _CHUNK])
         ctx.save_for_backward(o, sigmas, d2, g, ia, ib)
