@@ -15,9 +15,9 @@ __all__ = ["cell_evidence_torch", "draw_evidence_torch", "field_pairs"]
 
 # Pairs per chunk in forward and backward: bounds the temporaries to a few tens of MB.
 _CHUNK = 500_000
-#: Exponents are floored here: below it exp's float32 results are subnormal and torch's
-#: vectorized exp takes a ~25x slower path (far pairs of small sigmas); a weight moves by
-#: less than exp(-87) = 1.7e-38.
+#: Below this exponent a Gaussian weight is set to 0: its float32 exp would be subnormal
+#: (< 1.7e-38, 0 below -103.3), where torch's vectorized exp takes a ~25x slower path
+#: (far pairs of small sigmas).
 _EXP_FLOOR = -87.0
 
 
@@ -64,8 +64,9 @@ class _GaussEvidence(torch.autograd.Function):
                 gk = torch.addcmul(
                     dx2 * a[2 * k].index_select(0, c), dy2, a[2 * k + 1].index_select(0, c)
                 )
-                gk.clamp_min_(_EXP_FLOOR)
-                torch.exp(gk, out=g[k, s : s + _CHUNK])
+                low = gk < _EXP_FLOOR
+                torch.exp(gk.clamp_min_(_EXP_FLOOR), out=g[k, s : s + _CHUNK])
+                g[k, s : s + _CHUNK].masked_fill_(low, 0.0)
                 out[k].index_add_(0, q, o[k].index_select(0, c) * g[k, s : s + _CHUNK])
         ctx.save_for_backward(o, sigmas, d2, g, ia, ib)
         return out.t().contiguous()
