@@ -3,7 +3,8 @@
 Stages: prepare (finite filter, free space, crop), voxelize, encoder, decoder, height
 compression, road head, object head, detection head + decode, fields (numpy) and the
 evidence map at 0.4 m over +-50 m (EvidenceField.rasterize of both layers). Median and p90 of
-interleaved repeated runs after warm-up; torch threads as given (default 2).
+interleaved repeated runs after warm-up; torch threads as given (default 2); the process keeps
+freed memory as cav_node does (gevbev_core/memory.py) unless --default-malloc.
 """
 
 from __future__ import annotations
@@ -47,6 +48,7 @@ def run(
     seed: int,
     head_precision: str,
     network: str | None = None,
+    keep_memory: bool = True,
 ) -> dict[str, Any]:
     from gevbev_core.data.types import GridSpec
     from gevbev_core.evidential.field import (
@@ -60,6 +62,10 @@ def run(
     from gevbev_core.model.sparse.voxelize import PointBatch
 
     torch.set_num_threads(threads)
+    if keep_memory:  # as cav_node
+        from gevbev_core.memory import keep_freed_memory
+
+        keep_freed_memory()
     if ckpt is None:
         shipped = Path(__file__).resolve().parent.parent / "gevbev_core" / "weights" / "gevbev.pt"
         ckpt = shipped if shipped.is_file() else None
@@ -143,6 +149,7 @@ def run(
         "points_model": n_points,
         "threads": threads,
         "head_precision": head_precision,
+        "malloc": "keeps freed memory" if keep_memory else "glibc default",
         "runs": runs,
         "variant": model.config.variant,
         "network": network or "checkpoint",
@@ -228,6 +235,12 @@ def main(argv: list[str] | None = None) -> int:
         choices=("fp32", "bf16"),
         help="distribution heads' dense convs (GevBEV.set_head_precision)",
     )
+    p.add_argument(
+        "--default-malloc",
+        action="store_true",
+        help="leave glibc's malloc settings as they are (cav_node keeps freed memory: "
+        "gevbev_core/memory.py)",
+    )
     args = p.parse_args(argv)
     result = run(
         args.ckpt,
@@ -237,12 +250,14 @@ def main(argv: list[str] | None = None) -> int:
         seed=args.seed,
         head_precision=args.head_precision,
         network=args.network,
+        keep_memory=not args.default_malloc,
     )
     print(json.dumps(result, indent=1))
     if args.v1_rounds:
         child = ["--head-precision", args.head_precision]
         child += ["--network", args.network] if args.network else []
         child += ["--ckpt", str(args.ckpt.resolve())] if args.ckpt else []
+        child += ["--default-malloc"] if args.default_malloc else []
         result["v1"] = against_v1(
             args.v1_rounds, child, runs=args.runs, threads=args.threads, seed=args.seed
         )
@@ -261,7 +276,8 @@ def main(argv: list[str] | None = None) -> int:
         notes = (
             f"{what}; {result['beams']}-beam synthetic cloud, {result['points_in']} points in, "
             f"{result['points_model']} to the model (with free-space points, cropped), "
-            f"{result['threads']} torch threads, heads {result['head_precision']}, "
+            f"{result['threads']} torch threads, heads {result['head_precision']}, malloc: "
+            f"{result['malloc']}, "
             f"{result['runs']} runs after 3 warm-ups; "
             f"target: total <= 100 ms. 'backbone (all)' includes voxelize (timed alone too; the "
             "total counts it once); the pair path is the general evidence sum on the same cells, "
@@ -270,7 +286,8 @@ def main(argv: list[str] | None = None) -> int:
         if "v1" in result:
             v = result["v1"]
             notes += (
-                f"\n\nAgainst v1 (addc89b's code and shipped weights, temporary worktree), "
+                f"\n\nAgainst v1 (addc89b's code and shipped weights, temporary worktree; its "
+                "process with glibc's default malloc, as its nodes ran), "
                 f"{v['rounds']} interleaved rounds of child processes (same cloud: "
                 f"{v['points_in']} points in), median totals: v1 {v['median_ms']['v1']:.1f} ms, "
                 f"new {v['median_ms']['new']:.1f} ms, **new / v1 = "

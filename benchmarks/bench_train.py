@@ -64,7 +64,10 @@ CHILD = r"""
 import json, sys, time
 a = json.loads(sys.argv[1])
 if a.get("malloc"):
-    from gevbev_core.train.memory import keep_freed_memory
+    try:
+        from gevbev_core.memory import keep_freed_memory
+    except ImportError:  # a --baseline tree from before the module moved out of train/
+        from gevbev_core.train.memory import keep_freed_memory
     keep_freed_memory()
 import numpy as np
 import torch

@@ -20,10 +20,10 @@ def _cmd_train(args: argparse.Namespace) -> int:
     import torch.distributed as dist
 
     from gevbev_core.errors import GevbevError
+    from gevbev_core.memory import keep_freed_memory
     from gevbev_core.train.loop import TrainConfig, init_distributed, run
-    from gevbev_core.train.memory import keep_freed_memory
 
-    keep_freed_memory()  # measured in docs/benchmarks/bench_train.md (not resolved there)
+    keep_freed_memory()  # gevbev_core/memory.py: fewer page faults per step
     if args.stage != "one" and args.init is None:
         print(f"gevbev train: --stage {args.stage} needs --init CKPT", file=sys.stderr)
         return 2
@@ -282,6 +282,9 @@ def _write_json(path: Path, data: object) -> str:
 
 def _cmd_eval(args: argparse.Namespace) -> int:
     from gevbev_core.eval.run import evaluate, loc_noise_sweep
+    from gevbev_core.memory import keep_freed_memory
+
+    keep_freed_memory()  # as cav_node: fewer page faults per frame
 
     def job(model: Any) -> object:
         common: dict[str, Any] = {

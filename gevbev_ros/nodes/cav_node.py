@@ -24,6 +24,7 @@ import numpy as np
 from gevbev_core.cooperative import FrameEvidence, Responder
 from gevbev_core.cooperative.poses import PoseBook
 from gevbev_core.data.types import GridSpec
+from gevbev_core.memory import keep_freed_memory
 from gevbev_core.trust import Gate
 from gevbev_ros.bridge.answers import ResponseEncoder
 from gevbev_ros.bridge.cpm import request_from_msg
@@ -59,6 +60,7 @@ class CavNode:
             raise ValueError("cav_node: parameter cav_id is required (e.g. -p cav_id:=641)")
         self.node, self.params, self.log = node, params, node.get_logger()
         self.gate = Gate.open(params.security, params.keys_dir, params.cav_id)
+        keep_freed_memory()  # the model's buffers are reused frame after frame, not faulted in
         self.perception = load_perception(
             params.checkpoint, params.device, params.threads, params.head_precision,
             max_keypoints=params.max_keypoints,

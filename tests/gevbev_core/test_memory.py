@@ -6,7 +6,7 @@ import platform
 
 import pytest
 
-from gevbev_core.train.memory import keep_freed_memory
+from gevbev_core.memory import keep_freed_memory
 
 
 def test_glibc_accepts_the_malloc_settings() -> None:
