@@ -62,12 +62,11 @@ STAGES = ("voxelize", "encoder", "decoder", "compress", "total")
 def run_once(model: Backbone, points: PointBatch) -> tuple[list[float], list[int], list[int]]:
     """Stage latencies in ms, active sites per encoder stride and BEV cells (P2, P4)."""
     t0 = time.perf_counter()
-    voxels, x0, embed = model.voxelize(points)
+    _, x0, _ = model.voxelize(points)
     t1 = time.perf_counter()
     enc = model.unet.encode(x0)
     t2 = time.perf_counter()
     unet = model.unet.decode(enc)
-    torch.cat([model.point_voxel_features(unet, voxels), embed], dim=1)
     t3 = time.perf_counter()
     p2, p4 = model.compress(unet)
     t4 = time.perf_counter()

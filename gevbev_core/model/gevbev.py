@@ -259,16 +259,13 @@ class GevBEV(nn.Module):
 
     def keypoint_candidates(
         self, feats: BackboneOutput, points: PointBatch, b: int
-    ) -> tuple[Tensor, Tensor, NDArray[np.bool_]]:
-        """Sample b's points inside the grid: xyz float[M_b, 3], P0 float[M_b, 64] and
-        real bool[M_b] (LiDAR returns, not free-space points)."""
+    ) -> tuple[Tensor, NDArray[np.bool_], Tensor]:
+        """Sample b's points inside the grid: xyz float[M_b, 3], real bool[M_b] (LiDAR
+        returns, not free-space points) and their rows int64[M_b] in feats, for
+        self.backbone.p0(feats, rows[...]) of the ones chosen."""
         rows = torch.nonzero(feats.point_batch == b).reshape(-1)
         real = points.intensity.index_select(0, feats.point_index.index_select(0, rows)) >= 0
-        return (
-            feats.point_xyz.index_select(0, rows),
-            feats.p0_points.index_select(0, rows),
-            real.cpu().numpy(),
-        )
+        return feats.point_xyz.index_select(0, rows), real.cpu().numpy(), rows
 
     @torch.no_grad()
     def keypoints(
@@ -285,7 +282,7 @@ class GevBEV(nn.Module):
         cfg = self.roi_head.config
         out = []
         for b, (det, fid) in enumerate(zip(detections, frame_ids, strict=True)):
-            xyz, p0, real = self.keypoint_candidates(feats, points, b)
+            xyz, real, point_rows = self.keypoint_candidates(feats, points, b)
             rows = keypoint_rows(
                 xyz.cpu().numpy(),
                 real,
@@ -294,7 +291,8 @@ class GevBEV(nn.Module):
                 max_keypoints=cfg.max_keypoints,
             )
             idx = torch.from_numpy(rows).to(xyz.device)
-            f = self.roi_head.keypoint_features(p0.index_select(0, idx))
+            p0 = self.backbone.p0(feats, point_rows.index_select(0, idx))
+            f = self.roi_head.keypoint_features(p0)
             out.append(
                 Keypoints(xyz.index_select(0, idx).cpu().numpy(), f.float().cpu().numpy(), fid)
             )

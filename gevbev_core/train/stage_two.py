@@ -80,7 +80,7 @@ def cache_frame(model: GevBEV, frame: ScenarioFrame) -> list[EgoSample]:
     dets = model.det_head.decode(model.det_head(feats.p4))
     caches = {}
     for b, (s, det) in enumerate(zip(samples, dets, strict=True)):
-        xyz, p0, real = model.keypoint_candidates(feats, points, b)
+        xyz, real, point_rows = model.keypoint_candidates(feats, points, b)
         xyz_np = xyz.numpy()
         # Inside its proposals AND its GT boxes: more than it shares at inference (proposals
         # only), so that jittered GT RoIs see keypoints too. Measured against inference-exact
@@ -92,8 +92,9 @@ def cache_frame(model: GevBEV, frame: ScenarioFrame) -> list[EgoSample]:
             margin=cfg.keypoint_margin,
             max_keypoints=cfg.max_keypoints,
         )
+        p0 = model.backbone.p0(feats, point_rows.index_select(0, torch.from_numpy(rows)))
         caches[s.cav_ids[0]] = CavCache(
-            det.boxes, det.scores, xyz_np[rows], p0.numpy()[rows].astype(np.float16)
+            det.boxes, det.scores, xyz_np[rows], p0.numpy().astype(np.float16)
         )
     out = []
     for cav in frame.cavs:

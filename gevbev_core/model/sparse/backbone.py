@@ -31,6 +31,11 @@ class BackboneOutput:
     - p0_points: float32[M, config.p0_channels (64)] per-point features P0 = [stride-1 voxel
       feature of the point's voxel (32), the point's embedding from paper Eq. 1 (32)]; in the
       fast configuration the first part is a Linear-BN-ReLU of P2 at the point's stride-2 voxel.
+      Computed for every point in training mode (its BN learns running statistics from all of
+      them); None after an eval-mode forward, where Backbone.p0 computes the rows asked for
+      (stage two's keypoints: a few thousand of ~100k points).
+    - point_embed: float32[M, point_mlp[-1]] the embeddings (P0's second part);
+      p1_voxels: the stride-1 decoder tensor when computed (P0's first part), else None.
     - point_index: int64[M] row in the input PointBatch of each P0 row (increasing): points
       outside the grid (x, y, z range) have no features.
     - point_batch: int64[M] batch index; point_xyz: float32[M, 3] their coordinates.
@@ -45,7 +50,9 @@ class BackboneOutput:
     All Sparse2D rows are sorted by (b, y, x); cell centres via Sparse2D.cell_centers().
     """
 
-    p0_points: Tensor
+    p0_points: Tensor | None
+    point_embed: Tensor
+    p1_voxels: SparseTensor | None
     point_index: Tensor
     point_batch: Tensor
     point_xyz: Tensor
@@ -104,20 +111,41 @@ class Backbone(nn.Module):
         x0, embed = self.voxel_encoder(feats, voxels)
         return voxels, x0, embed
 
-    def point_voxel_features(self, unet: UNetFeatures, voxels: Voxels) -> Tensor:
-        """Voxel part of P0: float32[M, p1_channels] for each point inside the grid."""
-        if unet.p1 is not None:
+    def point_voxel_features(
+        self, p1: SparseTensor | None, p2: SparseTensor, voxels: Voxels, point_voxel: Tensor
+    ) -> Tensor:
+        """Voxel part of P0: float32[K, p1_channels] for the points whose stride-1 voxel rows
+        are point_voxel int64[K] (voxels.point_voxel for all points in the grid)."""
+        if p1 is not None:
             # p1 lives on the stride-1 voxel sites, in voxel order.
-            return unet.p1.features.index_select(0, voxels.point_voxel)
+            return p1.features.index_select(0, point_voxel)
         assert self.p0_from_p2 is not None
-        c = voxels.coords.index_select(0, voxels.point_voxel)
+        c = voxels.coords.index_select(0, point_voxel)
         q = torch.cat([c[:, :1], torch.div(c[:, 1:], 2, rounding_mode="floor")], dim=1)
-        rows = lookup_sites(unet.p2.coords, q, unet.p2.spatial_shape)
+        rows = lookup_sites(p2.coords, q, p2.spatial_shape)
         # A stride-2 conv (kernel 2 or 3) always activates the site floor(voxel / 2).
         if bool((rows < 0).any()):
             raise RuntimeError("a point's stride-2 voxel is not active: sparse conv bug")
-        out: Tensor = self.p0_from_p2(unet.p2.features.index_select(0, rows))
+        out: Tensor = self.p0_from_p2(p2.features.index_select(0, rows))
         return out
+
+    def p0(self, feats: BackboneOutput, rows: Tensor) -> Tensor:
+        """P0 float32[K, p0_channels] of the points at rows int64[K] of feats (its M points):
+        gathered from feats.p0_points, or computed for those rows only after an eval-mode
+        forward (the same values: eval-mode BN treats every row alone)."""
+        if feats.p0_points is not None:
+            return feats.p0_points.index_select(0, rows)
+        if self.training:
+            raise RuntimeError(
+                "Backbone.p0: feats come from an eval-mode forward; compute P0 in eval mode"
+            )
+        voxel = self.point_voxel_features(
+            feats.p1_voxels,
+            feats.p2_voxels,
+            feats.voxels,
+            feats.voxels.point_voxel.index_select(0, rows),
+        )
+        return torch.cat([voxel, feats.point_embed.index_select(0, rows)], dim=1)
 
     def compress(self, unet: UNetFeatures) -> tuple[Sparse2D, Sparse2D]:
         """Height compression of the decoder outputs at config.bev_strides (map, detection)
@@ -137,11 +165,16 @@ class Backbone(nn.Module):
     def forward(self, points: PointBatch) -> BackboneOutput:
         voxels, x0, embed = self.voxelize(points)
         unet = self.unet.decode(self.unet.encode(x0))
-        p0 = torch.cat([self.point_voxel_features(unet, voxels), embed], dim=1)
+        p0 = None
+        if self.training:
+            voxel = self.point_voxel_features(unet.p1, unet.p2, voxels, voxels.point_voxel)
+            p0 = torch.cat([voxel, embed], dim=1)
         p2, p4 = self.compress(unet)
         idx = voxels.point_index
         return BackboneOutput(
             p0_points=p0,
+            point_embed=embed,
+            p1_voxels=unet.p1,
             point_index=idx,
             point_batch=points.batch_index[idx],
             point_xyz=points.xyz[idx],

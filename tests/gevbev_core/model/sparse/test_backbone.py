@@ -98,11 +98,37 @@ def test_samples_of_a_batch_do_not_interact() -> None:
         solo = model(PointBatch.from_clouds([a]))
         both = model(PointBatch.from_clouds([a, b]))
     m = len(solo.point_index)
-    torch.testing.assert_close(both.p0_points[:m], solo.p0_points, rtol=1e-4, atol=1e-4)
+    p0_solo = model.p0(solo, torch.arange(m))
+    p0_both = model.p0(both, torch.arange(m))
+    torch.testing.assert_close(p0_both, p0_solo, rtol=1e-4, atol=1e-4)
     for s, t in ((solo.p2, both.p2), (solo.p4, both.p4)):
         k = s.num_cells
         assert torch.equal(t.coords[:k], s.coords) and int(t.coords[k, 0]) == 1
         torch.testing.assert_close(t.features[:k], s.features, rtol=1e-4, atol=1e-4)
+
+
+@pytest.mark.parametrize("name", ["paper", "fast"])
+def test_eval_p0_of_some_rows_equals_p0_of_all_points(name: str) -> None:
+    """After an eval-mode forward P0 is computed for the rows asked for only: the same values
+    as P0 of every point (built as the training forward does, in eval mode) at those rows."""
+    config = BackboneConfig.paper() if name == "paper" else BackboneConfig.fast()
+    torch.manual_seed(2)
+    model = Backbone(config).train()
+    points = PointBatch.from_clouds([_scene(5), _scene(6)])
+    assert model(points).p0_points is not None  # training: every point, BN statistics
+    model.eval()
+    with torch.no_grad():
+        out = model(points)
+        assert out.p0_points is None
+        voxel = model.point_voxel_features(
+            out.p1_voxels, out.p2_voxels, out.voxels, out.voxels.point_voxel
+        )
+        every = torch.cat([voxel, out.point_embed], dim=1)
+        rows = torch.randperm(len(out.point_index))[:300]
+        torch.testing.assert_close(model.p0(out, rows), every[rows])
+    model.train()
+    with pytest.raises(RuntimeError, match="eval-mode forward"):
+        model.p0(out, rows)
 
 
 def test_empty_batch_gives_empty_outputs() -> None:

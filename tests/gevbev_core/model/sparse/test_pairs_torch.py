@@ -115,7 +115,7 @@ def test_model_forward_and_gradients_equal_with_either_builder(
         out = model(points)
         total = (
             out.road.evidence.sum() + out.object.sigmas.sum() + out.det.cls.sum()
-            + out.backbone.p0_points.sum()
+            + model.backbone.p0(out.backbone, torch.arange(len(out.backbone.point_index))).sum()
         )  # fmt: skip
         total.backward()
         grads = {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None}
