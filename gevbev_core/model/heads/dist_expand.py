@@ -42,7 +42,8 @@ def _grid_conv(
     b, h, w = dims
     # index_copy / index_select on flattened rows (and their backward passes) are faster on
     # CPU than tensor-index put / get (platform-notes).
-    grid = x.new_zeros((b * h * w, x.shape[1])).index_copy(0, rows, x)
+    grid = x.new_zeros((b * h * w, x.shape[1]))
+    grid.index_copy_(0, rows, x)  # in place: the out-of-place one copies the zeros again
     # Sparse weight [C_out, ky, kx, C_in] is torch's cross-correlation kernel
     # [C_out, C_in, ky, kx]: input cell = output cell - padding + offset.
     x_in = grid.view(b, h, w, -1).permute(0, 3, 1, 2)
