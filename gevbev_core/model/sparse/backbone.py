@@ -107,7 +107,9 @@ class Backbone(nn.Module):
         """Voxel assignment, stride-1 voxel features and point embeddings float32[M, C]."""
         voxels = voxelize(points, self.config.grid)
         idx = voxels.point_index
-        feats = point_features(points.xyz[idx], points.intensity[idx])
+        feats = point_features(
+            points.xyz.index_select(0, idx), points.intensity.index_select(0, idx)
+        )
         x0, embed = self.voxel_encoder(feats, voxels)
         return voxels, x0, embed
 
@@ -176,8 +178,8 @@ class Backbone(nn.Module):
             point_embed=embed,
             p1_voxels=unet.p1,
             point_index=idx,
-            point_batch=points.batch_index[idx],
-            point_xyz=points.xyz[idx],
+            point_batch=points.batch_index.index_select(0, idx),
+            point_xyz=points.xyz.index_select(0, idx),
             p2=p2,
             p4=p4,
             p2_voxels=unet.p2,

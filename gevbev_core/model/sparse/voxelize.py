@@ -148,8 +148,8 @@ def voxelize(points: PointBatch, grid: VoxelGridConfig) -> Voxels:
     upper = torch.tensor([nx, ny, nz], dtype=torch.float64, device=xyz.device)
     inside = ((cell >= 0) & (cell < upper)).all(dim=1)
     point_index = torch.nonzero(inside).reshape(-1)
-    ci = cell[point_index].to(torch.int64)
-    b = points.batch_index[point_index]
+    ci = cell.index_select(0, point_index).to(torch.int64)
+    b = points.batch_index.index_select(0, point_index)
     key = ((b * nz + ci[:, 2]) * ny + ci[:, 1]) * nx + ci[:, 0]
     uniq, point_voxel = torch.unique(key, sorted=True, return_inverse=True)
     num_points = torch.bincount(point_voxel, minlength=uniq.shape[0])
