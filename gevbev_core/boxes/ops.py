@@ -29,7 +29,9 @@ Fl = NDArray[np.floating]
 _EPS = 1e-9
 _CHUNK = 2_000_000  # point-box pairs per chunk in points_in_boxes
 _PAIR_CHUNK = 4_096  # box pairs per chunk of the polygon clipping
-#: box pairs up to which _candidate_pairs tests every pair at once (~25 MB of temporaries)
+#: _candidate_pairs tests every pair at once when one side has at most _DIRECT_FEW boxes and
+#: there are at most _DIRECT_PAIRS pairs (~25 MB of temporaries)
+_DIRECT_FEW = 128
 _DIRECT_PAIRS = 1 << 20
 
 
@@ -203,13 +205,14 @@ def _intersection_area(pa: F64, pb: F64) -> F64:
 def _candidate_pairs(a: F64, b: F64) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
     """Pairs (i, j) whose BEV footprints can overlap: their circumscribed circles (radius:
     half the diagonal) come closer than the largest sum of radii, and their enclosing
-    rectangles touch. Up to _DIRECT_PAIRS pairs (e.g. a sample's anchors against its GT
-    boxes) are tested all at once; more go through a neighbour search on the centres."""
+    rectangles touch. A few boxes against many (a sample's GT boxes against its anchors, up
+    to _DIRECT_PAIRS pairs) are tested all at once; larger or square sets (NMS of up to 1000
+    candidates) go through a neighbour search on the centres, whose cost grows with N + M."""
     ra = 0.5 * np.hypot(a[:, 3], a[:, 4])
     rb = 0.5 * np.hypot(b[:, 3], b[:, 4])
     reach = float(ra.max() + rb.max()) * (1 + 1e-9) + 1e-9
     ba, bb = enclosing_aabb_bev(a), enclosing_aabb_bev(b)
-    if len(a) * len(b) <= _DIRECT_PAIRS:
+    if min(len(a), len(b)) <= _DIRECT_FEW and len(a) * len(b) <= _DIRECT_PAIRS:
         d = a[:, None, :2] - b[None, :, :2]
         near = np.einsum("ijk,ijk->ij", d, d) < reach * reach
         near &= (ba[:, None, 0] <= bb[None, :, 2]) & (bb[None, :, 0] <= ba[:, None, 2])

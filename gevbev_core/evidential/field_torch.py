@@ -15,9 +15,9 @@ __all__ = ["cell_evidence_torch", "draw_evidence_torch", "field_pairs"]
 
 # Pairs per chunk in forward and backward: bounds the temporaries to a few tens of MB.
 _CHUNK = 500_000
-#: Below this exponent a Gaussian weight is set to 0: its float32 exp would be subnormal
-#: (< 1.7e-38, 0 below -103.3), where torch's vectorized exp takes a ~30x slower path
-#: (far pairs of small sigmas).
+#: Below this exponent a Gaussian weight is set to 0 (in float64 too): its float32 exp is at
+#: or near the subnormal range (exp(-87) = 1.65e-38; subnormal below -87.34, 0 below -103.3),
+#: where torch's vectorized exp takes a ~30x slower path (far pairs of small sigmas).
 _EXP_FLOOR = -87.0
 
 

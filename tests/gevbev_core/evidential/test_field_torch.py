@@ -111,3 +111,21 @@ def test_chunked_pairs_give_the_same_values_and_gradients(monkeypatch):
     assert len(field_pairs(c, q)[0]) > 50  # several chunks of 7
     for whole, chunked in zip(*runs, strict=True):
         torch.testing.assert_close(chunked, whole)
+
+
+def test_weights_below_the_exponent_floor_are_zero_with_zero_gradients():
+    """exp(-0.5 (d / sx)^2) for d = 1.62 m: sx = 0.1226 gives an exponent of -87.3 (below
+    the -87 floor: exactly 0 and no gradient), sx = 0.1231 one of -86.6 (a normal float
+    ~2e-38 with gradients)."""
+    c = torch.zeros((1, 2))
+    q = torch.tensor([[1.62, 0.0]])
+    for sx, zero in ((0.1226, True), (0.1231, False)):
+        e = torch.ones((1, 2), requires_grad=True)
+        s = torch.tensor([[sx, 1.0, sx, 1.0]], requires_grad=True)
+        out = draw_evidence_torch(c, e, s, q)
+        out.sum().backward()
+        assert e.grad is not None and s.grad is not None
+        if zero:
+            assert (out == 0).all() and (e.grad == 0).all() and (s.grad == 0).all()
+        else:
+            assert (out > 1e-38).all() and (e.grad > 0).all() and (s.grad[0, 0::2] > 0).all()
