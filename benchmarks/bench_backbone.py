@@ -1,4 +1,7 @@
-"""Latency of the GevBEV backbone (voxelize + encoder + decoder + compression) on CPU."""
+"""Latency of the GevBEV backbone (voxelize + encoder + decoder + compression) on CPU.
+
+Its 'decoder' stage holds P0 for every point up to 7690a67 (docs/benchmarks/bench_backbone.md
+is older); since then an eval-mode forward computes P0 only for stage two's keypoints."""
 
 from __future__ import annotations
 

@@ -1,15 +1,16 @@
-"""glibc malloc settings for the processes that train or run the model: keep freed memory
+"""glibc malloc settings for the commands that train or run the model: keep freed memory
 instead of returning it.
 
 A training step or a forward pass allocates and frees the same large buffers every time. By
 default glibc serves allocations above its mmap threshold with fresh mappings and trims the
 heap top, so every step faults its memory in again page by page (docs/platform-notes.md:
 ~1M minor faults and over a second of system time per training step on this VM; ~20k faults
-per CAV frame at inference). keep_freed_memory() fixes the mmap threshold at 32 MiB (the
-most glibc's dynamic threshold grows to on 64-bit, DEFAULT_MMAP_THRESHOLD_MAX), disables
-trimming and pads heap growth, so freed blocks are reused; the process keeps its peak heap.
-`gevbev train`, `gevbev eval` and cav_node call it. Measured by `python -m benchmarks
-bench_train` and `bench_model` (docs/benchmarks).
+per CAV frame at inference). keep_freed_memory() fixes the mmap threshold at 32 MiB (where
+glibc's dynamic threshold stops growing on 64-bit, DEFAULT_MMAP_THRESHOLD_MAX; a 1 GiB
+threshold gave no gain in a one-off training check), disables trimming and pads heap growth,
+so freed blocks are reused; the process keeps its peak heap. `gevbev train`, `gevbev eval`,
+`gevbev cpm-sweep` and cav_node call it. Measured by `python -m benchmarks bench_train` and
+`bench_model` (docs/benchmarks).
 """
 
 from __future__ import annotations

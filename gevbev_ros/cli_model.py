@@ -411,6 +411,9 @@ def add_eval(p: argparse.ArgumentParser) -> None:
 
 def _cmd_cpm_sweep(args: argparse.Namespace) -> int:
     from gevbev_core.eval.cpm_sweep import HD_MAP_SOURCE, cpm_sweep, plot_cpm_sweep
+    from gevbev_core.memory import keep_freed_memory
+
+    keep_freed_memory()  # as cav_node: fewer page faults per frame
 
     records = _with_model(
         "cpm-sweep",

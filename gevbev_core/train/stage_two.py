@@ -92,9 +92,10 @@ def cache_frame(model: GevBEV, frame: ScenarioFrame) -> list[EgoSample]:
             margin=cfg.keypoint_margin,
             max_keypoints=cfg.max_keypoints,
         )
-        p0 = model.backbone.p0(feats, point_rows.index_select(0, torch.from_numpy(rows)))
+        idx = torch.from_numpy(rows).to(point_rows.device)
+        p0 = model.backbone.p0(feats, point_rows.index_select(0, idx))
         caches[s.cav_ids[0]] = CavCache(
-            det.boxes, det.scores, xyz_np[rows], p0.numpy().astype(np.float16)
+            det.boxes, det.scores, xyz_np[rows], p0.cpu().numpy().astype(np.float16)
         )
     out = []
     for cav in frame.cavs:

@@ -60,7 +60,6 @@ class CavNode:
             raise ValueError("cav_node: parameter cav_id is required (e.g. -p cav_id:=641)")
         self.node, self.params, self.log = node, params, node.get_logger()
         self.gate = Gate.open(params.security, params.keys_dir, params.cav_id)
-        keep_freed_memory()  # the model's buffers are reused frame after frame, not faulted in
         self.perception = load_perception(
             params.checkpoint, params.device, params.threads, params.head_precision,
             max_keypoints=params.max_keypoints,
@@ -232,6 +231,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     def build(node: Any) -> CavNode:
         return CavNode(node, declare(node, CavNodeParams))
 
+    keep_freed_memory()  # the model's buffers are reused frame after frame, not faulted in
     return run_node("cav_node", build, argv, on_exit=report_on_exit("cav_node"))
 
 
