@@ -55,14 +55,20 @@ def test_gradcheck_float64():
     )
 
 
-def test_gradient_matches_plain_autograd_on_the_same_pairs():
-    """Chunked custom backward equals autograd through the obvious formula."""
-    rng = np.random.default_rng(12)
+def _draw_case(seed: int) -> tuple[torch.Tensor, ...]:
+    """Float64 centres [40, 2], queries [50, 2], evidence and sigmas (with gradients) and
+    output weights [50, 2] of a random draw."""
+    rng = np.random.default_rng(seed)
     c = torch.from_numpy(rng.uniform(-4, 4, (40, 2)))
     q = torch.from_numpy(rng.uniform(-4, 4, (50, 2)))
     e = torch.from_numpy(rng.uniform(0, 3, (40, 2))).requires_grad_()
     s = torch.from_numpy(rng.uniform(0.3, 1.0, (40, 4))).requires_grad_()
-    w = torch.from_numpy(rng.normal(size=(50, 2)))
+    return c, q, e, s, torch.from_numpy(rng.normal(size=(50, 2)))
+
+
+def test_gradient_matches_plain_autograd_on_the_same_pairs():
+    """Chunked custom backward equals autograd through the obvious formula."""
+    c, q, e, s, w = _draw_case(12)
     (draw_evidence_torch(c, e, s, q) * w).sum().backward()
     g_e, g_s = e.grad.clone(), s.grad.clone()
     e.grad = s.grad = None
@@ -95,12 +101,7 @@ def test_chunked_pairs_give_the_same_values_and_gradients(monkeypatch):
     """Forward and backward over many chunks of pairs (7 per chunk) equal one chunk."""
     from gevbev_core.evidential import field_torch
 
-    rng = np.random.default_rng(14)
-    c = torch.from_numpy(rng.uniform(-4, 4, (40, 2)))
-    q = torch.from_numpy(rng.uniform(-4, 4, (50, 2)))
-    e = torch.from_numpy(rng.uniform(0, 3, (40, 2))).requires_grad_()
-    s = torch.from_numpy(rng.uniform(0.3, 1.0, (40, 4))).requires_grad_()
-    w = torch.from_numpy(rng.normal(size=(50, 2)))
+    c, q, e, s, w = _draw_case(14)
     runs = []
     for chunk in (10**6, 7):
         monkeypatch.setattr(field_torch, "_CHUNK", chunk)
