@@ -197,6 +197,10 @@ def test_demo_through_a_lossy_27_mbit_link(
 @pytest.mark.slow
 @needs_netns
 @pytest.mark.skipif(not DEFAULT_WEIGHTS.is_file(), reason="no shipped weights")
+# A deadline of 1 s for the frames after a fresh cav_node's start: in one full suite on a slow
+# hour of this VM (2026-12-25, steady latency p90 1,005 ms) frames 6 and 7 missed it, while the
+# test alone passed right after; one rerun, as test_flood.
+@pytest.mark.flaky(reruns=1, reruns_delay=5)
 def test_faults_through_the_link_cut_and_restored_killed_and_restarted(
     ros_env: dict[str, str], no_leftovers: None
 ) -> None:
