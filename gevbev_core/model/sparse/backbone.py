@@ -141,13 +141,25 @@ class Backbone(nn.Module):
             raise RuntimeError(
                 "Backbone.p0: feats come from an eval-mode forward; compute P0 in eval mode"
             )
-        voxel = self.point_voxel_features(
+        return self._p0(
             feats.p1_voxels,
             feats.p2_voxels,
             feats.voxels,
             feats.voxels.point_voxel.index_select(0, rows),
+            feats.point_embed.index_select(0, rows),
         )
-        return torch.cat([voxel, feats.point_embed.index_select(0, rows)], dim=1)
+
+    def _p0(
+        self,
+        p1: SparseTensor | None,
+        p2: SparseTensor,
+        voxels: Voxels,
+        point_voxel: Tensor,
+        embed: Tensor,
+    ) -> Tensor:
+        """P0 = [voxel part, embedding] of the points with stride-1 voxel rows point_voxel
+        int64[K] and embeddings embed float32[K, C]."""
+        return torch.cat([self.point_voxel_features(p1, p2, voxels, point_voxel), embed], dim=1)
 
     def compress(self, unet: UNetFeatures) -> tuple[Sparse2D, Sparse2D]:
         """Height compression of the decoder outputs at config.bev_strides (map, detection)
@@ -169,8 +181,7 @@ class Backbone(nn.Module):
         unet = self.unet.decode(self.unet.encode(x0))
         p0 = None
         if self.training:
-            voxel = self.point_voxel_features(unet.p1, unet.p2, voxels, voxels.point_voxel)
-            p0 = torch.cat([voxel, embed], dim=1)
+            p0 = self._p0(unet.p1, unet.p2, voxels, voxels.point_voxel, embed)
         p2, p4 = self.compress(unet)
         idx = voxels.point_index
         return BackboneOutput(
