@@ -247,11 +247,14 @@ def _with_model(
     command: str, ckpt: Path | None, job: Callable[[Any], Any], head_precision: str = "fp32"
 ) -> Any:
     """job(model) with the checkpoint (the shipped weights by default), after printing how it
-    was trained; a GevbevError is printed as `gevbev COMMAND: ...` and gives None."""
+    was trained, in a process that keeps freed memory as cav_node (fewer page faults per
+    frame); a GevbevError is printed as `gevbev COMMAND: ...` and gives None."""
     from gevbev_core.errors import GevbevError
+    from gevbev_core.memory import keep_freed_memory
     from gevbev_core.model.checkpoint import checkpoint_summary, load_checkpoint
     from gevbev_ros.weights import DEFAULT_WEIGHTS
 
+    keep_freed_memory()
     try:
         path = ckpt or DEFAULT_WEIGHTS
         model, state = load_checkpoint(path)
@@ -282,9 +285,6 @@ def _write_json(path: Path, data: object) -> str:
 
 def _cmd_eval(args: argparse.Namespace) -> int:
     from gevbev_core.eval.run import evaluate, loc_noise_sweep
-    from gevbev_core.memory import keep_freed_memory
-
-    keep_freed_memory()  # as cav_node: fewer page faults per frame
 
     def job(model: Any) -> object:
         common: dict[str, Any] = {
@@ -411,9 +411,6 @@ def add_eval(p: argparse.ArgumentParser) -> None:
 
 def _cmd_cpm_sweep(args: argparse.Namespace) -> int:
     from gevbev_core.eval.cpm_sweep import HD_MAP_SOURCE, cpm_sweep, plot_cpm_sweep
-    from gevbev_core.memory import keep_freed_memory
-
-    keep_freed_memory()  # as cav_node: fewer page faults per frame
 
     records = _with_model(
         "cpm-sweep",
