@@ -211,15 +211,12 @@ def _candidate_pairs(a: F64, b: F64) -> tuple[NDArray[np.intp], NDArray[np.intp]
     ra = 0.5 * np.hypot(a[:, 3], a[:, 4])
     rb = 0.5 * np.hypot(b[:, 3], b[:, 4])
     reach = float(ra.max() + rb.max()) * (1 + 1e-9) + 1e-9
-    ba, bb = enclosing_aabb_bev(a), enclosing_aabb_bev(b)
     if min(len(a), len(b)) <= _DIRECT_FEW and len(a) * len(b) <= _DIRECT_PAIRS:
         d = a[:, None, :2] - b[None, :, :2]
-        near = np.einsum("ijk,ijk->ij", d, d) < reach * reach
-        near &= (ba[:, None, 0] <= bb[None, :, 2]) & (bb[None, :, 0] <= ba[:, None, 2])
-        near &= (ba[:, None, 1] <= bb[None, :, 3]) & (bb[None, :, 1] <= ba[:, None, 3])
-        i, j = np.nonzero(near)
-        return i.astype(np.intp), j.astype(np.intp)
-    i, j = neighbour_pairs(a[:, :2], b[:, :2], reach)
+        i, j = (k.astype(np.intp) for k in np.nonzero(np.einsum("ijk,ijk->ij", d, d) < reach**2))
+    else:
+        i, j = neighbour_pairs(a[:, :2], b[:, :2], reach)
+    ba, bb = enclosing_aabb_bev(a), enclosing_aabb_bev(b)
     keep = (ba[i, 0] <= bb[j, 2]) & (bb[j, 0] <= ba[i, 2])
     keep &= (ba[i, 1] <= bb[j, 3]) & (bb[j, 1] <= ba[i, 3])
     return i[keep], j[keep]
